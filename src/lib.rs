@@ -1,0 +1,15 @@
+//! rpeod: real-time pose estimation and object detection for aerial robots.
+//!
+//! The library holds every stage; the `rpeod` binary is a thin CLI over it. Data flows one way:
+//! `dataset` (ingest) -> front end -> estimator -> outputs, with `eval` judging trajectories
+//! against ground truth. See `ARCHITECTURE.md` for the module map and the conventions:
+//! world frame z-up and gravity-aligned, body = IMU frame, camera optical frame x right / y down /
+//! z forward, Hamilton quaternions, `T_a_b` maps points from frame b into frame a, timestamps are
+//! `i64` nanoseconds, SI units everywhere.
+
+pub mod calib;
+pub mod config;
+pub mod dataset;
+pub mod eval;
+pub mod shared;
+pub mod types;

@@ -1,0 +1,66 @@
+//! The `rpeod` command line. Each subcommand lives in `cli/<name>.rs` and only parses, calls the
+//! library and prints; errors get their context here and exit with code 2.
+
+mod cli;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "rpeod",
+    version,
+    about = "Real-time pose estimation and object detection for aerial robots",
+    long_about = "Real-time pose estimation and object detection for aerial robots.\n\n\
+                  Run without a subcommand for the built-in demo."
+)]
+struct Cli {
+    /// Configuration file (TOML); built-in defaults when absent.
+    #[arg(long, global = true, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// More log output (-v debug, -vv trace); overrides [log] level.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// Only errors on stderr.
+    #[arg(short, long, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The built-in demo (what `rpeod` with no arguments runs).
+    Demo(cli::demo::Args),
+    /// Summarise an EuRoC ASL sequence: streams, rates, calibration.
+    Info(cli::info::Args),
+    /// Evaluate an estimated trajectory against ground truth (ATE, rotation error, RPE).
+    Eval(cli::eval::Args),
+}
+
+fn main() -> ExitCode {
+    let args = Cli::parse();
+    let result =
+        cli::Context::new(args.config.as_deref(), args.verbose, args.quiet).and_then(|ctx| {
+            match args
+                .command
+                .unwrap_or(Command::Demo(cli::demo::Args::default()))
+            {
+                Command::Demo(a) => cli::demo::run(&ctx, a),
+                Command::Info(a) => cli::info::run(&ctx, a),
+                Command::Eval(a) => cli::eval::run(&ctx, a),
+            }
+        });
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            for cause in e.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
+            ExitCode::from(2)
+        }
+    }
+}
