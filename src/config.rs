@@ -11,12 +11,8 @@ use crate::eval::{AlignMode, RpeUnit};
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error("{}: {err}", path.display())]
+    Io { path: PathBuf, err: std::io::Error },
     #[error("{}: {msg}", path.display())]
     Parse { path: PathBuf, msg: String },
     #[error("{}: `{key}` {msg}", path.display())]
@@ -118,9 +114,9 @@ impl Default for EvalConfig {
 impl Config {
     /// Loads and validates a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        let text = std::fs::read_to_string(path).map_err(|err| ConfigError::Io {
             path: path.to_path_buf(),
-            source,
+            err,
         })?;
         Self::parse(path, &text)
     }

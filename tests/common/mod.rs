@@ -1,0 +1,68 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// Set in CI: a test that would skip for missing shared data fails instead.
+pub const REQUIRE_SHARED_ENV: &str = "RPEOD_REQUIRE_SHARED";
+
+/// `shared/<rel>`, or `None` (with a printed reason) when the shared data is absent.
+/// Panics instead of skipping when `RPEOD_REQUIRE_SHARED` is set.
+pub fn shared(rel: &str) -> Option<PathBuf> {
+    match rpeod::shared::shared_path(rel) {
+        Some(p) => Some(p),
+        None => {
+            let msg = format!(
+                "shared data `{rel}` not found (set RPEOD_SHARED or place it at ../shared)"
+            );
+            if std::env::var_os(REQUIRE_SHARED_ENV).is_some_and(|v| !v.is_empty() && v != "0") {
+                panic!("{msg}, and {REQUIRE_SHARED_ENV} forbids skipping");
+            }
+            eprintln!("SKIPPED: {msg}");
+            None
+        }
+    }
+}
+
+/// Runs the `rpeod` binary with `args` (logging plain, no colours).
+pub fn rpeod(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rpeod"))
+        .args(args)
+        .env_remove("RUST_LOG")
+        .output()
+        .expect("cannot start rpeod")
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Parses the single JSON object a `--json` run prints.
+pub fn json(o: &Output) -> serde_json::Value {
+    assert!(o.status.success(), "rpeod failed: {}", stderr(o));
+    serde_json::from_str(stdout(o).trim()).expect("stdout is not one JSON object")
+}
+
+/// Asserts that a run failed cleanly: exit code 2, no panic, and stderr mentions every `needle`.
+pub fn assert_clean_failure(o: &Output, needles: &[&str]) {
+    let err = stderr(o);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "expected exit code 2, stderr:\n{err}"
+    );
+    assert!(!err.contains("panicked"), "panicked:\n{err}");
+    for n in needles {
+        assert!(err.contains(n), "stderr lacks `{n}`:\n{err}");
+    }
+}
+
+/// Relative difference.
+pub fn rel(a: f64, b: f64) -> f64 {
+    (a - b).abs() / b.abs().max(1e-300)
+}
