@@ -11,5 +11,6 @@ pub mod calib;
 pub mod config;
 pub mod dataset;
 pub mod eval;
+pub mod geometry;
 pub mod shared;
 pub mod types;
