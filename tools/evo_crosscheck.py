@@ -26,7 +26,10 @@ What evo computes (the reference of each comparison):
 
 RPE pairs for a delta in metres: rpeod documents them as taken along the
 reference (ground truth) path, so the check runs evo with
-pairs_from_reference=True. evo's own default (RPE(..., pairs_from_reference=
+pairs_from_reference=True. Note that evo changed
+filters.filter_pairs_by_path (all_pairs=False) in 1.37.1: since then the
+first pair starts at pose 0 (`ids = [0]`); up to 1.37.0 the first pair
+started at the first pose where the accumulated path reached delta. evo's own default (RPE(..., pairs_from_reference=
 False), evo_rpe without --pairs_from_reference) takes them along the aligned
 *estimate*; `--rpe-pairs-from est` checks against that instead. For a delta
 in frames both choices give the same pairs.
@@ -45,10 +48,15 @@ import sys
 import tempfile
 import time
 
-import numpy as np
-
-from evo.core import metrics, sync, trajectory  # noqa: F401  (trajectory: types)
-from evo.tools import file_interface
+try:
+    import numpy as np
+    from evo.core import metrics, sync, trajectory  # noqa: F401
+    from evo.tools import file_interface
+except ImportError as _e:  # pragma: no cover
+    sys.exit(f"evo_crosscheck: cannot import numpy/evo ({_e}); install it into a "
+             "virtualenv outside the repo, e.g.\n  python3 -m venv "
+             "/tmp/evo-venv && /tmp/evo-venv/bin/pip install evo\nand run "
+             "this script with /tmp/evo-venv/bin/python")
 
 REL_TOL = 1e-9
 ABS_TOL = 1e-12

@@ -235,12 +235,12 @@ mod tests {
 
     fn points() -> Vec<Vector3<f64>> {
         let mut v = Vec::new();
-        for i in -4..=4 {
+        for i in -4i32..=4 {
             for j in -3..=3 {
                 v.push(Vector3::new(
                     0.2 * i as f64,
                     0.2 * j as f64 + 0.01,
-                    1.0 + 0.1 * (i + j as i32).abs() as f64,
+                    1.0 + 0.1 * (i + j).abs() as f64,
                 ));
             }
         }
