@@ -72,8 +72,11 @@ pub struct EvalConfig {
     pub offset_s: f64,
     /// RPE delta (in `rpe_unit`); 0 disables RPE.
     pub rpe_delta: f64,
-    /// `frames` (matched poses) or `m` (distance travelled along the ground truth).
+    /// `frames` (matched poses) or `m` (distance travelled).
     pub rpe_unit: RpeUnit,
+    /// With `rpe_unit = "m"`: measure the distance along the ground truth instead of the
+    /// estimate (evo's `--pairs_from_reference`).
+    pub rpe_pairs_from_reference: bool,
 }
 
 impl Default for LogConfig {
@@ -107,6 +110,7 @@ impl Default for EvalConfig {
             offset_s: 0.0,
             rpe_delta: 1.0,
             rpe_unit: RpeUnit::Frames,
+            rpe_pairs_from_reference: false,
         }
     }
 }

@@ -24,15 +24,12 @@ What evo computes (the reference of each comparison):
   metrics.RPE(translation_part / rotation_angle_deg, delta, unit,
               all_pairs=False, pairs_from_reference=...) on (gt, aligned est)
 
-RPE pairs for a delta in metres: rpeod documents them as taken along the
-reference (ground truth) path, so the check runs evo with
-pairs_from_reference=True. Note that evo changed
-filters.filter_pairs_by_path (all_pairs=False) in 1.37.1: since then the
-first pair starts at pose 0 (`ids = [0]`); up to 1.37.0 the first pair
-started at the first pose where the accumulated path reached delta. evo's own default (RPE(..., pairs_from_reference=
-False), evo_rpe without --pairs_from_reference) takes them along the aligned
-*estimate*; `--rpe-pairs-from est` checks against that instead. For a delta
-in frames both choices give the same pairs.
+RPE pairs for a delta in metres are checked both ways: along the aligned
+estimate (evo's default, `evo_rpe` without --pairs_from_reference) and along
+the reference (`rpeod eval --rpe-pairs-from-reference`, evo's
+pairs_from_reference=True). rpeod follows evo >= 1.37.1, where the first pair
+starts at pose 0 (filters.filter_pairs_by_path, all_pairs=False); evo <= 1.37.0
+dropped that first segment. CI pins evo 1.38.1.
 
 Prints one row per compared quantity (case, quantity, rpeod, evo, rel diff),
 then `N passed, M failed`; exits 1 on any mismatch (or error).
@@ -126,12 +123,14 @@ def evo_eval(gt_path, est_path, align, max_diff, offset, rpe_delta, rpe_unit,
 # --------------------------------------------------------------------------
 
 def rpeod_eval(binary, gt_path, est_path, align, max_diff, offset, rpe_delta,
-               rpe_unit, attempts=10, wait_s=15.0):
+               rpe_unit, from_ref, attempts=3, wait_s=5.0):
     cmd = [binary, "eval", "--gt", gt_path, "--est", est_path,
            "--align", align, "--max-diff", repr(float(max_diff)),
            "--offset", repr(float(offset)),
            "--rpe-delta", repr(float(rpe_delta)), "--rpe-unit", rpe_unit,
            "--json", "--quiet"]
+    if from_ref:
+        cmd.append("--rpe-pairs-from-reference")
     last_err = None
     for attempt in range(attempts):
         # The binary may be replaced by a concurrent `cargo build`: retry a
@@ -454,10 +453,6 @@ def main():
     ap.add_argument("--shared", default=None,
                     help="shared data folder (default: $RPEOD_SHARED, else "
                          "../shared relative to the repository root)")
-    ap.add_argument("--rpe-pairs-from", choices=["ref", "est"], default="ref",
-                    help="trajectory evo picks RPE pairs on (delta in m): "
-                         "ref = pairs_from_reference=True (rpeod's definition,"
-                         " default), est = evo's own default")
     ap.add_argument("--failures-only", action="store_true",
                     help="print only mismatching rows")
     args = ap.parse_args()
@@ -467,12 +462,10 @@ def main():
     binary = args.rpeod
     if not os.path.isabs(binary):
         binary = os.path.abspath(binary)
-    from_ref = args.rpe_pairs_from == "ref"
 
     import evo
     print(f"evo {getattr(evo, '__version__', '?')}, numpy {np.__version__}; "
-          f"rpeod {binary}; RPE pairs (m) from "
-          f"{'reference' if from_ref else 'estimate'}")
+          f"rpeod {binary}")
 
     runs = []  # (case label, gt, est, align, max_diff, offset, delta, unit)
     real = os.path.join(shared, "data", "eval", "V1_02_rpg")
@@ -497,12 +490,22 @@ def main():
             runs.append((f"{c['name']}/{delta:g}{unit[0]}", c["gt"], c["est"],
                          c["align"], c["max_diff"], c["offset"], delta, unit))
 
+    # A delta in metres is checked with pairs along the estimate (evo's default) and along the
+    # reference (--pairs_from_reference); for frames both give the same pairs.
+    expanded = []
+    for r in runs:
+        if r[7] == "frames":
+            expanded.append(r + (False,))
+        else:
+            expanded.append((r[0] + "/est",) + r[1:] + (False,))
+            expanded.append((r[0] + "/ref",) + r[1:] + (True,))
+    runs = expanded
     w_case = max(len(r[0]) for r in runs)
     header = (f"{'case':<{w_case}}  {'quantity':<17} {'rpeod':>22} "
               f"{'evo':>22} {'rel diff':>9}")
     print(header)
     print("-" * len(header))
-    for label, gt, est, align, max_diff, offset, delta, unit in runs:
+    for label, gt, est, align, max_diff, offset, delta, unit, from_ref in runs:
         try:
             ev = evo_eval(gt, est, align, max_diff, offset, delta,
                           "frames" if unit == "frames" else "m", from_ref)
@@ -512,7 +515,7 @@ def main():
             continue
         try:
             rp = rpeod_eval(binary, gt, est, align, max_diff, offset, delta,
-                            unit)
+                            unit, from_ref)
         except Exception as e:  # noqa: BLE001
             print(f"{label:<{w_case}}  FAIL {e}")
             n_failed += 1

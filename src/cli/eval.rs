@@ -32,6 +32,10 @@ pub struct Args {
     /// RPE delta unit.
     #[arg(long, value_enum)]
     pub rpe_unit: Option<RpeUnit>,
+    /// Pick RPE pairs (delta in m) along the ground truth, not the estimate (evo's
+    /// --pairs_from_reference).
+    #[arg(long)]
+    pub rpe_pairs_from_reference: bool,
     /// Draw the aligned estimate over the ground truth (top view) and the error over time
     /// to this .svg or .png file.
     #[arg(long, value_name = "FILE")]
@@ -78,6 +82,7 @@ pub fn run(ctx: &Context, args: Args) -> anyhow::Result<()> {
         max_diff_ns: s_to_ns(max_diff),
         offset_ns: s_to_ns(offset),
         rpe: (rpe_delta > 0.0).then_some((rpe_delta, args.rpe_unit.unwrap_or(cfg.rpe_unit))),
+        rpe_pairs_from_gt: args.rpe_pairs_from_reference || cfg.rpe_pairs_from_reference,
     };
     let gt = read_gt(&args.gt, ctx).context("cannot read the ground truth")?;
     let est = read_trajectory(&args.est).context("cannot read the estimate")?;

@@ -66,6 +66,8 @@ pub enum RpeUnit {
 pub struct RpeReport {
     pub delta: f64,
     pub unit: RpeUnit,
+    /// Which path picked the pairs for a delta in metres: `est` (evo's default) or `gt`.
+    pub pairs_from: &'static str,
     pub pairs: usize,
     pub trans_rmse_m: f64,
     pub trans_mean_m: f64,
@@ -76,26 +78,23 @@ pub struct RpeReport {
     pub rot_max_deg: f64,
 }
 
-/// Index pairs as evo's `filter_pairs_by_index` / `filter_pairs_by_path` (non-overlapping).
-fn rpe_pairs(gt: &[Isometry3<f64>], delta: f64, unit: RpeUnit) -> Vec<(usize, usize)> {
+/// Index pairs as evo 1.38's `filter_pairs_by_index` / `filter_pairs_by_path` (non-overlapping,
+/// `all_pairs=False`); `path` gives the poses whose travelled distance is measured.
+fn rpe_pairs(path: &[Isometry3<f64>], delta: f64, unit: RpeUnit) -> Vec<(usize, usize)> {
     let ids: Vec<usize> = match unit {
         RpeUnit::Frames => {
             let step = (delta.round() as usize).max(1);
-            (0..gt.len()).step_by(step).collect()
+            (0..path.len()).step_by(step).collect()
         }
         RpeUnit::Meters => {
-            let mut ids = Vec::new();
-            let mut path = 0.0;
-            let mut prev = gt.first().map(|p| p.translation.vector);
-            for (i, p) in gt.iter().enumerate() {
-                let cur = p.translation.vector;
-                if let Some(q) = prev {
-                    path += (cur - q).norm();
-                }
-                prev = Some(cur);
-                if path >= delta {
+            // The first pose always starts a pair (evo >= 1.37.1; older evo dropped that segment).
+            let mut ids = vec![0];
+            let mut travelled = 0.0;
+            for i in 1..path.len() {
+                travelled += (path[i].translation.vector - path[i - 1].translation.vector).norm();
+                if travelled >= delta {
                     ids.push(i);
-                    path = 0.0;
+                    travelled = 0.0;
                 }
             }
             ids
@@ -105,9 +104,17 @@ fn rpe_pairs(gt: &[Isometry3<f64>], delta: f64, unit: RpeUnit) -> Vec<(usize, us
 }
 
 /// RPE: for each pair (i, j), the error `(Q_i^-1 Q_j)^-1 (P_i^-1 P_j)` of the estimate's relative
-/// motion P against the ground truth's Q.
-pub fn rpe(gt: &[Isometry3<f64>], est: &[Isometry3<f64>], delta: f64, unit: RpeUnit) -> RpeReport {
-    let pairs = rpe_pairs(gt, delta, unit);
+/// motion P against the ground truth's Q. For a delta in metres the pairs are picked along the
+/// estimate's path, as evo does by default, or along the ground truth's with `pairs_from_gt`
+/// (evo's `--pairs_from_reference`).
+pub fn rpe(
+    gt: &[Isometry3<f64>],
+    est: &[Isometry3<f64>],
+    delta: f64,
+    unit: RpeUnit,
+    pairs_from_gt: bool,
+) -> RpeReport {
+    let pairs = rpe_pairs(if pairs_from_gt { gt } else { est }, delta, unit);
     let (mut trans, mut rot) = (
         Vec::with_capacity(pairs.len()),
         Vec::with_capacity(pairs.len()),
@@ -124,6 +131,7 @@ pub fn rpe(gt: &[Isometry3<f64>], est: &[Isometry3<f64>], delta: f64, unit: RpeU
     RpeReport {
         delta,
         unit,
+        pairs_from: if pairs_from_gt { "gt" } else { "est" },
         pairs: pairs.len(),
         trans_rmse_m: t.rmse,
         trans_mean_m: t.mean,
@@ -168,13 +176,23 @@ mod tests {
         let est: Vec<_> = (0..11)
             .map(|i| Isometry3::translation(1.1 * i as f64, 0.0, 0.0))
             .collect();
-        let r = rpe(&gt, &est, 2.0, RpeUnit::Frames);
+        let r = rpe(&gt, &est, 2.0, RpeUnit::Frames, false);
         assert_eq!(r.pairs, 5);
         assert!((r.trans_rmse_m - 0.2).abs() < 1e-12);
-        let r = rpe(&gt, &est, 3.0, RpeUnit::Meters);
-        // Path marks at 3, 6, 9 m: two pairs of 3 m each, 0.3 m error.
-        assert_eq!(r.pairs, 2);
+        // Along the ground truth, marks at 0, 3, 6, 9 m: three pairs of 3 m each, 0.3 m error.
+        let r = rpe(&gt, &est, 3.0, RpeUnit::Meters, true);
+        assert_eq!(r.pairs, 3);
         assert!((r.trans_mean_m - 0.3).abs() < 1e-12);
         assert_eq!(r.rot_max_deg, 0.0);
+        // Along the estimate (1.1 m per frame), marks at frames 0, 3, 6, 9 as well.
+        let r = rpe(&gt, &est, 3.0, RpeUnit::Meters, false);
+        assert_eq!(r.pairs, 3);
+        let r = rpe(&gt, &est, 3.2, RpeUnit::Meters, false);
+        // 3.3 m >= 3.2 at frame 3 for the estimate; the ground truth would need frame 4.
+        assert_eq!(r.pairs, 3);
+        assert!((r.trans_mean_m - 0.3).abs() < 1e-12);
+        let r = rpe(&gt, &est, 3.2, RpeUnit::Meters, true);
+        assert_eq!(r.pairs, 2);
+        assert!((r.trans_mean_m - 0.4).abs() < 1e-12);
     }
 }

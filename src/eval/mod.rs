@@ -54,6 +54,8 @@ pub struct EvalOptions {
     pub offset_ns: TimestampNs,
     /// Relative pose error over this delta, if wanted.
     pub rpe: Option<(f64, RpeUnit)>,
+    /// Pick RPE pairs (delta in metres) along the ground truth instead of the estimate.
+    pub rpe_pairs_from_gt: bool,
 }
 
 impl Default for EvalOptions {
@@ -63,6 +65,7 @@ impl Default for EvalOptions {
             max_diff_ns: 10_000_000,
             offset_ns: 0,
             rpe: None,
+            rpe_pairs_from_gt: false,
         }
     }
 }
@@ -151,9 +154,9 @@ pub fn evaluate(
         .collect();
     let ate = Stats::of(&ate_errors_m);
     let rot = Stats::of(&rot_errors_deg);
-    let rpe = opts
-        .rpe
-        .map(|(delta, unit)| metrics::rpe(&gt_poses, &est_aligned, delta, unit));
+    let rpe = opts.rpe.map(|(delta, unit)| {
+        metrics::rpe(&gt_poses, &est_aligned, delta, unit, opts.rpe_pairs_from_gt)
+    });
     let q = alignment.rotation.quaternion();
     let t = alignment.translation;
     let report = EvalReport {
