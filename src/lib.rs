@@ -13,4 +13,5 @@ pub mod dataset;
 pub mod eval;
 pub mod geometry;
 pub mod shared;
+pub mod sim;
 pub mod types;

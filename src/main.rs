@@ -38,6 +38,8 @@ enum Command {
     Info(cli::info::Args),
     /// Evaluate an estimated trajectory against ground truth (ATE, rotation error, RPE).
     Eval(cli::eval::Args),
+    /// Write a synthetic EuRoC sequence: rendered stereo images, IMU and ground truth.
+    Simulate(cli::simulate::Args),
 }
 
 fn main() -> ExitCode {
@@ -51,6 +53,7 @@ fn main() -> ExitCode {
                 Command::Demo(a) => cli::demo::run(&ctx, a),
                 Command::Info(a) => cli::info::run(&ctx, a),
                 Command::Eval(a) => cli::eval::run(&ctx, a),
+                Command::Simulate(a) => cli::simulate::run(&ctx, a),
             }
         });
     match result {

@@ -3,6 +3,7 @@
 pub mod demo;
 pub mod eval;
 pub mod info;
+pub mod simulate;
 
 use std::path::Path;
 

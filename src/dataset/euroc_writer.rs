@@ -42,8 +42,14 @@ impl EurocWriter {
         let mav0 = root.join("mav0");
         std::fs::create_dir_all(&mav0).map_err(io(&mav0))?;
         let body = mav0.join("body.yaml");
-        std::fs::write(&body, format!("%YAML:1.0\ncomment: {}\n", setup.comment))
-            .map_err(io(&body))?;
+        std::fs::write(
+            &body,
+            format!(
+                "%YAML:1.0\ncomment: {}\n",
+                super::sensor_yaml::yaml_string(setup.comment)
+            ),
+        )
+        .map_err(io(&body))?;
         let mut cams = Vec::new();
         for (i, calib) in setup.cameras.iter().enumerate() {
             let dir = mav0.join(format!("cam{i}"));

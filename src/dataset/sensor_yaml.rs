@@ -208,6 +208,21 @@ fn as_f64(v: &Yaml) -> Option<f64> {
     }
 }
 
+/// A YAML double-quoted scalar, so free text (with `:` or `#`) stays one value.
+pub fn yaml_string(s: &str) -> String {
+    let mut out = String::from("\"");
+    for c in s.chars() {
+        match c {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            '\n' => out.push_str("\\n"),
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
+}
+
 fn t_bs_block(t: &nalgebra::Isometry3<f64>) -> String {
     let m = isometry_to_row_major(t);
     let mut s = String::from("T_BS:\n  cols: 4\n  rows: 4\n  data: [");
@@ -225,11 +240,12 @@ fn t_bs_block(t: &nalgebra::Isometry3<f64>) -> String {
 pub fn camera_yaml(comment: &str, c: &CameraCalibration) -> String {
     let d = c.distortion.coefficients();
     format!(
-        "%YAML:1.0\n# General sensor definitions.\nsensor_type: camera\ncomment: {comment}\n\n\
+        "%YAML:1.0\n# General sensor definitions.\nsensor_type: camera\ncomment: {}\n\n\
          # Sensor extrinsics wrt. the body-frame.\n{}\n# Camera specific definitions.\n\
          rate_hz: {:?}\nresolution: [{}, {}]\ncamera_model: pinhole\n\
          intrinsics: [{:?}, {:?}, {:?}, {:?}] #fu, fv, cu, cv\n\
          distortion_model: {}\ndistortion_coefficients: [{:?}, {:?}, {:?}, {:?}]\n",
+        yaml_string(comment),
         t_bs_block(&c.t_b_s),
         c.rate_hz,
         c.width,
@@ -249,13 +265,14 @@ pub fn camera_yaml(comment: &str, c: &CameraCalibration) -> String {
 /// Renders an IMU `sensor.yaml` in EuRoC's layout.
 pub fn imu_yaml(comment: &str, c: &ImuCalibration) -> String {
     format!(
-        "%YAML:1.0\nsensor_type: imu\ncomment: {comment}\n\n\
+        "%YAML:1.0\nsensor_type: imu\ncomment: {}\n\n\
          # Sensor extrinsics wrt. the body-frame.\n{}rate_hz: {:?}\n\n\
          # inertial sensor noise model parameters (static)\n\
          gyroscope_noise_density: {:e}     # [ rad / s / sqrt(Hz) ]   ( gyro \"white noise\" )\n\
          gyroscope_random_walk: {:e}       # [ rad / s^2 / sqrt(Hz) ] ( gyro bias diffusion )\n\
          accelerometer_noise_density: {:e}  # [ m / s^2 / sqrt(Hz) ]   ( accel \"white noise\" )\n\
          accelerometer_random_walk: {:e}    # [ m / s^3 / sqrt(Hz) ].  ( accel bias diffusion )\n",
+        yaml_string(comment),
         t_bs_block(&c.t_b_s),
         c.rate_hz,
         c.gyro_noise_density,
@@ -272,7 +289,8 @@ pub fn pose_sensor_yaml(
     t_bs: &nalgebra::Isometry3<f64>,
 ) -> String {
     format!(
-        "%YAML:1.0\nsensor_type: {sensor_type}\ncomment: {comment}\n\n{}",
+        "%YAML:1.0\nsensor_type: {sensor_type}\ncomment: {}\n\n{}",
+        yaml_string(comment),
         t_bs_block(t_bs)
     )
 }
@@ -342,11 +360,13 @@ distortion_coefficients: [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]
                 Vector3::new(0.1, -1.5, 0.2),
             ),
         };
-        let text = camera_yaml("test", &c);
-        let back = SensorYaml::parse(Path::new("x.yaml"), &text)
-            .unwrap()
-            .camera()
-            .unwrap();
+        let text = camera_yaml("test: a \"quoted\" comment # with marks", &c);
+        let parsed = SensorYaml::parse(Path::new("x.yaml"), &text).unwrap();
+        assert_eq!(
+            parsed.string("comment").as_deref(),
+            Some("test: a \"quoted\" comment # with marks")
+        );
+        let back = parsed.camera().unwrap();
         assert_eq!(back.width, c.width);
         assert_eq!(back.distortion, c.distortion);
         assert_eq!(back.intrinsics, c.intrinsics);

@@ -1,0 +1,111 @@
+//! `rpeod simulate --out DIR`: a synthetic EuRoC sequence (rendered stereo, IMU, ground truth).
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use rpeod::sim::scenarios::Scenario;
+use rpeod::sim::{CameraKind, MotionSource, SimOptions, simulate};
+
+use super::{Context, print_json};
+
+#[derive(clap::ValueEnum, Clone, Copy, PartialEq, Eq)]
+pub enum OnOff {
+    On,
+    Off,
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Output ASL folder (created; `mav0/` goes inside).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Named scenario.
+    #[arg(long, value_enum, conflicts_with = "trajectory")]
+    pub scenario: Option<Scenario>,
+    /// Fly a recorded trajectory instead (TUM, EuRoC ground-truth CSV, or an ASL folder).
+    #[arg(long, value_name = "FILE")]
+    pub trajectory: Option<PathBuf>,
+    /// Length in seconds (recorded trajectories are cropped to their first S seconds).
+    #[arg(long, value_name = "S", default_value_t = 20.0)]
+    pub seconds: f64,
+    /// Seed of the world, noise and biases (same seed, same sequence).
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub seed: u64,
+    /// Camera model of the stereo pair.
+    #[arg(long, value_enum, default_value_t = CameraKind::Pinhole)]
+    pub camera: CameraKind,
+    /// Copy the real IMU of this ASL sequence and render along `--trajectory`.
+    #[arg(long, value_name = "ASL_DIR", requires = "trajectory")]
+    pub imu_from: Option<PathBuf>,
+    /// Add a walking person billboard and write its track to mav0/target0/data.csv.
+    #[arg(long)]
+    pub target: bool,
+    /// Also write mav0/depth0 (16-bit PNG, millimetres, aligned with cam0).
+    #[arg(long)]
+    pub depth: bool,
+    /// `off`: noise-free, bias-free IMU and clean images.
+    #[arg(long, value_enum, default_value_t = OnOff::On)]
+    pub noise: OnOff,
+    /// Camera rate, Hz.
+    #[arg(long, value_name = "HZ", default_value_t = 20.0)]
+    pub rate_cam: f64,
+    /// IMU rate, Hz.
+    #[arg(long, value_name = "HZ", default_value_t = 200.0)]
+    pub rate_imu: f64,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(_ctx: &Context, a: Args) -> anyhow::Result<()> {
+    let motion = match (&a.trajectory, a.scenario) {
+        (Some(t), _) => MotionSource::Trajectory(t.clone()),
+        (None, s) => MotionSource::Scenario(s.unwrap_or(Scenario::ViconEasy)),
+    };
+    let opts = SimOptions {
+        motion,
+        seconds: a.seconds,
+        seed: a.seed,
+        camera: a.camera,
+        imu_from: a.imu_from.clone(),
+        target: a.target,
+        depth: a.depth,
+        noise: a.noise == OnOff::On,
+        rate_cam_hz: a.rate_cam,
+        rate_imu_hz: a.rate_imu,
+        ..SimOptions::default()
+    };
+    if opts.photos.is_none() {
+        tracing::info!("shared photos not found: walls use procedural textures only");
+    }
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "rendering {bar:40} {pos}/{len} frames [{elapsed} < {eta}]",
+        )
+        .expect("static template"),
+    );
+    let progress = |done: usize, total: usize| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    };
+    let report = simulate(&a.out, &opts, &progress)
+        .with_context(|| format!("cannot simulate into {}", a.out.display()))?;
+    bar.finish_and_clear();
+    if a.json {
+        print_json(&report)
+    } else {
+        println!(
+            "wrote {} ({}): {} stereo frames, {} IMU samples, {:.1} s, path {:.1} m, max speed {:.2} m/s, in {:.1} s",
+            report.out,
+            report.motion,
+            report.frames,
+            report.imu_samples,
+            report.duration_s,
+            report.path_length_m,
+            report.max_speed_mps,
+            report.elapsed_s
+        );
+        Ok(())
+    }
+}

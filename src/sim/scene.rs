@@ -1,0 +1,241 @@
+//! The simulated world: a textured room (the inside of a box), textured box obstacles, an optional
+//! target billboard and optional marker spheres, all traced by rays in the world frame (z up).
+
+use nalgebra::Vector3;
+
+use super::texture::{Texture, fast_log2};
+
+/// How a surface looks: which texture, at what scale and offset, how bright.
+#[derive(Debug, Clone, Copy)]
+pub struct Material {
+    pub texture: usize,
+    /// Texels per metre on the surface.
+    pub texels_per_m: f64,
+    /// Texel offset, so surfaces sharing a texture do not look alike.
+    pub offset: (f64, f64),
+    /// Brightness multiplier (lighting of the face) and additive level.
+    pub gain: f32,
+    pub bias: f32,
+}
+
+/// An axis-aligned box.
+#[derive(Debug, Clone, Copy)]
+pub struct Aabb {
+    pub min: Vector3<f64>,
+    pub max: Vector3<f64>,
+}
+
+impl Aabb {
+    pub fn contains(&self, p: &Vector3<f64>, margin: f64) -> bool {
+        (0..3).all(|i| p[i] >= self.min[i] - margin && p[i] <= self.max[i] + margin)
+    }
+}
+
+/// A vertical textured rectangle standing on the floor that turns to face a point
+/// (the target a detector should find).
+#[derive(Debug, Clone, Copy)]
+pub struct Billboard {
+    /// Bottom centre, world frame.
+    pub base: Vector3<f64>,
+    pub width: f64,
+    pub height: f64,
+    /// Unit horizontal normal (towards the viewer).
+    pub normal: Vector3<f64>,
+    pub texture: usize,
+}
+
+/// A uniformly bright sphere (geometry test marker).
+#[derive(Debug, Clone, Copy)]
+pub struct Sphere {
+    pub centre: Vector3<f64>,
+    pub radius: f64,
+    pub value: f32,
+}
+
+/// Everything a ray can hit.
+pub struct Scene {
+    pub room: Aabb,
+    /// Materials of the room's faces, indexed by `face_index(axis, positive side)`.
+    pub room_faces: [Material; 6],
+    pub boxes: Vec<(Aabb, [Material; 6])>,
+    pub billboard: Option<Billboard>,
+    pub spheres: Vec<Sphere>,
+    pub textures: Vec<Texture>,
+}
+
+/// What a ray hit: distance along the (unit) ray and the shaded grey value.
+#[derive(Debug, Clone, Copy)]
+pub struct Hit {
+    pub t: f64,
+    pub value: f32,
+}
+
+fn face_index(axis: usize, positive: bool) -> usize {
+    2 * axis + positive as usize
+}
+
+impl Scene {
+    fn shade(
+        &self,
+        m: &Material,
+        p: &Vector3<f64>,
+        axis: usize,
+        t: f64,
+        cos: f64,
+        pixel_angle: f64,
+    ) -> f32 {
+        let (a, b) = match axis {
+            0 => (p.y, p.z),
+            1 => (p.x, p.z),
+            _ => (p.x, p.y),
+        };
+        let u = (a * m.texels_per_m + m.offset.0) as f32;
+        let v = (b * m.texels_per_m + m.offset.1) as f32;
+        // Texels covered by one pixel: distance x angle / obliquity, in texels.
+        let footprint = t * pixel_angle / cos.max(0.05) * m.texels_per_m;
+        let lod = fast_log2(footprint.max(1e-6) as f32);
+        m.gain * self.textures[m.texture].sample(u, v, lod) + m.bias
+    }
+
+    /// Indices of the boxes that can appear in a view cone (apex `o`, unit `axis`, half-angle
+    /// `half_angle` rad): a conservative bounding-sphere test, so a frame traces only those.
+    pub fn boxes_in_cone(
+        &self,
+        o: &Vector3<f64>,
+        axis: &Vector3<f64>,
+        half_angle: f64,
+        out: &mut Vec<usize>,
+    ) {
+        for (k, (b, _)) in self.boxes.iter().enumerate() {
+            let c = 0.5 * (b.min + b.max);
+            let r = 0.5 * (b.max - b.min).norm();
+            let to = c - o;
+            let dist = to.norm();
+            if dist <= r {
+                out.push(k);
+                continue;
+            }
+            let angle = (to.dot(axis) / dist).clamp(-1.0, 1.0).acos();
+            if angle <= half_angle + (r / dist).asin() {
+                out.push(k);
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+    }
+
+    /// Traces a ray from `o` along unit `d` against the room and the boxes listed in `boxes`;
+    /// `pixel_angle` (rad) selects the mip level. A ray from inside the room always hits something.
+    pub fn trace(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        boxes: &[usize],
+        pixel_angle: f64,
+    ) -> Hit {
+        let inv = Vector3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
+        // Room: where the ray leaves the box it starts in.
+        let mut best_t = f64::INFINITY;
+        let mut best_axis = 2;
+        let mut best_pos = false;
+        for i in 0..3 {
+            if d[i] != 0.0 {
+                let pos = d[i] > 0.0;
+                let plane = if pos {
+                    self.room.max[i]
+                } else {
+                    self.room.min[i]
+                };
+                let t = (plane - o[i]) * inv[i];
+                if t < best_t {
+                    best_t = t;
+                    best_axis = i;
+                    best_pos = pos;
+                }
+            }
+        }
+        enum Kind {
+            Room,
+            Box(usize, usize, bool),
+            Billboard(f64, f64),
+            Sphere(f32),
+        }
+        let mut kind = Kind::Room;
+        for &k in boxes {
+            let b = &self.boxes[k].0;
+            // Slab test; the entering face is the axis of the largest near distance.
+            let t1 = (b.min - o).component_mul(&inv);
+            let t2 = (b.max - o).component_mul(&inv);
+            let lo = t1.inf(&t2);
+            let hi = t1.sup(&t2);
+            let t_near = lo.x.max(lo.y).max(lo.z);
+            let t_far = hi.x.min(hi.y).min(hi.z);
+            if t_near <= t_far && t_near > 1e-6 && t_near < best_t {
+                best_t = t_near;
+                let axis = if t_near == lo.x {
+                    0
+                } else if t_near == lo.y {
+                    1
+                } else {
+                    2
+                };
+                // Entering through the face whose outward normal opposes the ray.
+                kind = Kind::Box(k, axis, d[axis] < 0.0);
+            }
+        }
+        if let Some(bb) = &self.billboard {
+            let denom = d.dot(&bb.normal);
+            if denom.abs() > 1e-9 {
+                let t = (bb.base - o).dot(&bb.normal) / denom;
+                if t > 1e-6 && t < best_t {
+                    let p = o + d * t;
+                    let side = Vector3::new(-bb.normal.y, bb.normal.x, 0.0);
+                    let s = (p - bb.base).dot(&side) / bb.width + 0.5;
+                    let h = (p.z - bb.base.z) / bb.height;
+                    if (0.0..=1.0).contains(&s) && (0.0..=1.0).contains(&h) {
+                        best_t = t;
+                        kind = Kind::Billboard(s, 1.0 - h);
+                    }
+                }
+            }
+        }
+        for s in &self.spheres {
+            let oc = o - s.centre;
+            let b = oc.dot(d);
+            let c = oc.norm_squared() - s.radius * s.radius;
+            let disc = b * b - c;
+            if disc >= 0.0 {
+                let t = -b - disc.sqrt();
+                if t > 1e-6 && t < best_t {
+                    best_t = t;
+                    kind = Kind::Sphere(s.value);
+                }
+            }
+        }
+        let p = o + d * best_t;
+        let value = match kind {
+            Kind::Room => {
+                let m = &self.room_faces[face_index(best_axis, best_pos)];
+                self.shade(m, &p, best_axis, best_t, d[best_axis].abs(), pixel_angle)
+            }
+            Kind::Box(k, axis, pos) => {
+                let m = &self.boxes[k].1[face_index(axis, pos)];
+                self.shade(m, &p, axis, best_t, d[axis].abs(), pixel_angle)
+            }
+            Kind::Billboard(s, v) => {
+                let bb = self.billboard.as_ref().expect("hit implies billboard");
+                let tex = &self.textures[bb.texture];
+                let n = tex.size() as f64;
+                let cos = d.dot(&bb.normal).abs();
+                let footprint = best_t * pixel_angle / cos.max(0.05) * n / bb.height;
+                tex.sample(
+                    (s * n) as f32,
+                    (v * n) as f32,
+                    fast_log2(footprint.max(1e-6) as f32),
+                )
+            }
+            Kind::Sphere(v) => v,
+        };
+        Hit { t: best_t, value }
+    }
+}
