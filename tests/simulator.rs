@@ -102,6 +102,8 @@ fn marker_scene(marker: Vector3<f64>) -> Scene {
         offset: (0.0, 0.0),
         gain: 0.0,
         bias: 20.0,
+        panel_m: f64::INFINITY,
+        salt: 0,
     };
     Scene {
         room: Aabb {
@@ -117,6 +119,7 @@ fn marker_scene(marker: Vector3<f64>) -> Scene {
             value: 220.0,
         }],
         textures: vec![Texture::procedural(1, 64)],
+        wall_textures: 1,
     }
 }
 
@@ -332,12 +335,6 @@ fn cli_simulate_writes_a_sequence_info_can_read() {
     let j = common::json(&common::rpeod(&["info", out.to_str().unwrap(), "--json"]));
     assert_eq!(j["stereo_pairs"], 7);
     assert_eq!(j["calibration"]["cam0"]["intrinsics"]["fx"], 458.654);
-    let o = common::rpeod(&[
-        "simulate",
-        "--out",
-        out.to_str().unwrap(),
-        "--seconds",
-        "0",
-    ]);
+    let o = common::rpeod(&["simulate", "--out", out.to_str().unwrap(), "--seconds", "0"]);
     common::assert_clean_failure(&o, &["--seconds"]);
 }

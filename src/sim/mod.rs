@@ -202,36 +202,39 @@ pub fn fisheye_stereo() -> [CameraCalibration; 2] {
     })
 }
 
-fn load_textures(photos: Option<&Path>, seed: u64) -> (Vec<Texture>, Option<usize>) {
+/// Wall textures: the CC0 photos without people (a person on a wall would be a false target for
+/// the detector) plus procedural ones; the astronaut photo, when found, is appended last and used
+/// only for the target billboard. Returns the textures, how many are for walls, and the
+/// astronaut's index.
+fn load_textures(photos: Option<&Path>, seed: u64) -> (Vec<Texture>, usize, Option<usize>) {
     let mut textures = Vec::new();
-    let mut astronaut = None;
-    if let Some(dir) = photos {
-        for name in [
-            "astronaut.png",
-            "camera.png",
-            "chelsea.png",
-            "coffee.png",
-            "motorcycle_left.png",
-            "rocket.jpg",
-        ] {
-            match image::open(dir.join(name)) {
-                Ok(img) => {
-                    if name == "astronaut.png" {
-                        astronaut = Some(textures.len());
-                    }
-                    textures.push(Texture::from_image(&img.to_luma8(), 512));
-                }
-                Err(e) => tracing::warn!(
-                    "texture {}: {e}; using procedural textures instead",
-                    dir.join(name).display()
-                ),
+    let load = |name: &str| -> Option<Texture> {
+        let path = photos?.join(name);
+        match image::open(&path) {
+            Ok(img) => Some(Texture::from_image(&img.to_luma8(), 512)),
+            Err(e) => {
+                tracing::warn!("texture {}: {e}; skipped", path.display());
+                None
             }
         }
+    };
+    for name in [
+        "chelsea.png",
+        "coffee.png",
+        "motorcycle_left.png",
+        "rocket.jpg",
+    ] {
+        textures.extend(load(name));
     }
     for k in 0..4 {
         textures.push(Texture::procedural(seed.wrapping_add(k * 7919), 512));
     }
-    (textures, astronaut)
+    let walls = textures.len();
+    let astronaut = load("astronaut.png").map(|t| {
+        textures.push(t);
+        walls
+    });
+    (textures, walls, astronaut)
 }
 
 fn random_material(
@@ -239,6 +242,7 @@ fn random_material(
     n_textures: usize,
     texels_per_m: f64,
     light: f32,
+    panel_m: f64,
 ) -> Material {
     Material {
         texture: rng.random_range(0..n_textures),
@@ -246,6 +250,8 @@ fn random_material(
         offset: (rng.random_range(0.0..4096.0), rng.random_range(0.0..4096.0)),
         gain: light * rng.random_range(0.85..1.1),
         bias: rng.random_range(-10.0..10.0),
+        panel_m,
+        salt: rng.random(),
     }
 }
 
@@ -263,14 +269,13 @@ fn build_scene(
     seed: u64,
 ) -> (Scene, Option<usize>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (textures, astronaut) = load_textures(photos, seed);
-    let n = textures.len();
-    let (wall_density, n_boxes, size_range, clearance) = match room {
-        Room::Vicon => (220.0, 8, (0.4, 1.3), 0.9),
-        Room::Hall => (90.0, 16, (1.0, 3.5), 1.5),
+    let (textures, n, astronaut) = load_textures(photos, seed);
+    let (wall_density, panel_m, n_boxes, size_range, clearance) = match room {
+        Room::Vicon => (300.0, 1.1, 8, (0.4, 1.3), 0.9),
+        Room::Hall => (160.0, 2.5, 16, (1.0, 3.5), 1.5),
     };
     let room_faces =
-        std::array::from_fn(|i| random_material(&mut rng, n, wall_density, FACE_LIGHT[i]));
+        std::array::from_fn(|i| random_material(&mut rng, n, wall_density, FACE_LIGHT[i], panel_m));
     let mut boxes = Vec::new();
     let mut attempts = 0;
     while boxes.len() < n_boxes && attempts < 2000 {
@@ -292,7 +297,13 @@ fn build_scene(
             continue;
         }
         let faces = std::array::from_fn(|i| {
-            random_material(&mut rng, n, wall_density * 1.5, FACE_LIGHT[i])
+            random_material(
+                &mut rng,
+                n,
+                wall_density * 1.5,
+                FACE_LIGHT[i],
+                f64::INFINITY,
+            )
         });
         boxes.push((b, faces));
     }
@@ -303,6 +314,7 @@ fn build_scene(
             boxes,
             billboard: None,
             spheres: Vec::new(),
+            wall_textures: n,
             textures,
         },
         astronaut,
@@ -447,8 +459,10 @@ pub fn simulate(
             keep.push(tp.state(duration * k as f64 / 200.0).0);
         }
     }
+    // Each room kind draws its own world from the seed.
+    let world_seed = opts.seed ^ if room == Room::Hall { 0x4a11 } else { 0x51c0 };
     let (mut scene, astronaut) =
-        build_scene(room, bounds, &keep, opts.photos.as_deref(), opts.seed);
+        build_scene(room, bounds, &keep, opts.photos.as_deref(), world_seed);
     let target_texture = match (&target, astronaut) {
         (Some(_), None) => {
             return Err(SimError::Invalid(

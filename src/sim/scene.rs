@@ -16,7 +16,24 @@ pub struct Material {
     /// Brightness multiplier (lighting of the face) and additive level.
     pub gain: f32,
     pub bias: f32,
+    /// Surfaces are tiled with square panels of this size (m), each with its own texture,
+    /// offset and brightness and a dark seam between them, like posters, mats and wall
+    /// boards; `f64::INFINITY` for one uniform surface.
+    pub panel_m: f64,
+    /// Seeds the per-panel choices.
+    pub salt: u64,
 }
+
+/// SplitMix64: a cheap, well-mixed hash of a panel's coordinates.
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Width of the dark seam between panels, metres.
+const SEAM_M: f64 = 0.02;
 
 /// An axis-aligned box.
 #[derive(Debug, Clone, Copy)]
@@ -61,6 +78,8 @@ pub struct Scene {
     pub billboard: Option<Billboard>,
     pub spheres: Vec<Sphere>,
     pub textures: Vec<Texture>,
+    /// Panels draw their textures from the first `wall_textures` of `textures`.
+    pub wall_textures: usize,
 }
 
 /// What a ray hit: distance along the (unit) ray and the shaded grey value.
@@ -89,12 +108,25 @@ impl Scene {
             1 => (p.x, p.z),
             _ => (p.x, p.y),
         };
-        let u = (a * m.texels_per_m + m.offset.0) as f32;
-        let v = (b * m.texels_per_m + m.offset.1) as f32;
         // Texels covered by one pixel: distance x angle / obliquity, in texels.
-        let footprint = t * pixel_angle / cos.max(0.05) * m.texels_per_m;
-        let lod = fast_log2(footprint.max(1e-6) as f32);
-        m.gain * self.textures[m.texture].sample(u, v, lod) + m.bias
+        let footprint_m = t * pixel_angle / cos.max(0.05);
+        let lod = fast_log2((footprint_m * m.texels_per_m).max(1e-6) as f32);
+        let (mut texture, mut offset, mut gain) = (m.texture, m.offset, m.gain);
+        if m.panel_m.is_finite() {
+            let (pa, pb) = ((a / m.panel_m).floor(), (b / m.panel_m).floor());
+            // Seam: a dark line, widened to a pixel's footprint so it never aliases away.
+            let seam = SEAM_M.max(footprint_m);
+            if a - pa * m.panel_m < seam || b - pb * m.panel_m < seam {
+                return 0.25 * m.gain * 128.0 + m.bias;
+            }
+            let h = mix(m.salt ^ mix((pa as i64 as u64) ^ mix(pb as i64 as u64)));
+            texture = (h % self.wall_textures.max(1) as u64) as usize;
+            offset = (((h >> 16) & 0xfff) as f64, ((h >> 28) & 0xfff) as f64);
+            gain *= 0.75 + 0.5 * ((h >> 40) & 0xff) as f32 / 255.0;
+        }
+        let u = (a * m.texels_per_m + offset.0) as f32;
+        let v = (b * m.texels_per_m + offset.1) as f32;
+        gain * self.textures[texture].sample(u, v, lod) + m.bias
     }
 
     /// Indices of the boxes that can appear in a view cone (apex `o`, unit `axis`, half-angle
