@@ -19,6 +19,9 @@ pub fn s_to_ns(s: f64) -> TimestampNs {
     (s * NS_PER_S).round() as TimestampNs
 }
 
+/// Gravity magnitude, m/s^2. The world frame is z-up, so gravity is `(0, 0, -GRAVITY)`.
+pub const GRAVITY: f64 = 9.81;
+
 /// One IMU reading in the IMU (body) frame: angular rate in rad/s, specific force in m/s^2.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImuSample {

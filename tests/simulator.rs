@@ -23,7 +23,7 @@ fn integration_error(seq: &EurocSequence, a: usize, b: usize) -> f64 {
     let imu = &seq.imu.as_ref().unwrap().samples;
     let gt = seq.groundtruth.as_ref().unwrap();
     assert_eq!(imu[a].t_ns, gt[a].t_ns);
-    let g = Vector3::new(0.0, 0.0, -rpeod::dataset::fixture::GRAVITY);
+    let g = Vector3::new(0.0, 0.0, -rpeod::types::GRAVITY);
     let mut r = gt[a].pose.rotation;
     let mut v = gt[a].velocity.unwrap();
     let mut p = gt[a].pose.translation.vector;

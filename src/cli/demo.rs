@@ -1,17 +1,18 @@
 //! The built-in demo: what `rpeod` runs with no arguments.
 //!
-//! Until the estimator lands, the demo shows what works and checks itself, and says so: a
-//! generated EuRoC sequence goes through the writer, reader and player, the evaluation recovers a
-//! known transform, and, when the shared data is present, the real EuRoC frames are summarised and
-//! the reference evaluation case is compared with the values evo and rpg_trajectory_evaluation print.
+//! Until the estimator lands, the demo shows what works and checks itself, and says so: the
+//! simulator renders a short sequence, which goes through the reader and the player, the
+//! evaluation recovers a known transform, and, when the shared data is present, the real EuRoC
+//! frames are summarised and the reference evaluation case is compared with the values evo and
+//! rpg_trajectory_evaluation print.
 
 use anyhow::Context as _;
 use nalgebra::{Isometry3, Vector3};
-use rpeod::dataset::fixture::{FixtureSpec, write_fixture};
 use rpeod::dataset::trajectory::read_tum;
 use rpeod::dataset::{EurocSequence, Event, Player, PlayerOptions, Trajectory};
 use rpeod::eval::{AlignMode, EvalOptions, evaluate};
 use rpeod::shared::shared_path;
+use rpeod::sim::{SimOptions, simulate};
 
 use super::Context;
 
@@ -28,7 +29,7 @@ const REFERENCE_ROT_DEG: f64 = 3.02124508013928;
 
 pub fn run(ctx: &Context, _args: Args) -> anyhow::Result<()> {
     println!("rpeod demo. The VIO estimator is not built yet, so this demo exercises what is:");
-    println!("EuRoC dataset I/O, the replay player and trajectory evaluation.\n");
+    println!("the simulator, EuRoC dataset I/O, the replay player and trajectory evaluation.\n");
     self_check(ctx)?;
     match (
         shared_path("data/euroc/V1_01_micro"),
@@ -44,20 +45,23 @@ pub fn run(ctx: &Context, _args: Args) -> anyhow::Result<()> {
 
 fn self_check(ctx: &Context) -> anyhow::Result<()> {
     let dir = tempfile::tempdir().context("cannot create a temporary folder")?;
-    let spec = FixtureSpec::default();
-    let counts = write_fixture(dir.path(), &spec)?;
+    let opts = SimOptions {
+        seconds: 3.0,
+        ..SimOptions::default()
+    };
+    let sim = simulate(dir.path(), &opts, &|_, _| {})?;
     let seq = EurocSequence::open(dir.path(), &ctx.config.read_options())?;
     let s = seq.summary();
     println!(
-        "[1] generated sequence (helix, {} s): wrote {} stereo frames, {} IMU samples, {} ground-truth rows",
-        spec.seconds, counts.frames, counts.imu_samples, counts.groundtruth_rows
+        "[1] simulated {} for {} s (rendered in {:.1} s): {} stereo frames, {} IMU samples, path {:.2} m",
+        sim.motion, sim.duration_s, sim.elapsed_s, sim.frames, sim.imu_samples, sim.path_length_m
     );
     println!(
         "    read back: {} stereo pairs, {} IMU samples at {:.1} Hz, {} ground-truth rows",
         s.stereo_pairs, s.imu_samples, s.imu_rate_hz, s.groundtruth_rows
     );
     anyhow::ensure!(
-        s.stereo_pairs == counts.frames && s.imu_samples == counts.imu_samples,
+        s.stereo_pairs == sim.frames && s.imu_samples == sim.imu_samples,
         "writer/reader round trip lost data"
     );
     let (mut frames, mut imu, mut last_t, mut ordered) = (0usize, 0usize, i64::MIN, true);
@@ -72,7 +76,7 @@ fn self_check(ctx: &Context) -> anyhow::Result<()> {
     }
     println!("    replayed {frames} frames and {imu} IMU samples, time-ordered: {ordered}");
     anyhow::ensure!(
-        ordered && frames == counts.frames,
+        ordered && frames == sim.frames,
         "player delivered a wrong stream"
     );
 

@@ -14,10 +14,7 @@ use super::DatasetError;
 use super::euroc_writer::{EurocWriter, WriterSetup};
 use super::trajectory::GroundTruthState;
 use crate::calib::{CameraCalibration, Distortion, ImuCalibration, Intrinsics};
-use crate::types::{ImuSample, TimestampNs};
-
-/// Gravity magnitude used by the fixture, m/s^2 (world z-up: g = (0, 0, -9.81)).
-pub const GRAVITY: f64 = 9.81;
+use crate::types::{GRAVITY, ImuSample, TimestampNs};
 
 /// What to generate.
 #[derive(Debug, Clone, Copy)]

@@ -9,7 +9,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 use super::motion::MotionState;
 use crate::calib::ImuCalibration;
-use crate::dataset::fixture::GRAVITY;
+use crate::types::GRAVITY;
 
 /// Generates one IMU sample per call, carrying the bias random walk.
 pub struct ImuSynth {

@@ -8,7 +8,7 @@
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
-use crate::dataset::fixture::GRAVITY;
+use crate::types::GRAVITY;
 
 /// Pose, world velocity and acceleration, and body angular rate at one instant.
 #[derive(Debug, Clone, Copy)]
