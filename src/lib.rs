@@ -11,6 +11,7 @@ pub mod calib;
 pub mod config;
 pub mod dataset;
 pub mod eval;
+pub mod frontend;
 pub mod geometry;
 pub mod shared;
 pub mod sim;

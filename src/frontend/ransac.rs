@@ -1,0 +1,121 @@
+//! Outlier rejection with a fundamental-matrix RANSAC on undistorted, normalised points
+//! (the epipolar constraint holds for any rigid motion of a calibrated camera), scored by the
+//! Sampson distance converted to pixels with the focal length. Seeded, so runs are repeatable.
+
+use nalgebra::{Matrix3, SMatrix, SymmetricEigen, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Eight-point estimate of F (x2^T F x1 = 0) from normalised correspondences, rank 2 enforced.
+fn eight_point(p1: &[(f64, f64)], p2: &[(f64, f64)]) -> Option<Matrix3<f64>> {
+    let mut ata = SMatrix::<f64, 9, 9>::zeros();
+    for (a, b) in p1.iter().zip(p2) {
+        let r = nalgebra::SVector::<f64, 9>::from([
+            b.0 * a.0, b.0 * a.1, b.0, b.1 * a.0, b.1 * a.1, b.1, a.0, a.1, 1.0,
+        ]);
+        ata += r * r.transpose();
+    }
+    let eig = SymmetricEigen::new(ata);
+    let (k, _) = eig.eigenvalues.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+    let f = eig.eigenvectors.column(k);
+    let f = Matrix3::new(f[0], f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]);
+    let svd = f.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let mut s = svd.singular_values;
+    s[2] = 0.0;
+    Some(u * Matrix3::from_diagonal(&s) * v_t)
+}
+
+/// Squared Sampson distance of a correspondence under F (normalised units).
+pub fn sampson_sq(f: &Matrix3<f64>, a: (f64, f64), b: (f64, f64)) -> f64 {
+    let x1 = Vector3::new(a.0, a.1, 1.0);
+    let x2 = Vector3::new(b.0, b.1, 1.0);
+    let fx1 = f * x1;
+    let ftx2 = f.transpose() * x2;
+    let e = x2.dot(&fx1);
+    e * e / (fx1.x * fx1.x + fx1.y * fx1.y + ftx2.x * ftx2.x + ftx2.y * ftx2.y).max(1e-30)
+}
+
+/// Marks inliers of the best model in `inliers` (same length as the points). `threshold_px` is
+/// the Sampson distance in pixels for a camera of focal length `focal_px`. With fewer than 8
+/// points every point is kept (nothing can be tested).
+pub fn fundamental_inliers(
+    p1: &[(f64, f64)],
+    p2: &[(f64, f64)],
+    threshold_px: f64,
+    focal_px: f64,
+    iterations: usize,
+    seed: u64,
+    inliers: &mut Vec<bool>,
+) {
+    let n = p1.len();
+    inliers.clear();
+    inliers.resize(n, true);
+    if n < 8 {
+        return;
+    }
+    let thr = (threshold_px / focal_px).powi(2);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut best_count, mut best_f) = (0usize, None);
+    let (mut s1, mut s2) = ([(0.0, 0.0); 8], [(0.0, 0.0); 8]);
+    let mut idx = [0usize; 8];
+    for _ in 0..iterations {
+        for k in 0..8 {
+            loop {
+                let i = rng.random_range(0..n);
+                if !idx[..k].contains(&i) {
+                    idx[k] = i;
+                    break;
+                }
+            }
+            s1[k] = p1[idx[k]];
+            s2[k] = p2[idx[k]];
+        }
+        let Some(f) = eight_point(&s1, &s2) else { continue };
+        let count = (0..n).filter(|&i| sampson_sq(&f, p1[i], p2[i]) < thr).count();
+        if count > best_count {
+            best_count = count;
+            best_f = Some(f);
+        }
+    }
+    // Refit on all inliers of the best sample, then classify with the refined model.
+    if let Some(f) = best_f {
+        let (a, b): (Vec<_>, Vec<_>) = (0..n)
+            .filter(|&i| sampson_sq(&f, p1[i], p2[i]) < thr)
+            .map(|i| (p1[i], p2[i]))
+            .unzip();
+        let f = eight_point(&a, &b).unwrap_or(f);
+        for i in 0..n {
+            inliers[i] = sampson_sq(&f, p1[i], p2[i]) < thr;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Isometry3, Point3};
+
+    #[test]
+    fn finds_outliers_of_a_rigid_motion() {
+        let motion = Isometry3::new(Vector3::new(0.2, -0.05, 0.1), Vector3::new(0.02, -0.05, 0.01));
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (mut p1, mut p2) = (Vec::new(), Vec::new());
+        for i in 0..120 {
+            let p = Point3::new(rng.random_range(-2.0..2.0), rng.random_range(-1.5..1.5), rng.random_range(2.0..8.0));
+            let q = motion * p;
+            p1.push((p.x / p.z, p.y / p.z));
+            let mut b = (q.x / q.z, q.y / q.z);
+            if i % 10 == 0 {
+                b.0 += 0.03; // ~23 px off for a 460 px focal length
+                b.1 -= 0.04;
+            }
+            p2.push(b);
+        }
+        let mut inl = Vec::new();
+        fundamental_inliers(&p1, &p2, 1.0, 460.0, 200, 1, &mut inl);
+        for (i, &ok) in inl.iter().enumerate() {
+            assert_eq!(ok, i % 10 != 0, "point {i}");
+        }
+    }
+}

@@ -1,0 +1,277 @@
+//! The feature manager: one call per (stereo) frame tracks the previous frame's features into the
+//! new cam0 image (with a forward-backward check and RANSAC), tops the set up with new corners,
+//! matches every cam0 feature into cam1 (back-checked and gated by the calibrated epipolar
+//! geometry), and reports stable ids with undistorted coordinates and velocities.
+//!
+//! Buffers (pyramids, id lists, output) live in the tracker and are reused: after the first frame
+//! a call does not allocate except when the feature count grows.
+
+use nalgebra::{Matrix3, Vector2};
+use rayon::prelude::*;
+
+use super::klt::{self, KltParams};
+use super::pyramid::Pyramid;
+use super::ransac::{fundamental_inliers, sampson_sq};
+use super::shi_tomasi::{DetectParams, Detector};
+use crate::calib::CameraCalibration;
+use crate::geometry::Camera;
+use crate::types::TimestampNs;
+
+/// Front-end settings (the `[frontend]` config section maps onto these).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackerParams {
+    /// Features kept per camera.
+    pub max_features: usize,
+    pub detect: DetectParams,
+    pub klt: KltParams,
+    /// Forward-backward check: the back-tracked point must land within this of the start, px.
+    pub fb_threshold_px: f32,
+    /// RANSAC Sampson threshold, px (0 disables RANSAC).
+    pub ransac_threshold_px: f64,
+    pub ransac_iterations: usize,
+    /// Stereo matches farther than this from their epipolar line are rejected, px.
+    pub epipolar_threshold_px: f64,
+    /// Match features into cam1.
+    pub stereo: bool,
+}
+
+impl Default for TrackerParams {
+    fn default() -> Self {
+        TrackerParams {
+            max_features: 150,
+            detect: DetectParams::default(),
+            klt: KltParams::default(),
+            fb_threshold_px: 0.5,
+            ransac_threshold_px: 1.0,
+            ransac_iterations: 100,
+            epipolar_threshold_px: 2.0,
+            stereo: true,
+        }
+    }
+}
+
+/// One observation of a feature.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeatureObs {
+    pub id: u64,
+    /// 0 = cam0, 1 = cam1.
+    pub cam: u8,
+    /// Pixel position (distorted image).
+    pub u: f32,
+    pub v: f32,
+    /// Undistorted normalised coordinates (x/z, y/z in the camera optical frame).
+    pub x: f64,
+    pub y: f64,
+    /// Velocity of (x, y) since the previous frame, 1/s (0 for a new feature).
+    pub vx: f64,
+    pub vy: f64,
+    /// Frames this feature has been tracked in cam0 (1 = new).
+    pub track_len: u32,
+}
+
+/// The front end's output for one frame.
+#[derive(Debug, Clone, Default)]
+pub struct FrameFeatures {
+    pub t_ns: TimestampNs,
+    pub obs: Vec<FeatureObs>,
+    /// cam0 features carried over from the previous frame, and how many the previous frame had.
+    pub tracked: usize,
+    pub previous: usize,
+}
+
+/// The feature manager.
+pub struct Tracker {
+    params: TrackerParams,
+    cams: Vec<Camera>,
+    /// Epipolar matrix of (cam0 -> cam1) in normalised coordinates: x1^T E x0 = 0.
+    essential_01: Option<Matrix3<f64>>,
+    prev: Pyramid,
+    cur: Pyramid,
+    right: Pyramid,
+    detector: Detector,
+    ids: Vec<u64>,
+    pts: Vec<(f32, f32)>,
+    norm: Vec<(f64, f64)>,
+    lens: Vec<u32>,
+    next_id: u64,
+    prev_t: Option<TimestampNs>,
+    frame_index: u64,
+    // Scratch.
+    tracked: Vec<Option<(f32, f32)>>,
+    new_pts: Vec<(f32, f32)>,
+    inliers: Vec<bool>,
+    right_pts: Vec<Option<(f32, f32)>>,
+}
+
+fn skew(t: &nalgebra::Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -t.z, t.y, t.z, 0.0, -t.x, -t.y, t.x, 0.0)
+}
+
+impl Tracker {
+    /// A tracker for cam0 (and cam1 for stereo).
+    pub fn new(params: TrackerParams, cam0: &CameraCalibration, cam1: Option<&CameraCalibration>) -> Self {
+        let mut cams = vec![Camera::from_calibration(cam0)];
+        let essential_01 = cam1.map(|c1| {
+            cams.push(Camera::from_calibration(c1));
+            let t_c1_c0 = c1.t_b_s.inverse() * cam0.t_b_s;
+            skew(&t_c1_c0.translation.vector) * t_c1_c0.rotation.to_rotation_matrix().matrix()
+        });
+        Tracker {
+            params,
+            cams,
+            essential_01,
+            prev: Pyramid::default(),
+            cur: Pyramid::default(),
+            right: Pyramid::default(),
+            detector: Detector::default(),
+            ids: Vec::new(),
+            pts: Vec::new(),
+            norm: Vec::new(),
+            lens: Vec::new(),
+            next_id: 0,
+            prev_t: None,
+            frame_index: 0,
+            tracked: Vec::new(),
+            new_pts: Vec::new(),
+            inliers: Vec::new(),
+            right_pts: Vec::new(),
+        }
+    }
+
+    fn focal(&self) -> f64 {
+        let k = self.cams[0].k;
+        0.5 * (k.fx + k.fy)
+    }
+
+    fn undistort(&self, cam: usize, p: (f32, f32)) -> Option<(f64, f64)> {
+        let m = self.cams[cam].undistort_normalized(&Vector2::new(p.0 as f64, p.1 as f64))?;
+        Some((m.x, m.y))
+    }
+
+    /// Processes one frame: `left` (and `right` for stereo) are 8-bit images of the calibrated size.
+    pub fn process(&mut self, t_ns: TimestampNs, left: &[u8], right: Option<&[u8]>, out: &mut FrameFeatures) {
+        let (w, h) = (self.cams[0].width as usize, self.cams[0].height as usize);
+        let levels = self.params.klt.levels + 1;
+        std::mem::swap(&mut self.prev, &mut self.cur);
+        let stereo = self.params.stereo && right.is_some() && self.cams.len() > 1;
+        {
+            let (cur, rp) = (&mut self.cur, &mut self.right);
+            let (w1, h1) = self.cams.get(1).map_or((w, h), |c| (c.width as usize, c.height as usize));
+            rayon::join(
+                || cur.build(left, w, h, levels, true),
+                || {
+                    if let (true, Some(r)) = (stereo, right) {
+                        // The right image is only a tracking target: no gradients needed.
+                        rp.build(r, w1, h1, levels, false);
+                    }
+                },
+            );
+        }
+        let previous = self.pts.len();
+
+        // 1. Temporal tracking with forward-backward check.
+        let params = self.params;
+        let (prev, cur) = (&self.prev, &self.cur);
+        self.tracked.clear();
+        self.tracked.resize(self.pts.len(), None);
+        self.pts
+            .par_iter()
+            .zip(self.tracked.par_iter_mut())
+            .for_each(|(&p, slot)| {
+                let Some(q) = klt::track(prev, cur, p, p, &params.klt) else { return };
+                let Some(back) = klt::track(cur, prev, q, p, &params.klt) else { return };
+                let d2 = (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2);
+                if d2 <= params.fb_threshold_px * params.fb_threshold_px {
+                    *slot = Some(q);
+                }
+            });
+        // 2. RANSAC on the survivors (previous and current undistorted coordinates).
+        let mut keep: Vec<usize> = Vec::with_capacity(self.pts.len());
+        let mut cur_norm = Vec::with_capacity(self.pts.len());
+        for (i, q) in self.tracked.iter().enumerate() {
+            if let Some(q) = q
+                && let Some(n) = self.undistort(0, *q)
+            {
+                keep.push(i);
+                cur_norm.push(n);
+            }
+        }
+        if params.ransac_threshold_px > 0.0 {
+            let p1: Vec<(f64, f64)> = keep.iter().map(|&i| self.norm[i]).collect();
+            fundamental_inliers(&p1, &cur_norm, params.ransac_threshold_px, self.focal(), params.ransac_iterations, self.frame_index, &mut self.inliers);
+        } else {
+            self.inliers.clear();
+            self.inliers.resize(keep.len(), true);
+        }
+        let dt = self.prev_t.map_or(0.0, |p| (t_ns - p) as f64 * 1e-9);
+        out.t_ns = t_ns;
+        out.obs.clear();
+        let (mut ids, mut pts, mut norm, mut lens) = (Vec::with_capacity(params.max_features), Vec::with_capacity(params.max_features), Vec::with_capacity(params.max_features), Vec::with_capacity(params.max_features));
+        let mut vel = Vec::with_capacity(params.max_features);
+        for (k, &i) in keep.iter().enumerate() {
+            if !self.inliers[k] {
+                continue;
+            }
+            let q = self.tracked[i].expect("kept points were tracked");
+            let n = cur_norm[k];
+            let v = if dt > 0.0 { ((n.0 - self.norm[i].0) / dt, (n.1 - self.norm[i].1) / dt) } else { (0.0, 0.0) };
+            ids.push(self.ids[i]);
+            pts.push(q);
+            norm.push(n);
+            lens.push(self.lens[i] + 1);
+            vel.push(v);
+        }
+        let tracked = ids.len();
+
+        // 3. New corners where there is room.
+        if pts.len() < params.max_features {
+            self.new_pts.clear();
+            self.detector.detect(&self.cur.levels[0], &pts, params.max_features - pts.len(), &params.detect, &mut self.new_pts);
+            for &p in &self.new_pts {
+                if let Some(n) = self.undistort(0, p) {
+                    ids.push(self.next_id);
+                    self.next_id += 1;
+                    pts.push(p);
+                    norm.push(n);
+                    lens.push(1);
+                    vel.push((0.0, 0.0));
+                }
+            }
+        }
+        for i in 0..ids.len() {
+            out.obs.push(FeatureObs { id: ids[i], cam: 0, u: pts[i].0, v: pts[i].1, x: norm[i].0, y: norm[i].1, vx: vel[i].0, vy: vel[i].1, track_len: lens[i] });
+        }
+
+        // 4. Stereo: cam0 -> cam1 with back-check and epipolar gating.
+        if stereo {
+            let (cur, right) = (&self.cur, &self.right);
+            self.right_pts.clear();
+            self.right_pts.resize(pts.len(), None);
+            pts.par_iter().zip(self.right_pts.par_iter_mut()).for_each(|(&p, slot)| {
+                let Some(q) = klt::track(cur, right, p, p, &params.klt) else { return };
+                let Some(back) = klt::track(right, cur, q, p, &params.klt) else { return };
+                if (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2) <= params.fb_threshold_px * params.fb_threshold_px {
+                    *slot = Some(q);
+                }
+            });
+            let e = self.essential_01.expect("stereo has an epipolar matrix");
+            let thr = (params.epipolar_threshold_px / self.focal()).powi(2);
+            for i in 0..pts.len() {
+                let Some(q) = self.right_pts[i] else { continue };
+                let Some(n1) = self.undistort(1, q) else { continue };
+                if sampson_sq(&e, norm[i], n1) > thr {
+                    continue;
+                }
+                out.obs.push(FeatureObs { id: ids[i], cam: 1, u: q.0, v: q.1, x: n1.0, y: n1.1, vx: 0.0, vy: 0.0, track_len: lens[i] });
+            }
+        }
+        out.tracked = tracked;
+        out.previous = previous;
+        self.ids = ids;
+        self.pts = pts;
+        self.norm = norm;
+        self.lens = lens;
+        self.prev_t = Some(t_ns);
+        self.frame_index += 1;
+    }
+}

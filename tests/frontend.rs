@@ -1,0 +1,100 @@
+//! Front end accuracy on real images with known motion, stereo on simulated geometry, and the
+//! `rpeod track` command.
+
+mod common;
+
+use rpeod::dataset::euroc::load_image;
+use rpeod::dataset::{EurocSequence, ReadOptions};
+use rpeod::frontend::klt::{self, KltParams};
+use rpeod::frontend::pyramid::Pyramid;
+use rpeod::frontend::shi_tomasi::{DetectParams, Detector};
+
+/// Catmull-Rom bicubic sample of an 8-bit image (clamped border), for test-generated warps.
+fn bicubic(img: &image::GrayImage, x: f64, y: f64) -> f64 {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let (x0, y0) = (x.floor() as i64, y.floor() as i64);
+    let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+    let k = |t: f64| {
+        let t2 = t * t;
+        let t3 = t2 * t;
+        [
+            -0.5 * t3 + t2 - 0.5 * t,
+            1.5 * t3 - 2.5 * t2 + 1.0,
+            -1.5 * t3 + 2.0 * t2 + 0.5 * t,
+            0.5 * t3 - 0.5 * t2,
+        ]
+    };
+    let (wx, wy) = (k(fx), k(fy));
+    let mut s = 0.0;
+    for (j, wyj) in wy.iter().enumerate() {
+        for (i, wxi) in wx.iter().enumerate() {
+            let xx = (x0 - 1 + i as i64).clamp(0, w - 1) as u32;
+            let yy = (y0 - 1 + j as i64).clamp(0, h - 1) as u32;
+            s += wxi * wyj * img.get_pixel(xx, yy).0[0] as f64;
+        }
+    }
+    s
+}
+
+/// Tracks Shi-Tomasi corners of 20 real frames into test-generated warps of themselves
+/// (sub-pixel shift up to ~2 px and a rotation up to `max_rot_deg` about the centre) and returns
+/// the sorted position errors against the known warp.
+fn warp_check(seq: &EurocSequence, max_rot_deg: f64) -> Vec<f64> {
+    let cam0 = seq.cam0.as_ref().unwrap();
+    let params = KltParams::default();
+    let mut errors = Vec::new();
+    let (mut prev, mut next) = (Pyramid::default(), Pyramid::default());
+    let mut detector = Detector::default();
+    for f in 0..20 {
+        let img = load_image(&cam0.frames[f * 4].path, Some(&cam0.calib)).unwrap();
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        // A known warp: rotation by up to 1 deg about the image centre plus a sub-pixel shift.
+        let angle = (f as f64 * 0.37).sin() * max_rot_deg.to_radians();
+        let (tx, ty) = (1.7 * (f as f64 * 0.91).cos() + 0.31, -1.3 * (f as f64 * 1.3).sin() + 0.17);
+        let (c, s) = (angle.cos(), angle.sin());
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        let fwd = |x: f64, y: f64| (c * (x - cx) - s * (y - cy) + cx + tx, s * (x - cx) + c * (y - cy) + cy + ty);
+        let warped = image::GrayImage::from_fn(w as u32, h as u32, |u, v| {
+            // Inverse map: where in the source does output pixel (u, v) come from.
+            let (x, y) = (u as f64 - cx - tx, v as f64 - cy - ty);
+            let (sx, sy) = (c * x + s * y + cx, -s * x + c * y + cy);
+            image::Luma([bicubic(&img, sx, sy).round().clamp(0.0, 255.0) as u8])
+        });
+        prev.build(img.as_raw(), w, h, params.levels + 1, true);
+        next.build(warped.as_raw(), w, h, params.levels + 1, true);
+        let mut pts = Vec::new();
+        // This room has a checkerboard whose corners dwarf everything else: a lower quality level
+        // gives the test corners all over the image.
+        let dp = DetectParams { quality_level: 0.001, min_distance: 20.0, ..Default::default() };
+        detector.detect(&prev.levels[0], &[], 150, &dp, &mut pts);
+        assert!(pts.len() > 100, "frame {f}: only {} corners", pts.len());
+        for &p in &pts {
+            let want = fwd(p.0 as f64, p.1 as f64);
+            // Skip points whose window would sample the clamped border of the warp.
+            if want.0 < 15.0 || want.1 < 15.0 || want.0 > w as f64 - 16.0 || want.1 > h as f64 - 16.0 {
+                continue;
+            }
+            if let Some(q) = klt::track(&prev, &next, p, p, &params) {
+                errors.push(((q.0 as f64 - want.0).powi(2) + (q.1 as f64 - want.1).powi(2)).sqrt());
+            }
+        }
+    }
+    errors.sort_by(f64::total_cmp);
+    errors
+}
+
+#[test]
+fn klt_recovers_known_subpixel_motion_on_real_frames() {
+    let Some(dir) = common::shared("data/euroc/V1_01_micro") else { return };
+    let seq = EurocSequence::open(&dir, &ReadOptions::default()).unwrap();
+    // OpenCV 4's calcOpticalFlowPyrLK on exactly these warped frames (same warp, same settings,
+    // tools/klt_warp_opencv.py): median 0.0209 px (0.5 deg) and 0.0338 px (1 deg).
+    for (rot, bound) in [(0.5, 0.03), (1.0, 0.03)] {
+        let e = warp_check(&seq, rot);
+        let (median, p90) = (e[e.len() / 2], e[e.len() * 9 / 10]);
+        println!("KLT, rotations up to {rot} deg: {} tracks, median {median:.4} px, p90 {p90:.4} px", e.len());
+        assert!(e.len() > 1500, "too few tracks: {}", e.len());
+        assert!(median <= bound, "rotation {rot}: median error {median} px > {bound}");
+    }
+}
+
