@@ -29,7 +29,101 @@ pub struct Config {
     pub log: LogConfig,
     pub dataset: DatasetConfig,
     pub player: PlayerConfig,
+    pub frontend: FrontendConfig,
     pub eval: EvalConfig,
+}
+
+/// Which implementation runs a GPU-capable stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    Cpu,
+    Gpu,
+    /// The GPU when one is usable, else the CPU.
+    Auto,
+}
+
+/// `[frontend]`: Shi-Tomasi + pyramidal KLT (defaults are VINS-Fusion's tracker settings).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FrontendConfig {
+    /// `cpu`, `gpu` or `auto`.
+    pub backend: Backend,
+    /// Features kept per camera.
+    pub max_features: usize,
+    /// Minimum distance between features, pixels.
+    pub min_distance_px: f32,
+    /// Shi-Tomasi quality level relative to the strongest corner.
+    pub quality_level: f32,
+    /// Grid (columns, rows) over which new corners are balanced.
+    pub grid: [usize; 2],
+    /// KLT window side, pixels (odd, 3..=31).
+    pub window_px: usize,
+    /// Pyramid levels above full resolution.
+    pub pyramid_levels: usize,
+    /// KLT iterations per level.
+    pub max_iterations: usize,
+    /// KLT convergence threshold, pixels.
+    pub epsilon_px: f32,
+    /// Forward-backward check threshold, pixels.
+    pub fb_threshold_px: f32,
+    /// RANSAC threshold (Sampson distance), pixels; 0 disables RANSAC.
+    pub ransac_threshold_px: f64,
+    /// RANSAC iterations.
+    pub ransac_iterations: usize,
+    /// Stereo matches farther from their epipolar line are rejected, pixels.
+    pub epipolar_threshold_px: f64,
+    /// Match features into cam1.
+    pub stereo: bool,
+}
+
+impl Default for FrontendConfig {
+    fn default() -> Self {
+        FrontendConfig {
+            backend: Backend::Cpu,
+            max_features: 150,
+            min_distance_px: 30.0,
+            quality_level: 0.01,
+            grid: [8, 5],
+            window_px: 21,
+            pyramid_levels: 3,
+            max_iterations: 30,
+            epsilon_px: 0.01,
+            fb_threshold_px: 0.5,
+            ransac_threshold_px: 1.0,
+            ransac_iterations: 100,
+            epipolar_threshold_px: 2.0,
+            stereo: true,
+        }
+    }
+}
+
+impl FrontendConfig {
+    /// The tracker's parameters.
+    pub fn tracker_params(&self) -> crate::frontend::TrackerParams {
+        use crate::frontend::{klt::KltParams, shi_tomasi::DetectParams};
+        crate::frontend::TrackerParams {
+            max_features: self.max_features,
+            detect: DetectParams {
+                quality_level: self.quality_level,
+                min_distance: self.min_distance_px,
+                grid: (self.grid[0], self.grid[1]),
+                ..DetectParams::default()
+            },
+            klt: KltParams {
+                window: self.window_px,
+                levels: self.pyramid_levels,
+                max_iterations: self.max_iterations,
+                epsilon: self.epsilon_px,
+                ..KltParams::default()
+            },
+            fb_threshold_px: self.fb_threshold_px,
+            ransac_threshold_px: self.ransac_threshold_px,
+            ransac_iterations: self.ransac_iterations,
+            epipolar_threshold_px: self.epipolar_threshold_px,
+            stereo: self.stereo,
+        }
+    }
 }
 
 /// `[log]`
@@ -160,6 +254,38 @@ impl Config {
         }
         if !(self.eval.rpe_delta.is_finite() && self.eval.rpe_delta >= 0.0) {
             return bad("eval.rpe_delta", "must be >= 0 (0 disables RPE)");
+        }
+        let f = &self.frontend;
+        if f.window_px < 3 || f.window_px > crate::frontend::klt::MAX_WINDOW || f.window_px % 2 == 0
+        {
+            return bad("frontend.window_px", "must be odd, between 3 and 31");
+        }
+        if f.pyramid_levels > 6 {
+            return bad("frontend.pyramid_levels", "must be at most 6");
+        }
+        if f.max_features == 0 || f.max_iterations == 0 {
+            return bad(
+                "frontend.max_features",
+                "and frontend.max_iterations must be positive",
+            );
+        }
+        if !(f.quality_level > 0.0 && f.quality_level < 1.0) {
+            return bad("frontend.quality_level", "must be in (0, 1)");
+        }
+        if f.grid[0] == 0 || f.grid[1] == 0 {
+            return bad("frontend.grid", "needs positive [columns, rows]");
+        }
+        if !(f.min_distance_px >= 0.0 && f.epsilon_px > 0.0 && f.fb_threshold_px > 0.0) {
+            return bad(
+                "frontend.min_distance_px",
+                "epsilon_px and fb_threshold_px must be positive",
+            );
+        }
+        if !(f.ransac_threshold_px >= 0.0 && f.epipolar_threshold_px > 0.0) {
+            return bad(
+                "frontend.ransac_threshold_px",
+                "must be >= 0 and epipolar_threshold_px > 0",
+            );
         }
         if tracing_subscriber::EnvFilter::try_new(&self.log.level).is_err() {
             return bad("log.level", "is not a valid filter (try `info` or `debug`)");

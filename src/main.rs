@@ -40,6 +40,8 @@ enum Command {
     Eval(cli::eval::Args),
     /// Write a synthetic EuRoC sequence: rendered stereo images, IMU and ground truth.
     Simulate(cli::simulate::Args),
+    /// Run the visual front end alone on a sequence (features, tracks, timing).
+    Track(cli::track::Args),
 }
 
 fn main() -> ExitCode {
@@ -54,6 +56,7 @@ fn main() -> ExitCode {
                 Command::Info(a) => cli::info::run(&ctx, a),
                 Command::Eval(a) => cli::eval::run(&ctx, a),
                 Command::Simulate(a) => cli::simulate::run(&ctx, a),
+                Command::Track(a) => cli::track::run(&ctx, a),
             }
         });
     match result {

@@ -50,28 +50,44 @@ fn warp_check(seq: &EurocSequence, max_rot_deg: f64) -> Vec<f64> {
         let (w, h) = (img.width() as usize, img.height() as usize);
         // A known warp: rotation by up to 1 deg about the image centre plus a sub-pixel shift.
         let angle = (f as f64 * 0.37).sin() * max_rot_deg.to_radians();
-        let (tx, ty) = (1.7 * (f as f64 * 0.91).cos() + 0.31, -1.3 * (f as f64 * 1.3).sin() + 0.17);
+        let (tx, ty) = (
+            1.7 * (f as f64 * 0.91).cos() + 0.31,
+            -1.3 * (f as f64 * 1.3).sin() + 0.17,
+        );
         let (c, s) = (angle.cos(), angle.sin());
         let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
-        let fwd = |x: f64, y: f64| (c * (x - cx) - s * (y - cy) + cx + tx, s * (x - cx) + c * (y - cy) + cy + ty);
+        let fwd = |x: f64, y: f64| {
+            (
+                c * (x - cx) - s * (y - cy) + cx + tx,
+                s * (x - cx) + c * (y - cy) + cy + ty,
+            )
+        };
         let warped = image::GrayImage::from_fn(w as u32, h as u32, |u, v| {
             // Inverse map: where in the source does output pixel (u, v) come from.
             let (x, y) = (u as f64 - cx - tx, v as f64 - cy - ty);
             let (sx, sy) = (c * x + s * y + cx, -s * x + c * y + cy);
             image::Luma([bicubic(&img, sx, sy).round().clamp(0.0, 255.0) as u8])
         });
-        prev.build(img.as_raw(), w, h, params.levels + 1, true);
-        next.build(warped.as_raw(), w, h, params.levels + 1, true);
+        prev.build(img.as_raw(), w, h, params.levels + 1);
+        next.build(warped.as_raw(), w, h, params.levels + 1);
         let mut pts = Vec::new();
         // This room has a checkerboard whose corners dwarf everything else: a lower quality level
         // gives the test corners all over the image.
-        let dp = DetectParams { quality_level: 0.001, min_distance: 20.0, ..Default::default() };
+        let dp = DetectParams {
+            quality_level: 0.001,
+            min_distance: 20.0,
+            ..Default::default()
+        };
         detector.detect(&prev.levels[0], &[], 150, &dp, &mut pts);
         assert!(pts.len() > 100, "frame {f}: only {} corners", pts.len());
         for &p in &pts {
             let want = fwd(p.0 as f64, p.1 as f64);
             // Skip points whose window would sample the clamped border of the warp.
-            if want.0 < 15.0 || want.1 < 15.0 || want.0 > w as f64 - 16.0 || want.1 > h as f64 - 16.0 {
+            if want.0 < 15.0
+                || want.1 < 15.0
+                || want.0 > w as f64 - 16.0
+                || want.1 > h as f64 - 16.0
+            {
                 continue;
             }
             if let Some(q) = klt::track(&prev, &next, p, p, &params) {
@@ -85,16 +101,96 @@ fn warp_check(seq: &EurocSequence, max_rot_deg: f64) -> Vec<f64> {
 
 #[test]
 fn klt_recovers_known_subpixel_motion_on_real_frames() {
-    let Some(dir) = common::shared("data/euroc/V1_01_micro") else { return };
+    let Some(dir) = common::shared("data/euroc/V1_01_micro") else {
+        return;
+    };
     let seq = EurocSequence::open(&dir, &ReadOptions::default()).unwrap();
     // OpenCV 4's calcOpticalFlowPyrLK on exactly these warped frames (same warp, same settings,
     // tools/klt_warp_opencv.py): median 0.0209 px (0.5 deg) and 0.0338 px (1 deg).
     for (rot, bound) in [(0.5, 0.03), (1.0, 0.03)] {
         let e = warp_check(&seq, rot);
         let (median, p90) = (e[e.len() / 2], e[e.len() * 9 / 10]);
-        println!("KLT, rotations up to {rot} deg: {} tracks, median {median:.4} px, p90 {p90:.4} px", e.len());
+        println!(
+            "KLT, rotations up to {rot} deg: {} tracks, median {median:.4} px, p90 {p90:.4} px",
+            e.len()
+        );
         assert!(e.len() > 1500, "too few tracks: {}", e.len());
-        assert!(median <= bound, "rotation {rot}: median error {median} px > {bound}");
+        assert!(
+            median <= bound,
+            "rotation {rot}: median error {median} px > {bound}"
+        );
     }
 }
 
+/// Tracks on a rendered sequence agree with the true geometry: a feature's first observation,
+/// back-projected with the rendered depth and the ground-truth pose, reprojects onto its later
+/// tracked positions (cam0) and onto its stereo match (cam1).
+#[test]
+fn tracks_follow_the_simulated_geometry() {
+    use nalgebra::{Point3, Vector2};
+    use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+    use rpeod::geometry::Camera;
+    use rpeod::sim::{SimOptions, simulate};
+    let dir = tempfile::tempdir().unwrap();
+    let opts = SimOptions {
+        seconds: 3.0,
+        noise: false,
+        depth: true,
+        ..Default::default()
+    };
+    simulate(dir.path(), &opts, &|_, _| {}).unwrap();
+    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
+    let (c0, c1) = (seq.cam0.as_ref().unwrap(), seq.cam1.as_ref().unwrap());
+    let gt = seq.groundtruth.as_ref().unwrap();
+    let pose_at = |t: i64| gt[gt.binary_search_by_key(&t, |s| s.t_ns).unwrap()].pose;
+    let (cam0, cam1) = (
+        Camera::from_calibration(&c0.calib),
+        Camera::from_calibration(&c1.calib),
+    );
+    let mut tracker = Tracker::new(TrackerParams::default(), &c0.calib, Some(&c1.calib));
+    let mut ff = FrameFeatures::default();
+    let mut anchors = std::collections::HashMap::new();
+    let (mut temporal, mut stereo) = (Vec::new(), Vec::new());
+    for p in &seq.stereo_pairs {
+        let (l, r) = (&c0.frames[p.left], &c1.frames[p.right]);
+        let left = load_image(&l.path, Some(&c0.calib)).unwrap();
+        let right = load_image(&r.path, Some(&c1.calib)).unwrap();
+        tracker.process(l.t_ns, left.as_raw(), Some(right.as_raw()), &mut ff);
+        let t_w_b = pose_at(l.t_ns);
+        let (t_w_c0, t_w_c1) = (t_w_b * c0.calib.t_b_s, t_w_b * c1.calib.t_b_s);
+        let depth = image::open(dir.path().join(format!("mav0/depth0/data/{}.png", l.t_ns)))
+            .unwrap()
+            .into_luma16();
+        for o in &ff.obs {
+            if o.cam == 0 && o.track_len == 1 {
+                let z = depth.get_pixel(o.u.round() as u32, o.v.round() as u32).0[0] as f64 * 1e-3;
+                let ray = cam0
+                    .unproject(&Vector2::new(o.u as f64, o.v as f64))
+                    .unwrap();
+                anchors.insert(o.id, t_w_c0 * Point3::from(ray * (z / ray.z)));
+            }
+            let Some(pw) = anchors.get(&o.id) else {
+                continue;
+            };
+            let (cam, t_w_c, errs) = if o.cam == 0 {
+                (&cam0, t_w_c0, &mut temporal)
+            } else {
+                (&cam1, t_w_c1, &mut stereo)
+            };
+            if let Some(uv) = cam.project(&(t_w_c.inverse() * pw).coords) {
+                errs.push((uv - Vector2::new(o.u as f64, o.v as f64)).norm());
+            }
+        }
+    }
+    for (name, e) in [("temporal", &mut temporal), ("stereo", &mut stereo)] {
+        e.sort_by(f64::total_cmp);
+        let median = e[e.len() / 2];
+        println!(
+            "{name}: {} observations, median reprojection error {median:.3} px, p90 {:.3} px",
+            e.len(),
+            e[e.len() * 9 / 10]
+        );
+        assert!(e.len() > 2000, "{name}: too few observations");
+        assert!(median < 0.3, "{name}: median error {median} px");
+    }
+}

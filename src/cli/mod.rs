@@ -4,6 +4,7 @@ pub mod demo;
 pub mod eval;
 pub mod info;
 pub mod simulate;
+pub mod track;
 
 use std::path::Path;
 

@@ -8,15 +8,44 @@ use rand_chacha::ChaCha8Rng;
 
 /// Eight-point estimate of F (x2^T F x1 = 0) from normalised correspondences, rank 2 enforced.
 fn eight_point(p1: &[(f64, f64)], p2: &[(f64, f64)]) -> Option<Matrix3<f64>> {
+    eight_point_iter(p1.iter().zip(p2))
+}
+
+/// The same over the pairs whose `mask` entry is set (the refit; no temporary lists).
+fn eight_point_masked(p1: &[(f64, f64)], p2: &[(f64, f64)], mask: &[bool]) -> Option<Matrix3<f64>> {
+    eight_point_iter(
+        p1.iter()
+            .zip(p2)
+            .zip(mask)
+            .filter(|(_, m)| **m)
+            .map(|(p, _)| p),
+    )
+}
+
+fn eight_point_iter<'a>(
+    pairs: impl Iterator<Item = (&'a (f64, f64), &'a (f64, f64))>,
+) -> Option<Matrix3<f64>> {
     let mut ata = SMatrix::<f64, 9, 9>::zeros();
-    for (a, b) in p1.iter().zip(p2) {
+    for (a, b) in pairs {
         let r = nalgebra::SVector::<f64, 9>::from([
-            b.0 * a.0, b.0 * a.1, b.0, b.1 * a.0, b.1 * a.1, b.1, a.0, a.1, 1.0,
+            b.0 * a.0,
+            b.0 * a.1,
+            b.0,
+            b.1 * a.0,
+            b.1 * a.1,
+            b.1,
+            a.0,
+            a.1,
+            1.0,
         ]);
         ata += r * r.transpose();
     }
     let eig = SymmetricEigen::new(ata);
-    let (k, _) = eig.eigenvalues.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+    let (k, _) = eig
+        .eigenvalues
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))?;
     let f = eig.eigenvectors.column(k);
     let f = Matrix3::new(f[0], f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]);
     let svd = f.svd(true, true);
@@ -71,8 +100,12 @@ pub fn fundamental_inliers(
             s1[k] = p1[idx[k]];
             s2[k] = p2[idx[k]];
         }
-        let Some(f) = eight_point(&s1, &s2) else { continue };
-        let count = (0..n).filter(|&i| sampson_sq(&f, p1[i], p2[i]) < thr).count();
+        let Some(f) = eight_point(&s1, &s2) else {
+            continue;
+        };
+        let count = (0..n)
+            .filter(|&i| sampson_sq(&f, p1[i], p2[i]) < thr)
+            .count();
         if count > best_count {
             best_count = count;
             best_f = Some(f);
@@ -80,11 +113,10 @@ pub fn fundamental_inliers(
     }
     // Refit on all inliers of the best sample, then classify with the refined model.
     if let Some(f) = best_f {
-        let (a, b): (Vec<_>, Vec<_>) = (0..n)
-            .filter(|&i| sampson_sq(&f, p1[i], p2[i]) < thr)
-            .map(|i| (p1[i], p2[i]))
-            .unzip();
-        let f = eight_point(&a, &b).unwrap_or(f);
+        for i in 0..n {
+            inliers[i] = sampson_sq(&f, p1[i], p2[i]) < thr;
+        }
+        let f = eight_point_masked(p1, p2, inliers).unwrap_or(f);
         for i in 0..n {
             inliers[i] = sampson_sq(&f, p1[i], p2[i]) < thr;
         }
@@ -98,11 +130,18 @@ mod tests {
 
     #[test]
     fn finds_outliers_of_a_rigid_motion() {
-        let motion = Isometry3::new(Vector3::new(0.2, -0.05, 0.1), Vector3::new(0.02, -0.05, 0.01));
+        let motion = Isometry3::new(
+            Vector3::new(0.2, -0.05, 0.1),
+            Vector3::new(0.02, -0.05, 0.01),
+        );
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let (mut p1, mut p2) = (Vec::new(), Vec::new());
         for i in 0..120 {
-            let p = Point3::new(rng.random_range(-2.0..2.0), rng.random_range(-1.5..1.5), rng.random_range(2.0..8.0));
+            let p = Point3::new(
+                rng.random_range(-2.0..2.0),
+                rng.random_range(-1.5..1.5),
+                rng.random_range(2.0..8.0),
+            );
             let q = motion * p;
             p1.push((p.x / p.z, p.y / p.z));
             let mut b = (q.x / q.z, q.y / q.z);

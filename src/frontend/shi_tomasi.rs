@@ -39,12 +39,23 @@ pub struct Detector {
     iyy: Vec<f32>,
     candidates: Vec<(f32, u32, u32)>,
     occupancy: Vec<Vec<(f32, f32)>>,
+    /// 1 where a new corner may go (outside `min_distance` of existing features).
+    free: Vec<u8>,
+    per_cell: Vec<usize>,
+    col: [Vec<f32>; 3],
 }
 
 impl Detector {
     /// Appends up to `wanted` new corners of `img` to `out`, keeping `min_distance` from each other
     /// and from `existing`.
-    pub fn detect(&mut self, img: &Level, existing: &[(f32, f32)], wanted: usize, p: &DetectParams, out: &mut Vec<(f32, f32)>) {
+    pub fn detect(
+        &mut self,
+        img: &Level,
+        existing: &[(f32, f32)],
+        wanted: usize,
+        p: &DetectParams,
+        out: &mut Vec<(f32, f32)>,
+    ) {
         if wanted == 0 {
             return;
         }
@@ -52,7 +63,15 @@ impl Detector {
         self.structure_tensor(img);
         self.min_eigen(w, h);
         let b = p.border.max(2);
-        let max = self.response.iter().cloned().fold(0.0f32, f32::max);
+        // As OpenCV with a mask: the quality threshold is relative to the best response where
+        // new corners may go, so strong corners already tracked do not suppress the rest.
+        self.free_mask(w, h, existing, p.min_distance);
+        let max = self
+            .response
+            .iter()
+            .zip(&self.free)
+            .map(|(&r, &f)| if f != 0 { r } else { 0.0 })
+            .fold(0.0f32, f32::max);
         if max <= 0.0 {
             return;
         }
@@ -62,24 +81,30 @@ impl Detector {
         for y in b..h.saturating_sub(b) {
             for x in b..w.saturating_sub(b) {
                 let v = r[y * w + x];
-                if v <= thresh {
+                if v <= thresh || self.free[y * w + x] == 0 {
                     continue;
                 }
-                let is_max = (y - 1..=y + 1).all(|yy| (x - 1..=x + 1).all(|xx| r[yy * w + xx] <= v));
+                let is_max =
+                    (y - 1..=y + 1).all(|yy| (x - 1..=x + 1).all(|xx| r[yy * w + xx] <= v));
                 if is_max {
                     self.candidates.push((v, x as u32, y as u32));
                 }
             }
         }
         // Strongest first; ties broken by position for determinism.
-        self.candidates.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.2.cmp(&b.2)).then(a.1.cmp(&b.1)));
+        self.candidates
+            .sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.2.cmp(&b.2)).then(a.1.cmp(&b.1)));
 
         // Occupancy grid with cells of min_distance for the distance test.
         let md = p.min_distance.max(1.0);
-        let (gw, gh) = ((w as f32 / md).ceil() as usize + 1, (h as f32 / md).ceil() as usize + 1);
+        let (gw, gh) = (
+            (w as f32 / md).ceil() as usize + 1,
+            (h as f32 / md).ceil() as usize + 1,
+        );
         self.occupancy.resize_with(gw * gh, Vec::new);
         self.occupancy.iter_mut().for_each(Vec::clear);
-        let cell = |x: f32, y: f32| ((x / md) as usize).min(gw - 1) + ((y / md) as usize).min(gh - 1) * gw;
+        let cell =
+            |x: f32, y: f32| ((x / md) as usize).min(gw - 1) + ((y / md) as usize).min(gh - 1) * gw;
         for &(x, y) in existing {
             if x >= 0.0 && y >= 0.0 {
                 self.occupancy[cell(x, y)].push((x, y));
@@ -87,8 +112,12 @@ impl Detector {
         }
         let (gx, gy) = (p.grid.0.max(1), p.grid.1.max(1));
         let quota = wanted.div_ceil(gx * gy);
-        let mut per_cell = vec![0usize; gx * gy];
-        let balance_cell = |x: u32, y: u32| ((x as usize * gx) / w).min(gx - 1) + ((y as usize * gy) / h).min(gy - 1) * gx;
+        let per_cell = &mut self.per_cell;
+        per_cell.clear();
+        per_cell.resize(gx * gy, 0);
+        let balance_cell = |x: u32, y: u32| {
+            ((x as usize * gx) / w).min(gx - 1) + ((y as usize * gy) / h).min(gy - 1) * gx
+        };
         let mut taken = 0;
         for pass in 0..2 {
             for k in 0..self.candidates.len() {
@@ -128,7 +157,31 @@ impl Detector {
         }
     }
 
-    /// Sobel gradients and their products.
+    /// Marks the pixels farther than `radius` from every existing feature.
+    fn free_mask(&mut self, w: usize, h: usize, existing: &[(f32, f32)], radius: f32) {
+        self.free.clear();
+        self.free.resize(w * h, 1);
+        let r = radius.max(0.0);
+        for &(x, y) in existing {
+            let (y0, y1) = (
+                (y - r).floor().max(0.0) as usize,
+                ((y + r).ceil() as usize).min(h.saturating_sub(1)),
+            );
+            for yy in y0..=y1 {
+                let dy = yy as f32 - y;
+                let half = (r * r - dy * dy).max(0.0).sqrt();
+                let (x0, x1) = (
+                    (x - half).ceil().max(0.0) as usize,
+                    ((x + half).floor().max(0.0) as usize).min(w - 1),
+                );
+                if x0 <= x1 {
+                    self.free[yy * w + x0..=yy * w + x1].fill(0);
+                }
+            }
+        }
+    }
+
+    /// Sobel gradients and their products (the padded border acts as a replicated edge).
     fn structure_tensor(&mut self, img: &Level) {
         let (w, h) = (img.w, img.h);
         self.ixx.resize(w * h, 0.0);
@@ -137,34 +190,62 @@ impl Detector {
         let s = img.stride();
         for y in 0..h {
             let r0 = img.index(-1, y as isize - 1);
-            let (rm, rc, rp) = (&img.img[r0..r0 + w + 2], &img.img[r0 + s..r0 + s + w + 2], &img.img[r0 + 2 * s..r0 + 2 * s + w + 2]);
+            let (rm, rc, rp) = (
+                &img.img[r0..r0 + w + 2],
+                &img.img[r0 + s..r0 + s + w + 2],
+                &img.img[r0 + 2 * s..r0 + 2 * s + w + 2],
+            );
+            // Equal-length views let the compiler drop bounds checks and vectorise.
+            let (rm0, rm1, rm2) = (&rm[..w], &rm[1..w + 1], &rm[2..w + 2]);
+            let (rc0, rc2) = (&rc[..w], &rc[2..w + 2]);
+            let (rp0, rp1, rp2) = (&rp[..w], &rp[1..w + 1], &rp[2..w + 2]);
+            let (xx, xy, yy) = (
+                &mut self.ixx[y * w..(y + 1) * w],
+                &mut self.ixy[y * w..(y + 1) * w],
+                &mut self.iyy[y * w..(y + 1) * w],
+            );
             for x in 0..w {
-                let f = |r: &[u8], i: usize| r[i] as f32;
-                let dx = (f(rm, x + 2) - f(rm, x)) + 2.0 * (f(rc, x + 2) - f(rc, x)) + (f(rp, x + 2) - f(rp, x));
-                let dy = (f(rp, x) - f(rm, x)) + 2.0 * (f(rp, x + 1) - f(rm, x + 1)) + (f(rp, x + 2) - f(rm, x + 2));
-                let i = y * w + x;
-                self.ixx[i] = dx * dx;
-                self.ixy[i] = dx * dy;
-                self.iyy[i] = dy * dy;
+                let dx = (rm2[x] as f32 - rm0[x] as f32)
+                    + 2.0 * (rc2[x] as f32 - rc0[x] as f32)
+                    + (rp2[x] as f32 - rp0[x] as f32);
+                let dy = (rp0[x] as f32 - rm0[x] as f32)
+                    + 2.0 * (rp1[x] as f32 - rm1[x] as f32)
+                    + (rp2[x] as f32 - rm2[x] as f32);
+                xx[x] = dx * dx;
+                xy[x] = dx * dy;
+                yy[x] = dy * dy;
             }
         }
     }
 
-    /// Smaller eigenvalue of the 3x3 box sum of the tensor (borders: 0).
+    /// Smaller eigenvalue of the 3x3 box sum of the tensor (border pixels: 0), with the box
+    /// sum split into a vertical then a horizontal pass.
     fn min_eigen(&mut self, w: usize, h: usize) {
         self.response.clear();
         self.response.resize(w * h, 0.0);
+        let col = &mut self.col;
+        for c in col.iter_mut() {
+            c.resize(w, 0.0);
+        }
         for y in 1..h.saturating_sub(1) {
-            for x in 1..w - 1 {
-                let (mut a, mut b, mut c) = (0.0f32, 0.0f32, 0.0f32);
-                for yy in y - 1..=y + 1 {
-                    let i = yy * w + x;
-                    a += self.ixx[i - 1] + self.ixx[i] + self.ixx[i + 1];
-                    b += self.ixy[i - 1] + self.ixy[i] + self.ixy[i + 1];
-                    c += self.iyy[i - 1] + self.iyy[i] + self.iyy[i + 1];
+            for (k, src) in [&self.ixx, &self.ixy, &self.iyy].into_iter().enumerate() {
+                let (a, b, c) = (
+                    &src[(y - 1) * w..y * w],
+                    &src[y * w..(y + 1) * w],
+                    &src[(y + 1) * w..(y + 2) * w],
+                );
+                let out = &mut col[k];
+                for x in 0..w {
+                    out[x] = a[x] + b[x] + c[x];
                 }
-                let (a, c) = (0.5 * a, 0.5 * c);
-                self.response[y * w + x] = a + c - ((a - c) * (a - c) + b * b).sqrt();
+            }
+            let row = &mut self.response[y * w..(y + 1) * w];
+            let (sa, sb, sc) = (&col[0], &col[1], &col[2]);
+            for x in 1..w - 1 {
+                let a = 0.5 * (sa[x - 1] + sa[x] + sa[x + 1]);
+                let b = sb[x - 1] + sb[x] + sb[x + 1];
+                let c = 0.5 * (sc[x - 1] + sc[x] + sc[x + 1]);
+                row[x] = a + c - ((a - c) * (a - c) + b * b).sqrt();
             }
         }
     }

@@ -89,18 +89,53 @@ pub struct Tracker {
     cur: Pyramid,
     right: Pyramid,
     detector: Detector,
+    /// The current features, and the set being built for the next frame (swapped each frame).
+    feats: FeatureSet,
+    next: FeatureSet,
+    next_id: u64,
+    prev_t: Option<TimestampNs>,
+    frame_index: u64,
+    // Scratch, reused every frame.
+    tracked: Vec<Option<(f32, f32)>>,
+    keep: Vec<usize>,
+    kept_prev: Vec<(f64, f64)>,
+    kept_cur: Vec<(f64, f64)>,
+    new_pts: Vec<(f32, f32)>,
+    inliers: Vec<bool>,
+    right_pts: Vec<Option<(f32, f32)>>,
+}
+
+/// Features of one frame, column-wise.
+#[derive(Debug, Default)]
+struct FeatureSet {
     ids: Vec<u64>,
     pts: Vec<(f32, f32)>,
     norm: Vec<(f64, f64)>,
     lens: Vec<u32>,
-    next_id: u64,
-    prev_t: Option<TimestampNs>,
-    frame_index: u64,
-    // Scratch.
-    tracked: Vec<Option<(f32, f32)>>,
-    new_pts: Vec<(f32, f32)>,
-    inliers: Vec<bool>,
-    right_pts: Vec<Option<(f32, f32)>>,
+    vel: Vec<(f64, f64)>,
+}
+
+impl FeatureSet {
+    fn clear(&mut self) {
+        self.ids.clear();
+        self.pts.clear();
+        self.norm.clear();
+        self.lens.clear();
+        self.vel.clear();
+    }
+
+    fn push(&mut self, id: u64, p: (f32, f32), n: (f64, f64), len: u32, v: (f64, f64)) {
+        self.ids.push(id);
+        self.pts.push(p);
+        self.norm.push(n);
+        self.lens.push(len);
+        self.vel.push(v);
+    }
+}
+
+fn undistort(cams: &[Camera], cam: usize, p: (f32, f32)) -> Option<(f64, f64)> {
+    let m = cams[cam].undistort_normalized(&Vector2::new(p.0 as f64, p.1 as f64))?;
+    Some((m.x, m.y))
 }
 
 fn skew(t: &nalgebra::Vector3<f64>) -> Matrix3<f64> {
@@ -109,7 +144,11 @@ fn skew(t: &nalgebra::Vector3<f64>) -> Matrix3<f64> {
 
 impl Tracker {
     /// A tracker for cam0 (and cam1 for stereo).
-    pub fn new(params: TrackerParams, cam0: &CameraCalibration, cam1: Option<&CameraCalibration>) -> Self {
+    pub fn new(
+        params: TrackerParams,
+        cam0: &CameraCalibration,
+        cam1: Option<&CameraCalibration>,
+    ) -> Self {
         let mut cams = vec![Camera::from_calibration(cam0)];
         let essential_01 = cam1.map(|c1| {
             cams.push(Camera::from_calibration(c1));
@@ -124,14 +163,15 @@ impl Tracker {
             cur: Pyramid::default(),
             right: Pyramid::default(),
             detector: Detector::default(),
-            ids: Vec::new(),
-            pts: Vec::new(),
-            norm: Vec::new(),
-            lens: Vec::new(),
+            feats: FeatureSet::default(),
+            next: FeatureSet::default(),
             next_id: 0,
             prev_t: None,
             frame_index: 0,
             tracked: Vec::new(),
+            keep: Vec::new(),
+            kept_prev: Vec::new(),
+            kept_cur: Vec::new(),
             new_pts: Vec::new(),
             inliers: Vec::new(),
             right_pts: Vec::new(),
@@ -143,134 +183,183 @@ impl Tracker {
         0.5 * (k.fx + k.fy)
     }
 
-    fn undistort(&self, cam: usize, p: (f32, f32)) -> Option<(f64, f64)> {
-        let m = self.cams[cam].undistort_normalized(&Vector2::new(p.0 as f64, p.1 as f64))?;
-        Some((m.x, m.y))
-    }
-
     /// Processes one frame: `left` (and `right` for stereo) are 8-bit images of the calibrated size.
-    pub fn process(&mut self, t_ns: TimestampNs, left: &[u8], right: Option<&[u8]>, out: &mut FrameFeatures) {
+    pub fn process(
+        &mut self,
+        t_ns: TimestampNs,
+        left: &[u8],
+        right: Option<&[u8]>,
+        out: &mut FrameFeatures,
+    ) {
         let (w, h) = (self.cams[0].width as usize, self.cams[0].height as usize);
         let levels = self.params.klt.levels + 1;
         std::mem::swap(&mut self.prev, &mut self.cur);
         let stereo = self.params.stereo && right.is_some() && self.cams.len() > 1;
         {
             let (cur, rp) = (&mut self.cur, &mut self.right);
-            let (w1, h1) = self.cams.get(1).map_or((w, h), |c| (c.width as usize, c.height as usize));
+            let (w1, h1) = self
+                .cams
+                .get(1)
+                .map_or((w, h), |c| (c.width as usize, c.height as usize));
             rayon::join(
-                || cur.build(left, w, h, levels, true),
+                || cur.build(left, w, h, levels),
                 || {
                     if let (true, Some(r)) = (stereo, right) {
-                        // The right image is only a tracking target: no gradients needed.
-                        rp.build(r, w1, h1, levels, false);
+                        rp.build(r, w1, h1, levels);
                     }
                 },
             );
         }
-        let previous = self.pts.len();
+        let previous = self.feats.pts.len();
+        let focal0 = self.focal();
 
         // 1. Temporal tracking with forward-backward check.
         let params = self.params;
         let (prev, cur) = (&self.prev, &self.cur);
         self.tracked.clear();
-        self.tracked.resize(self.pts.len(), None);
-        self.pts
+        self.tracked.resize(previous, None);
+        self.feats
+            .pts
             .par_iter()
             .zip(self.tracked.par_iter_mut())
             .for_each(|(&p, slot)| {
-                let Some(q) = klt::track(prev, cur, p, p, &params.klt) else { return };
-                let Some(back) = klt::track(cur, prev, q, p, &params.klt) else { return };
+                let Some(q) = klt::track(prev, cur, p, p, &params.klt) else {
+                    return;
+                };
+                let Some(back) = klt::track(cur, prev, q, p, &params.klt) else {
+                    return;
+                };
                 let d2 = (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2);
                 if d2 <= params.fb_threshold_px * params.fb_threshold_px {
                     *slot = Some(q);
                 }
             });
         // 2. RANSAC on the survivors (previous and current undistorted coordinates).
-        let mut keep: Vec<usize> = Vec::with_capacity(self.pts.len());
-        let mut cur_norm = Vec::with_capacity(self.pts.len());
+        self.keep.clear();
+        self.kept_prev.clear();
+        self.kept_cur.clear();
         for (i, q) in self.tracked.iter().enumerate() {
             if let Some(q) = q
-                && let Some(n) = self.undistort(0, *q)
+                && let Some(n) = undistort(&self.cams, 0, *q)
             {
-                keep.push(i);
-                cur_norm.push(n);
+                self.keep.push(i);
+                self.kept_prev.push(self.feats.norm[i]);
+                self.kept_cur.push(n);
             }
         }
         if params.ransac_threshold_px > 0.0 {
-            let p1: Vec<(f64, f64)> = keep.iter().map(|&i| self.norm[i]).collect();
-            fundamental_inliers(&p1, &cur_norm, params.ransac_threshold_px, self.focal(), params.ransac_iterations, self.frame_index, &mut self.inliers);
+            let focal = self.focal();
+            fundamental_inliers(
+                &self.kept_prev,
+                &self.kept_cur,
+                params.ransac_threshold_px,
+                focal,
+                params.ransac_iterations,
+                self.frame_index,
+                &mut self.inliers,
+            );
         } else {
             self.inliers.clear();
-            self.inliers.resize(keep.len(), true);
+            self.inliers.resize(self.keep.len(), true);
         }
         let dt = self.prev_t.map_or(0.0, |p| (t_ns - p) as f64 * 1e-9);
         out.t_ns = t_ns;
         out.obs.clear();
-        let (mut ids, mut pts, mut norm, mut lens) = (Vec::with_capacity(params.max_features), Vec::with_capacity(params.max_features), Vec::with_capacity(params.max_features), Vec::with_capacity(params.max_features));
-        let mut vel = Vec::with_capacity(params.max_features);
-        for (k, &i) in keep.iter().enumerate() {
+        let next = &mut self.next;
+        next.clear();
+        for (k, &i) in self.keep.iter().enumerate() {
             if !self.inliers[k] {
                 continue;
             }
             let q = self.tracked[i].expect("kept points were tracked");
-            let n = cur_norm[k];
-            let v = if dt > 0.0 { ((n.0 - self.norm[i].0) / dt, (n.1 - self.norm[i].1) / dt) } else { (0.0, 0.0) };
-            ids.push(self.ids[i]);
-            pts.push(q);
-            norm.push(n);
-            lens.push(self.lens[i] + 1);
-            vel.push(v);
+            let (n, n0) = (self.kept_cur[k], self.kept_prev[k]);
+            let v = if dt > 0.0 {
+                ((n.0 - n0.0) / dt, (n.1 - n0.1) / dt)
+            } else {
+                (0.0, 0.0)
+            };
+            next.push(self.feats.ids[i], q, n, self.feats.lens[i] + 1, v);
         }
-        let tracked = ids.len();
+        let tracked = next.ids.len();
 
         // 3. New corners where there is room.
-        if pts.len() < params.max_features {
+        if next.pts.len() < params.max_features {
             self.new_pts.clear();
-            self.detector.detect(&self.cur.levels[0], &pts, params.max_features - pts.len(), &params.detect, &mut self.new_pts);
+            self.detector.detect(
+                &self.cur.levels[0],
+                &next.pts,
+                params.max_features - next.pts.len(),
+                &params.detect,
+                &mut self.new_pts,
+            );
             for &p in &self.new_pts {
-                if let Some(n) = self.undistort(0, p) {
-                    ids.push(self.next_id);
+                if let Some(n) = undistort(&self.cams, 0, p) {
+                    next.push(self.next_id, p, n, 1, (0.0, 0.0));
                     self.next_id += 1;
-                    pts.push(p);
-                    norm.push(n);
-                    lens.push(1);
-                    vel.push((0.0, 0.0));
                 }
             }
         }
-        for i in 0..ids.len() {
-            out.obs.push(FeatureObs { id: ids[i], cam: 0, u: pts[i].0, v: pts[i].1, x: norm[i].0, y: norm[i].1, vx: vel[i].0, vy: vel[i].1, track_len: lens[i] });
+        for i in 0..next.ids.len() {
+            out.obs.push(FeatureObs {
+                id: next.ids[i],
+                cam: 0,
+                u: next.pts[i].0,
+                v: next.pts[i].1,
+                x: next.norm[i].0,
+                y: next.norm[i].1,
+                vx: next.vel[i].0,
+                vy: next.vel[i].1,
+                track_len: next.lens[i],
+            });
         }
 
         // 4. Stereo: cam0 -> cam1 with back-check and epipolar gating.
         if stereo {
             let (cur, right) = (&self.cur, &self.right);
             self.right_pts.clear();
-            self.right_pts.resize(pts.len(), None);
-            pts.par_iter().zip(self.right_pts.par_iter_mut()).for_each(|(&p, slot)| {
-                let Some(q) = klt::track(cur, right, p, p, &params.klt) else { return };
-                let Some(back) = klt::track(right, cur, q, p, &params.klt) else { return };
-                if (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2) <= params.fb_threshold_px * params.fb_threshold_px {
-                    *slot = Some(q);
-                }
-            });
+            self.right_pts.resize(next.pts.len(), None);
+            next.pts
+                .par_iter()
+                .zip(self.right_pts.par_iter_mut())
+                .for_each(|(&p, slot)| {
+                    let Some(q) = klt::track(cur, right, p, p, &params.klt) else {
+                        return;
+                    };
+                    let Some(back) = klt::track(right, cur, q, p, &params.klt) else {
+                        return;
+                    };
+                    if (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2)
+                        <= params.fb_threshold_px * params.fb_threshold_px
+                    {
+                        *slot = Some(q);
+                    }
+                });
             let e = self.essential_01.expect("stereo has an epipolar matrix");
-            let thr = (params.epipolar_threshold_px / self.focal()).powi(2);
-            for i in 0..pts.len() {
+            let thr = (params.epipolar_threshold_px / focal0).powi(2);
+            for i in 0..next.pts.len() {
                 let Some(q) = self.right_pts[i] else { continue };
-                let Some(n1) = self.undistort(1, q) else { continue };
-                if sampson_sq(&e, norm[i], n1) > thr {
+                let Some(n1) = undistort(&self.cams, 1, q) else {
+                    continue;
+                };
+                if sampson_sq(&e, next.norm[i], n1) > thr {
                     continue;
                 }
-                out.obs.push(FeatureObs { id: ids[i], cam: 1, u: q.0, v: q.1, x: n1.0, y: n1.1, vx: 0.0, vy: 0.0, track_len: lens[i] });
+                out.obs.push(FeatureObs {
+                    id: next.ids[i],
+                    cam: 1,
+                    u: q.0,
+                    v: q.1,
+                    x: n1.0,
+                    y: n1.1,
+                    vx: 0.0,
+                    vy: 0.0,
+                    track_len: next.lens[i],
+                });
             }
         }
         out.tracked = tracked;
         out.previous = previous;
-        self.ids = ids;
-        self.pts = pts;
-        self.norm = norm;
-        self.lens = lens;
+        std::mem::swap(&mut self.feats, &mut self.next);
         self.prev_t = Some(t_ns);
         self.frame_index += 1;
     }
