@@ -194,3 +194,73 @@ fn tracks_follow_the_simulated_geometry() {
         assert!(median < 0.3, "{name}: median error {median} px");
     }
 }
+
+#[test]
+fn cli_track_reports_and_writes_tracks() {
+    let Some(dir) = common::shared("data/euroc/V1_01_micro") else {
+        return;
+    };
+    let out_dir = tempfile::tempdir().unwrap();
+    let csv = out_dir.path().join("tracks.csv");
+    let o = common::rpeod(&[
+        "track",
+        dir.to_str().unwrap(),
+        "--max-frames",
+        "20",
+        "--out",
+        csv.to_str().unwrap(),
+        "--json",
+    ]);
+    let j = common::json(&o);
+    assert_eq!(j["frames"], 20);
+    let feats = j["features_mean"].as_f64().unwrap();
+    assert!(feats > 140.0 && feats <= 150.0, "features_mean {feats}");
+    // The vehicle is still: nearly every feature survives from frame to frame.
+    assert!(j["tracked_ratio_mean"].as_f64().unwrap() > 0.95);
+    for k in ["ms_per_frame_median", "ms_per_frame_p95"] {
+        assert!(j[k].as_f64().unwrap() > 0.0, "{k}");
+    }
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("timestamp_ns,cam,id,u,v"));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert!(rows.len() > 20 * 140);
+    assert!(
+        rows.iter()
+            .all(|r| r.len() == 5 && (r[1] == "0" || r[1] == "1"))
+    );
+    // The camera barely moves (the whole image shifts by under a pixel, the same for every
+    // feature): after removing the common shift, 95% of features stay within 0.5 px of where
+    // they started over the 20 frames.
+    let mut first: std::collections::HashMap<&str, (f64, f64)> = std::collections::HashMap::new();
+    let mut by_frame: std::collections::BTreeMap<&str, Vec<(f64, f64)>> = Default::default();
+    for r in rows.iter().filter(|r| r[1] == "0") {
+        let (u, v): (f64, f64) = (r[3].parse().unwrap(), r[4].parse().unwrap());
+        let (u0, v0) = *first.entry(r[2]).or_insert((u, v));
+        by_frame.entry(r[0]).or_default().push((u - u0, v - v0));
+    }
+    let median = |mut x: Vec<f64>| {
+        x.sort_by(f64::total_cmp);
+        x[x.len() / 2]
+    };
+    let (mut near, mut total) = (0, 0);
+    for d in by_frame.values() {
+        let (mu, mv) = (
+            median(d.iter().map(|p| p.0).collect()),
+            median(d.iter().map(|p| p.1).collect()),
+        );
+        for p in d {
+            total += 1;
+            near += (((p.0 - mu).powi(2) + (p.1 - mv).powi(2)).sqrt() < 0.5) as usize;
+        }
+    }
+    assert!(
+        near as f64 > 0.95 * total as f64,
+        "{near} of {total} observations follow the common motion"
+    );
+
+    let o = common::rpeod(&["track", dir.to_str().unwrap(), "--backend", "gpu"]);
+    common::assert_clean_failure(&o, &["GPU front end is not implemented yet"]);
+    let o = common::rpeod(&["track", out_dir.path().to_str().unwrap()]);
+    common::assert_clean_failure(&o, &["no `mav0` folder"]);
+}

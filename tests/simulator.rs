@@ -55,8 +55,8 @@ fn imu_integrates_to_the_ground_truth() {
                 ..Default::default()
             },
         );
-        // 1 s windows: at rest, in the ramp, in full flight.
-        for start in [0, 300, 600, 1300] {
+        // 1 s windows: at rest, across the start and end of the ramp (1 s, 4 s), in full flight.
+        for start in [0, 200, 300, 600, 800, 1300] {
             let e = integration_error(&seq, start, start + 200);
             assert!(
                 e < 1e-3,

@@ -61,18 +61,20 @@ pub fn multirotor_attitude(acc: &Vector3<f64>, yaw: f64) -> UnitQuaternion<f64> 
     UnitQuaternion::from_rotation_matrix(&(r_wv * vehicle_from_body()))
 }
 
-/// C2 smoothstep (quintic) and its first two derivatives.
+/// C3 smoothstep (septic: 35x^4 - 84x^5 + 70x^6 - 20x^7) and its first two derivatives. Its
+/// first three derivatives vanish at both ends, so jerk, and with it the multirotor's body rate
+/// (which follows the direction of the acceleration), stays continuous when a flight starts.
 fn smoothstep(x: f64) -> (f64, f64, f64) {
     if x <= 0.0 {
         (0.0, 0.0, 0.0)
     } else if x >= 1.0 {
         (1.0, 0.0, 0.0)
     } else {
-        let x2 = x * x;
+        let (x2, y) = (x * x, 1.0 - x);
         (
-            x2 * x * (10.0 - 15.0 * x + 6.0 * x2),
-            30.0 * x2 * (1.0 - 2.0 * x + x2),
-            60.0 * x * (1.0 - 3.0 * x + 2.0 * x2),
+            x2 * x2 * (35.0 - 84.0 * x + 70.0 * x2 - 20.0 * x2 * x),
+            140.0 * x2 * x * y * y * y,
+            420.0 * x2 * y * y * (1.0 - 2.0 * x),
         )
     }
 }
@@ -86,7 +88,7 @@ pub struct Wave {
 }
 
 /// Lissajous-like flight: hover for `rest_s`, ramp into a sum of sinusoids over `ramp_s`
-/// (C2, so the IMU has no jumps), yaw oscillating about a mean heading.
+/// (C3, so neither the accelerometer nor the gyro jumps), yaw oscillating about a mean heading.
 #[derive(Debug, Clone)]
 pub struct Lissajous {
     pub centre: Vector3<f64>,
@@ -180,6 +182,21 @@ mod tests {
             assert!(((v1 - vm) / (2.0 * h) - a0).norm() < 1e-6);
             let _ = p0;
         }
+        // The body rate is continuous where the ramp starts and ends (no jerk jump).
+        // A continuous rate changes ten times less over a ten times shorter interval.
+        for t in [1.0, 3.0] {
+            let change = |h: f64| (m.state(t + h).omega_body - m.state(t - h).omega_body).norm();
+            let (a, b) = (change(1e-3), change(1e-4));
+            assert!(
+                b < 0.2 * a + 1e-7,
+                "body rate jumps at {t} s: {b} over 2e-4 s vs {a} over 2e-3 s"
+            );
+        }
+        let (s, ds, dds) = smoothstep(0.3);
+        let (s1, ds1, _) = smoothstep(0.3 + 1e-6);
+        let (s0, ds0, _) = smoothstep(0.3 - 1e-6);
+        assert!(((s1 - s0) / 2e-6 - ds).abs() < 1e-6 && ((ds1 - ds0) / 2e-6 - dds).abs() < 1e-5);
+        assert!(s > 0.0 && s < 1.0);
         // At rest the vehicle hovers: zero body rate.
         assert!(m.state(0.5).omega_body.norm() < 1e-9);
     }
