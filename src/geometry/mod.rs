@@ -1,5 +1,6 @@
-//! Geometry shared by the simulator, the front end and the estimator: camera models.
+//! Geometry shared by the simulator, the front end and the estimator: camera models and SO(3).
 
 pub mod camera;
+pub mod so3;
 
 pub use camera::Camera;
