@@ -12,6 +12,7 @@ pub mod config;
 pub mod dataset;
 pub mod eval;
 pub mod geometry;
+pub mod imu;
 pub mod shared;
 pub mod sim;
 pub mod types;
