@@ -470,6 +470,20 @@ fn bad_input_is_a_typed_error() {
         Preintegration::new(&imu, t0, t1, bias, bad_p),
         Err(ImuError::InvalidParameter { .. })
     ));
+    // Extreme timestamps neither overflow nor panic.
+    let mut extreme = imu[..3].to_vec();
+    extreme[0].t_ns = i64::MIN;
+    extreme[2].t_ns = i64::MAX;
+    assert!(Preintegration::new(&extreme, i64::MIN, i64::MAX, bias, p).is_ok());
+    let mut prop = ImuPropagator::new(
+        i64::MIN,
+        NavState::from_pose(&nalgebra::Isometry3::identity(), Vector3::zeros()),
+        bias,
+        p.gravity,
+    )
+    .unwrap();
+    assert!(prop.push(&extreme[0]).unwrap().is_none());
+    assert!(prop.push(&extreme[2]).unwrap().is_some());
     // The whole stream may hold bad samples outside the window.
     let mut bad = imu.clone();
     bad[45].gyro.x = f64::NAN;

@@ -28,7 +28,7 @@
 use super::window;
 use super::{ImuBias, ImuError, NavState, PreintegrationParams};
 use crate::geometry::so3;
-use crate::types::{ImuSample, NS_PER_S, TimestampNs};
+use crate::types::{ImuSample, TimestampNs};
 use nalgebra::{Matrix3, SMatrix, UnitQuaternion, Vector3};
 
 /// 15x15 covariance of `[dtheta, dv, dp, dbg, dba]`.
@@ -115,7 +115,7 @@ impl Preintegration {
             params,
             t_i_ns,
             t_j_ns,
-            dt_s: (t_j_ns - t_i_ns) as f64 / NS_PER_S,
+            dt_s: window::span_s(t_i_ns, t_j_ns),
             bias_lin: bias,
             delta: PreintegratedDelta::identity(),
             jacobians: BiasJacobians::zero(),
@@ -238,7 +238,7 @@ impl Preintegration {
 
     /// One sample interval: nominal deltas, bias Jacobians and covariance. No allocation.
     fn step(&mut self, a: &ImuSample, b: &ImuSample, q: &[f64; 4]) {
-        let dt = (b.t_ns - a.t_ns) as f64 / NS_PER_S;
+        let dt = window::span_s(a.t_ns, b.t_ns);
         let (c0, c1) = (dt * dt / 3.0, dt * dt / 6.0);
         let bias = &self.bias_lin;
         let w = (a.gyro + b.gyro) * 0.5 - bias.gyro;

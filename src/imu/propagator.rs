@@ -11,10 +11,10 @@
 //! the propagated state at that sample's time. The state's own time is usually between two
 //! samples: the first step starts from the reading interpolated to it.
 
-use super::window::{check_sample, interpolate};
+use super::window::{check_sample, interpolate, span_s};
 use super::{ImuBias, ImuError, NavState};
 use crate::geometry::so3;
-use crate::types::{ImuSample, NS_PER_S, TimestampNs};
+use crate::types::{ImuSample, TimestampNs};
 use nalgebra::{UnitQuaternion, Vector3};
 
 /// One propagated output.
@@ -113,7 +113,7 @@ impl ImuPropagator {
                 ..*s
             },
         };
-        let dt = (s.t_ns - self.t_ns) as f64 / NS_PER_S;
+        let dt = span_s(self.t_ns, s.t_ns);
         let (bg, ba, g) = (self.bias.gyro, self.bias.accel, self.gravity);
         let r0 = self.state.rotation;
         let r1 = r0 * so3::exp(&(((a.gyro + s.gyro) * 0.5 - bg) * dt));

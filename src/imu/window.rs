@@ -6,7 +6,12 @@
 //! 200 Hz) of motion to the wrong factor.
 
 use super::ImuError;
-use crate::types::{ImuSample, TimestampNs};
+use crate::types::{ImuSample, NS_PER_S, TimestampNs};
+
+/// `b - a` in seconds, through `i128` so that no pair of timestamps can overflow.
+pub(crate) fn span_s(a: TimestampNs, b: TimestampNs) -> f64 {
+    (b as i128 - a as i128) as f64 / NS_PER_S
+}
 
 /// The reading at `t` on the straight line between `a` and `b` (`a.t_ns <= t <= b.t_ns`).
 /// Ends are returned unchanged so that samples on a keyframe time stay bit-exact.
@@ -18,7 +23,7 @@ pub(crate) fn interpolate(a: &ImuSample, b: &ImuSample, t: TimestampNs) -> ImuSa
         return *b;
     }
     // Integer differences first: absolute ns values near 1.4e18 do not fit f64 exactly.
-    let s = (t - a.t_ns) as f64 / (b.t_ns - a.t_ns) as f64;
+    let s = span_s(a.t_ns, t) / span_s(a.t_ns, b.t_ns);
     ImuSample {
         t_ns: t,
         gyro: a.gyro + (b.gyro - a.gyro) * s,
