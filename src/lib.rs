@@ -13,6 +13,7 @@ pub mod dataset;
 pub mod eval;
 pub mod frontend;
 pub mod geometry;
+pub mod imu;
 pub mod shared;
 pub mod sim;
 pub mod types;
