@@ -155,7 +155,27 @@ fn tracks_follow_the_simulated_geometry() {
         let (l, r) = (&c0.frames[p.left], &c1.frames[p.right]);
         let left = load_image(&l.path, Some(&c0.calib)).unwrap();
         let right = load_image(&r.path, Some(&c1.calib)).unwrap();
-        tracker.process(l.t_ns, left.as_raw(), Some(right.as_raw()), &mut ff);
+        tracker
+            .process(l.t_ns, left.as_raw(), Some(right.as_raw()), &mut ff)
+            .unwrap();
+        if l.t_ns == c0.frames[0].t_ns {
+            // Bad input is refused, not a panic: wrong size, repeated time.
+            assert!(
+                tracker
+                    .process(
+                        l.t_ns + 1,
+                        &left.as_raw()[..100],
+                        None,
+                        &mut FrameFeatures::default()
+                    )
+                    .is_err()
+            );
+            assert!(
+                tracker
+                    .process(l.t_ns, left.as_raw(), None, &mut FrameFeatures::default())
+                    .is_err()
+            );
+        }
         let t_w_b = pose_at(l.t_ns);
         let (t_w_c0, t_w_c1) = (t_w_b * c0.calib.t_b_s, t_w_b * c1.calib.t_b_s);
         let depth = image::open(dir.path().join(format!("mav0/depth0/data/{}.png", l.t_ns)))

@@ -101,12 +101,14 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
             _ => None,
         };
         let start = Instant::now();
-        tracker.process(
-            row.t_ns,
-            left.as_raw(),
-            right.as_ref().map(|i| i.as_raw().as_slice()),
-            &mut ff,
-        );
+        tracker
+            .process(
+                row.t_ns,
+                left.as_raw(),
+                right.as_ref().map(|i| i.as_raw().as_slice()),
+                &mut ff,
+            )
+            .with_context(|| format!("{}", row.path.display()))?;
         ms.push(start.elapsed().as_secs_f64() * 1e3);
         let n0 = ff.obs.iter().filter(|o| o.cam == 0).count();
         feats += n0;

@@ -7,4 +7,4 @@ pub mod ransac;
 pub mod shi_tomasi;
 pub mod tracker;
 
-pub use tracker::{FeatureObs, FrameFeatures, Tracker, TrackerParams};
+pub use tracker::{FeatureObs, FrameFeatures, FrontendError, Tracker, TrackerParams};

@@ -17,6 +17,18 @@ use crate::calib::CameraCalibration;
 use crate::geometry::Camera;
 use crate::types::TimestampNs;
 
+/// Why a frame was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum FrontendError {
+    #[error("cam{cam} image has {got} pixels, the calibration says {want}")]
+    ImageSize { cam: u8, got: usize, want: usize },
+    #[error("frame at {t_ns} ns does not follow the previous frame at {prev_ns} ns")]
+    TimeOrder {
+        t_ns: TimestampNs,
+        prev_ns: TimestampNs,
+    },
+}
+
 /// Front-end settings (the `[frontend]` config section maps onto these).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrackerParams {
@@ -183,15 +195,38 @@ impl Tracker {
         0.5 * (k.fx + k.fy)
     }
 
-    /// Processes one frame: `left` (and `right` for stereo) are 8-bit images of the calibrated size.
+    /// Processes one frame: `left` (and `right` for stereo) are 8-bit images of the calibrated
+    /// size, row-major without padding. A frame of the wrong size or out of time order is refused
+    /// and leaves the tracker as it was.
     pub fn process(
         &mut self,
         t_ns: TimestampNs,
         left: &[u8],
         right: Option<&[u8]>,
         out: &mut FrameFeatures,
-    ) {
+    ) -> Result<(), FrontendError> {
         let (w, h) = (self.cams[0].width as usize, self.cams[0].height as usize);
+        if left.len() != w * h {
+            return Err(FrontendError::ImageSize {
+                cam: 0,
+                got: left.len(),
+                want: w * h,
+            });
+        }
+        if let (Some(r), Some(c1)) = (right, self.cams.get(1))
+            && r.len() != (c1.width * c1.height) as usize
+        {
+            return Err(FrontendError::ImageSize {
+                cam: 1,
+                got: r.len(),
+                want: (c1.width * c1.height) as usize,
+            });
+        }
+        if let Some(p) = self.prev_t
+            && t_ns <= p
+        {
+            return Err(FrontendError::TimeOrder { t_ns, prev_ns: p });
+        }
         let levels = self.params.klt.levels + 1;
         std::mem::swap(&mut self.prev, &mut self.cur);
         let stereo = self.params.stereo && right.is_some() && self.cams.len() > 1;
@@ -362,5 +397,6 @@ impl Tracker {
         std::mem::swap(&mut self.feats, &mut self.next);
         self.prev_t = Some(t_ns);
         self.frame_index += 1;
+        Ok(())
     }
 }
