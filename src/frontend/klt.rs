@@ -78,6 +78,27 @@ fn window_fits(l: &Level, x0: isize, y0: isize, win: usize) -> bool {
     x0 >= -p && y0 >= -p && x0 + read < l.w as isize + p && y0 + win as isize + 1 < l.h as isize + p
 }
 
+/// Bilinear samples of `LANES` consecutive columns starting at `base` between rows `j0` and
+/// `j1` (weights `w` = w00, w01, w10, w11). Fixed-size views at each tap offset are plain
+/// lane-wide loads without bounds checks, so this vectorises (a shifted index into one array
+/// would be scalarised).
+#[inline(always)]
+fn bilinear_lanes(j0: &[u8], j1: &[u8], base: usize, w: [f32; 4]) -> [f32; LANES] {
+    let a: &[u8; LANES] = j0[base..base + LANES].try_into().expect("row slice");
+    let b: &[u8; LANES] = j0[base + 1..base + 1 + LANES]
+        .try_into()
+        .expect("row slice");
+    let c: &[u8; LANES] = j1[base..base + LANES].try_into().expect("row slice");
+    let d: &[u8; LANES] = j1[base + 1..base + 1 + LANES]
+        .try_into()
+        .expect("row slice");
+    let mut out = [0.0f32; LANES];
+    for k in 0..LANES {
+        out[k] = w[0] * a[k] as f32 + w[1] * b[k] as f32 + w[2] * c[k] as f32 + w[3] * d[k] as f32;
+    }
+    out
+}
+
 /// Side of the sampled patch: the window plus a one-pixel ring for the gradient stencil.
 const MAX_PATCH: usize = MAX_WINDOW + 2;
 
@@ -118,22 +139,13 @@ fn sample_template(
         );
         for c in 0..chunks {
             let base = c * LANES;
-            let a: &[u8; LANES] = j0[base..base + LANES].try_into().expect("row slice");
-            let b: &[u8; LANES] = j0[base + 1..base + 1 + LANES]
-                .try_into()
-                .expect("row slice");
-            let c: &[u8; LANES] = j1[base..base + LANES].try_into().expect("row slice");
-            let d: &[u8; LANES] = j1[base + 1..base + 1 + LANES]
-                .try_into()
-                .expect("row slice");
-            let out: &mut [f32; LANES] = (&mut patch
-                [r * PATCH_ROW + base..r * PATCH_ROW + base + LANES])
-                .try_into()
-                .expect("patch row");
-            for k in 0..LANES {
-                out[k] =
-                    w00 * a[k] as f32 + w01 * b[k] as f32 + w10 * c[k] as f32 + w11 * d[k] as f32;
-            }
+            let o = r * PATCH_ROW + base;
+            patch[o..o + LANES].copy_from_slice(&bilinear_lanes(
+                j0,
+                j1,
+                base,
+                [w00, w01, w10, w11],
+            ));
         }
     }
     let wchunks = win.div_ceil(LANES);
@@ -221,7 +233,6 @@ fn mismatch_portable(
     w: [f32; 4],
     t: &Template,
 ) -> (f32, f32) {
-    let [w00, w01, w10, w11] = w;
     let stride = l.stride();
     let chunks = win.div_ceil(LANES);
     let mut b1 = [0.0f32; LANES];
@@ -235,16 +246,7 @@ fn mismatch_portable(
         let o = r * MAX_ROW;
         for c in 0..chunks {
             let base = c * LANES;
-            // Fixed-size views at each tap offset: plain lane-wide loads, no bounds checks, so
-            // the loop vectorises (a shifted index into one array would be scalarised).
-            let a: &[u8; LANES] = j0[base..base + LANES].try_into().expect("row slice");
-            let b: &[u8; LANES] = j0[base + 1..base + 1 + LANES]
-                .try_into()
-                .expect("row slice");
-            let c: &[u8; LANES] = j1[base..base + LANES].try_into().expect("row slice");
-            let d: &[u8; LANES] = j1[base + 1..base + 1 + LANES]
-                .try_into()
-                .expect("row slice");
+            let jv = bilinear_lanes(j0, j1, base, w);
             let tv: &[f32; LANES] = t.val[o + base..o + base + LANES]
                 .try_into()
                 .expect("template");
@@ -255,9 +257,7 @@ fn mismatch_portable(
                 .try_into()
                 .expect("template");
             for k in 0..LANES {
-                let j =
-                    w00 * a[k] as f32 + w01 * b[k] as f32 + w10 * c[k] as f32 + w11 * d[k] as f32;
-                let d = j - tv[k];
+                let d = jv[k] - tv[k];
                 b1[k] += d * tx[k];
                 b2[k] += d * ty[k];
             }
