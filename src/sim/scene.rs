@@ -24,6 +24,13 @@ pub struct Material {
     pub salt: u64,
 }
 
+/// `floor` without a libm call on baseline x86-64; exact for |x| < 2^62.
+#[inline]
+fn floor_f64(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x { t - 1.0 } else { t }
+}
+
 /// SplitMix64: a cheap, well-mixed hash of a panel's coordinates.
 fn mix(mut z: u64) -> u64 {
     z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
@@ -113,7 +120,7 @@ impl Scene {
         let lod = fast_log2((footprint_m * m.texels_per_m).max(1e-6) as f32);
         let (mut texture, mut offset, mut gain) = (m.texture, m.offset, m.gain);
         if m.panel_m.is_finite() {
-            let (pa, pb) = ((a / m.panel_m).floor(), (b / m.panel_m).floor());
+            let (pa, pb) = (floor_f64(a / m.panel_m), floor_f64(b / m.panel_m));
             // Seam: a dark line, widened to a pixel's footprint so it never aliases away.
             let seam = SEAM_M.max(footprint_m);
             if a - pa * m.panel_m < seam || b - pb * m.panel_m < seam {
@@ -129,40 +136,45 @@ impl Scene {
         gain * self.textures[texture].sample(u, v, lod) + m.bias
     }
 
-    /// Indices of the boxes that can appear in a view cone (apex `o`, unit `axis`, half-angle
-    /// `half_angle` rad): a conservative bounding-sphere test, so a frame traces only those.
+    /// The boxes that can appear in a view cone (apex `o`, unit `axis`, half-angle `half_angle`
+    /// rad), by a conservative bounding-sphere test, each with a lower bound on its distance
+    /// from `o`; appended to `out`, which is kept sorted nearest first without duplicates
+    /// (calls for several poses merge, keeping the smaller bound).
     pub fn boxes_in_cone(
         &self,
         o: &Vector3<f64>,
         axis: &Vector3<f64>,
         half_angle: f64,
-        out: &mut Vec<usize>,
+        out: &mut Vec<(usize, f64)>,
     ) {
         for (k, (b, _)) in self.boxes.iter().enumerate() {
             let c = 0.5 * (b.min + b.max);
             let r = 0.5 * (b.max - b.min).norm();
             let to = c - o;
             let dist = to.norm();
-            if dist <= r {
-                out.push(k);
-                continue;
-            }
-            let angle = (to.dot(axis) / dist).clamp(-1.0, 1.0).acos();
-            if angle <= half_angle + (r / dist).asin() {
-                out.push(k);
+            let visible = dist <= r || {
+                let angle = (to.dot(axis) / dist).clamp(-1.0, 1.0).acos();
+                angle <= half_angle + (r / dist).asin()
+            };
+            if visible {
+                let gap = (b.min - o).sup(&(o - b.max)).sup(&Vector3::zeros());
+                out.push((k, gap.norm()));
             }
         }
-        out.sort_unstable();
-        out.dedup();
+        out.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+        out.dedup_by_key(|e| e.0);
+        out.sort_unstable_by(|a, b| a.1.total_cmp(&b.1));
     }
 
-    /// Traces a ray from `o` along unit `d` against the room and the boxes listed in `boxes`;
-    /// `pixel_angle` (rad) selects the mip level. A ray from inside the room always hits something.
+    /// Traces a ray from `o` along unit `d` against the room and the boxes listed in `boxes`
+    /// (index, lower bound of its distance; nearest first, as [`Scene::boxes_in_cone`] gives
+    /// them); `pixel_angle` (rad) selects the mip level. A ray from inside the room always hits
+    /// something.
     pub fn trace(
         &self,
         o: &Vector3<f64>,
         d: &Vector3<f64>,
-        boxes: &[usize],
+        boxes: &[(usize, f64)],
         pixel_angle: f64,
     ) -> Hit {
         let inv = Vector3::new(1.0 / d.x, 1.0 / d.y, 1.0 / d.z);
@@ -193,7 +205,10 @@ impl Scene {
             Sphere(f32),
         }
         let mut kind = Kind::Room;
-        for &k in boxes {
+        for &(k, lower_bound) in boxes {
+            if lower_bound >= best_t {
+                break; // every remaining box is farther than the hit already found
+            }
             let b = &self.boxes[k].0;
             // Slab test; the entering face is the axis of the largest near distance.
             let t1 = (b.min - o).component_mul(&inv);

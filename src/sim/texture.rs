@@ -107,7 +107,7 @@ impl Texture {
     pub fn sample(&self, u: f32, v: f32, lod: f32) -> f32 {
         let max = (self.levels.len() - 1) as f32;
         let lod = lod.clamp(0.0, max);
-        let l0 = lod.floor() as usize;
+        let l0 = lod as usize; // lod >= 0 here, so truncation is floor
         let f = lod - l0 as f32;
         let a = self.bilinear(l0, u, v);
         if f < 1e-3 || l0 + 1 >= self.levels.len() {
