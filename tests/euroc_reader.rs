@@ -158,6 +158,18 @@ fn writer_reader_player_round_trip() {
     assert!((mid.pose.translation.vector - pose.translation.vector).norm() < 1e-15);
     assert!((mid.velocity.unwrap() - vel).norm() < 1e-15);
 
+    // An optional leica0 stream is read when present.
+    let leica = dir.path().join("mav0/leica0");
+    std::fs::create_dir_all(&leica).unwrap();
+    std::fs::write(
+        leica.join("data.csv"),
+        "#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m]\n1000000000000,1.0,2.0,3.0\n1000050000000,1.1,2.0,3.0\n",
+    )
+    .unwrap();
+    let with_leica = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
+    assert_eq!(with_leica.summary().leica_rows, 2);
+    assert_eq!(with_leica.leica.as_ref().unwrap()[1].1.x, 1.1);
+
     // The player merges by time, IMU before a frame of the same timestamp.
     let events: Vec<Event> = Player::new(&seq, PlayerOptions::default())
         .map(Result::unwrap)
