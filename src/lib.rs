@@ -10,6 +10,7 @@
 pub mod calib;
 pub mod config;
 pub mod dataset;
+pub mod estimator;
 pub mod eval;
 pub mod frontend;
 pub mod geometry;
