@@ -314,6 +314,26 @@ fn recorded_trajectories_and_real_imu() {
         &copied[..]
     );
     assert!(seq.groundtruth.as_ref().unwrap()[10].accel_bias.is_some());
+    assert!(seq.cam0.as_ref().unwrap().frames.last().unwrap().t_ns <= copied.last().unwrap().t_ns);
+    // An IMU from another recording does not cover the trajectory: refused, naming both spans.
+    let dir = tempfile::tempdir().unwrap();
+    let e = simulate(
+        dir.path(),
+        &SimOptions {
+            motion: MotionSource::Trajectory(tum),
+            imu_from: Some(v102),
+            seconds: 2.0,
+            rate_cam_hz: 1.0,
+            ..Default::default()
+        },
+        &|_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("does not cover the start of the trajectory"),
+        "{e}"
+    );
 }
 
 #[test]

@@ -412,7 +412,39 @@ pub fn simulate(
                 )
             }
         };
-    let duration = motion.duration().min(opts.seconds);
+    // A copied IMU must cover the rendered span: clip to its end, refuse a late start.
+    let real = match &opts.imu_from {
+        Some(dir) => {
+            let real = EurocSequence::open(dir, &ReadOptions::default())?;
+            let samples = real
+                .imu
+                .as_ref()
+                .map(|i| i.samples.as_slice())
+                .unwrap_or_default();
+            let (Some(first), Some(last)) = (samples.first().copied(), samples.last().copied())
+            else {
+                return Err(SimError::Invalid(format!(
+                    "{}: no imu0/data.csv to copy",
+                    dir.display()
+                )));
+            };
+            if first.t_ns > t0_ns + 10_000_000 || last.t_ns <= t0_ns {
+                return Err(SimError::Invalid(format!(
+                    "{}: its IMU ({:.3}..{:.3} s) does not cover the start of the trajectory ({:.3} s)",
+                    dir.display(),
+                    first.t_ns as f64 * 1e-9,
+                    last.t_ns as f64 * 1e-9,
+                    t0_ns as f64 * 1e-9
+                )));
+            }
+            Some((dir.clone(), real, (last.t_ns - t0_ns) as f64 * 1e-9))
+        }
+        None => None,
+    };
+    let duration = motion
+        .duration()
+        .min(opts.seconds)
+        .min(real.as_ref().map_or(f64::INFINITY, |r| r.2));
     let hard = matches!(opts.motion, MotionSource::Scenario(s) if s.hard());
 
     // World: the scenario's room, or a Vicon-sized room around a recorded path.
@@ -500,9 +532,8 @@ pub fn simulate(
 
     // IMU and ground truth.
     let mut imu_samples = 0;
-    match &opts.imu_from {
-        Some(dir) => {
-            let real = EurocSequence::open(dir, &ReadOptions::default())?;
+    match &real {
+        Some((dir, real, _)) => {
             let imu = real.imu.as_ref().ok_or_else(|| {
                 SimError::Invalid(format!("{}: no imu0/data.csv to copy", dir.display()))
             })?;
