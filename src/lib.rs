@@ -15,6 +15,7 @@ pub mod eval;
 pub mod frontend;
 pub mod geometry;
 pub mod imu;
+pub mod link;
 pub mod shared;
 pub mod sim;
 pub mod types;

@@ -1,0 +1,3 @@
+//! The link to the flight controller. So far: the frame conventions MAVLink needs.
+
+pub mod frames;
