@@ -21,7 +21,8 @@ fn time<T>(name: &str, reps: usize, mut f: impl FnMut() -> T) {
     ms.sort_by(f64::total_cmp);
     println!(
         "{name:<40} median {:>9.3} ms   min {:>9.3} ms   ({reps} runs)",
-        ms[reps / 2], ms[0]
+        ms[reps / 2],
+        ms[0]
     );
 }
 
@@ -38,7 +39,11 @@ fn main() {
     });
     let gt = read_tum(&gt_path).unwrap();
     let est = read_tum(&est_path).unwrap();
-    println!("  ({} ground-truth poses, {} estimated poses)", gt.len(), est.len());
+    println!(
+        "  ({} ground-truth poses, {} estimated poses)",
+        gt.len(),
+        est.len()
+    );
     for align in [AlignMode::Se3, AlignMode::Sim3, AlignMode::Posyaw] {
         let opts = EvalOptions {
             align,

@@ -10,6 +10,7 @@
 pub mod calib;
 pub mod config;
 pub mod dataset;
+pub mod detector;
 pub mod eval;
 pub mod shared;
 pub mod types;

@@ -1,0 +1,120 @@
+//! Activations fused into the convolution's output pass, and a vectorisable `exp`.
+//!
+//! SiLU runs on every convolution output of YOLOv5 (about 20 M values per 640x640 frame); libm's
+//! scalar `expf` alone would cost more than the convolutions. `exp_fast` is a branch-free
+//! Cody-Waite range reduction plus a degree-6 polynomial (relative error about 2e-7, far inside
+//! the 1e-3 parity budget) that the compiler vectorises; the pass is compiled twice, for AVX2+FMA
+//! (picked at run time) and for the baseline.
+
+/// The activation applied after a convolution's bias.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Act {
+    None,
+    Relu,
+    Sigmoid,
+    /// `x * sigmoid(x)` (YOLOv5's Conv + Sigmoid + Mul).
+    Silu,
+}
+
+impl Act {
+    pub fn name(self) -> &'static str {
+        match self {
+            Act::None => "none",
+            Act::Relu => "relu",
+            Act::Sigmoid => "sigmoid",
+            Act::Silu => "silu",
+        }
+    }
+}
+
+/// `e^x`, accurate to ~2e-7 relative over the f32 range (saturates outside [-87, 88]).
+#[inline(always)]
+pub fn exp_fast(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Adding then subtracting 1.5 * 2^23 rounds to the nearest integer without a libm call.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 88.0);
+    let k = (x * LOG2E + ROUND) - ROUND;
+    let r = x - k * LN2_HI - k * LN2_LO;
+    // Taylor/minimax polynomial of e^r on |r| <= ln2/2.
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (0.166_666_67
+                    + r * (0.041_666_668 + r * (0.008_333_452 + r * 0.001_388_89)))));
+    let scale = f32::from_bits(((k as i32 + 127) as u32) << 23);
+    p * scale
+}
+
+/// `1 / (1 + e^-x)`.
+#[inline(always)]
+pub fn sigmoid_fast(x: f32) -> f32 {
+    1.0 / (1.0 + exp_fast(-x))
+}
+
+#[inline(always)]
+fn bias_act_generic(v: &mut [f32], bias: f32, act: Act) {
+    match act {
+        Act::None => v.iter_mut().for_each(|x| *x += bias),
+        Act::Relu => v.iter_mut().for_each(|x| *x = (*x + bias).max(0.0)),
+        Act::Sigmoid => v.iter_mut().for_each(|x| *x = sigmoid_fast(*x + bias)),
+        Act::Silu => v.iter_mut().for_each(|x| {
+            let y = *x + bias;
+            *x = y * sigmoid_fast(y)
+        }),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn bias_act_avx2(v: &mut [f32], bias: f32, act: Act) {
+    bias_act_generic(v, bias, act)
+}
+
+/// `v[i] = act(v[i] + bias)` in place.
+pub fn bias_act(v: &mut [f32], bias: f32, act: Act) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            unsafe { bias_act_avx2(v, bias, act) };
+            return;
+        }
+    }
+    bias_act_generic(v, bias, act)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_matches_libm() {
+        let mut worst = 0.0f64;
+        let mut x = -80.0f32;
+        while x < 80.0 {
+            let rel = ((exp_fast(x) as f64) - (x as f64).exp()).abs() / (x as f64).exp();
+            worst = worst.max(rel);
+            x += 0.013;
+        }
+        assert!(worst < 1e-6, "worst relative error {worst}");
+        assert_eq!(exp_fast(-1000.0), exp_fast(-87.0));
+        assert!(exp_fast(1000.0).is_finite());
+    }
+
+    #[test]
+    fn activations() {
+        let mut v = vec![-2.0, 0.0, 3.0];
+        bias_act(&mut v, 1.0, Act::Silu);
+        let want = [-1.0f32, 1.0, 4.0].map(|y| y / (1.0 + (-y).exp()));
+        for (a, b) in v.iter().zip(want) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        let mut v = vec![-2.0, 0.5];
+        bias_act(&mut v, 0.0, Act::Relu);
+        assert_eq!(v, vec![0.0, 0.5]);
+    }
+}

@@ -1,0 +1,548 @@
+//! CPU kernels. Shapes were checked by the planner; kernels only index.
+//!
+//! Convolution is the whole cost of a YOLO network, so it is a GEMM: `W[cout, k] x col[k, hw]`
+//! with the `gemm` crate's blocked SIMD kernels (runtime-dispatched AVX2/AVX-512 on x86), where
+//! `col` is the input itself for 1x1 stride-1 convolutions and an im2col matrix otherwise. Bias
+//! and activation are applied in one pass over each output row. Depthwise convolutions run
+//! directly (a GEMM with one row per group is all overhead). Work is split over the calling rayon
+//! pool: GEMM threads inside `gemm`, rows of im2col and of the output pass with `par_chunks`.
+
+use rayon::prelude::*;
+
+use super::activation::{Act, bias_act};
+use super::plan::{Bcast, BinKind, ConvParams, PoolParams};
+
+/// Rows per rayon task in the light passes (im2col rows, output rows): enough work per task to
+/// hide scheduling, few enough tasks to balance two to a few cores.
+fn rows_per_task(rows: usize, row_len: usize, threads: usize) -> usize {
+    if threads <= 1 {
+        return rows.max(1);
+    }
+    let min_rows = (16_384 / row_len.max(1)).max(1);
+    rows.div_ceil(threads * 4).max(min_rows).max(1)
+}
+
+/// `dst[m, n] = lhs[m, k] x rhs[k, n]`, all row-major with the given row strides.
+#[allow(clippy::too_many_arguments)]
+fn gemm_rm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    lhs: &[f32],
+    lhs_rs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+    threads: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(dst.len() >= (m - 1) * dst_rs + n);
+    assert!(k == 0 || lhs.len() >= (m - 1) * lhs_rs + k);
+    assert!(k == 0 || rhs.len() >= (k - 1) * rhs_rs + n);
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the asserts above keep every access of the strided views inside the slices;
+    // dst does not alias lhs or rhs (distinct borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            1,
+            rhs_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+/// im2col of one image: row `(c * kh + ky) * kw + kx`, column `oy * ow + ox`.
+fn im2col(p: &ConvParams, x: &[f32], col: &mut [f32], threads: usize) {
+    let (ohw, kk) = (p.oh * p.ow, p.kh * p.kw);
+    let rows = p.cin * kk;
+    let col = &mut col[..rows * ohw];
+    let chunk = rows_per_task(rows, ohw, threads);
+    let work = |(ci, block): (usize, &mut [f32])| {
+        for (r, row) in block.chunks_mut(ohw).enumerate() {
+            let r = ci * chunk + r;
+            let (c, ky, kx) = (r / kk, (r % kk) / p.kw, r % p.kw);
+            let plane = &x[c * p.h * p.w..(c + 1) * p.h * p.w];
+            for oy in 0..p.oh {
+                let out = &mut row[oy * p.ow..(oy + 1) * p.ow];
+                let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
+                if iy < 0 || iy >= p.h as isize {
+                    out.fill(0.0);
+                    continue;
+                }
+                let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
+                let x0 = kx * p.dw;
+                // Output columns whose input column lies inside the image.
+                let lo = p.pw.saturating_sub(x0).div_ceil(p.sw).min(p.ow);
+                let hi = ((p.w + p.pw).saturating_sub(x0))
+                    .div_ceil(p.sw)
+                    .clamp(lo, p.ow);
+                out[..lo].fill(0.0);
+                out[hi..].fill(0.0);
+                if p.sw == 1 {
+                    let s0 = lo + x0 - p.pw;
+                    out[lo..hi].copy_from_slice(&src[s0..s0 + hi - lo]);
+                } else {
+                    for (ox, o) in out[lo..hi].iter_mut().enumerate() {
+                        *o = src[(lo + ox) * p.sw + x0 - p.pw];
+                    }
+                }
+            }
+        }
+    };
+    if threads > 1 {
+        col.par_chunks_mut(chunk * ohw).enumerate().for_each(work);
+    } else {
+        col.chunks_mut(chunk * ohw).enumerate().for_each(work);
+    }
+}
+
+/// Bias + activation over the `[cout, ohw]` output of one image.
+fn bias_act_rows(p: &ConvParams, y: &mut [f32], threads: usize) {
+    let ohw = p.oh * p.ow;
+    let chunk = rows_per_task(p.cout, ohw, threads);
+    let work = |(ci, block): (usize, &mut [f32])| {
+        for (r, row) in block.chunks_mut(ohw).enumerate() {
+            bias_act(row, p.bias[ci * chunk + r], p.act);
+        }
+    };
+    if threads > 1 {
+        y.par_chunks_mut(chunk * ohw).enumerate().for_each(work);
+    } else {
+        y.chunks_mut(chunk * ohw).enumerate().for_each(work);
+    }
+}
+
+/// Direct depthwise convolution (one filter per channel).
+fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
+    let (hw, ohw, kk) = (p.h * p.w, p.oh * p.ow, p.kh * p.kw);
+    let work = |(c, out): (usize, &mut [f32])| {
+        let plane = &x[c * hw..(c + 1) * hw];
+        let wt = &p.weight[c * kk..(c + 1) * kk];
+        out.fill(0.0);
+        for ky in 0..p.kh {
+            for kx in 0..p.kw {
+                let wv = wt[ky * p.kw + kx];
+                for oy in 0..p.oh {
+                    let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
+                    if iy < 0 || iy >= p.h as isize {
+                        continue;
+                    }
+                    let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
+                    let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
+                    let x0 = kx * p.dw;
+                    let lo = p.pw.saturating_sub(x0).div_ceil(p.sw).min(p.ow);
+                    let hi = ((p.w + p.pw).saturating_sub(x0))
+                        .div_ceil(p.sw)
+                        .clamp(lo, p.ow);
+                    for ox in lo..hi {
+                        row[ox] += wv * src[ox * p.sw + x0 - p.pw];
+                    }
+                }
+            }
+        }
+        bias_act(out, p.bias[c], p.act);
+    };
+    if threads > 1 {
+        y.par_chunks_mut(ohw).enumerate().for_each(work);
+    } else {
+        y.chunks_mut(ohw).enumerate().for_each(work);
+    }
+}
+
+/// Convolution of `x` (`[n, cin, h, w]`) into `y` (`[n, cout, oh, ow]`).
+pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threads: usize) {
+    let (chw, ohw) = (p.cin * p.h * p.w, p.oh * p.ow);
+    let cog = p.cout / p.group;
+    let kg = p.k_per_group();
+    for b in 0..p.n {
+        let xb = &x[b * chw..(b + 1) * chw];
+        let yb = &mut y[b * p.cout * ohw..(b + 1) * p.cout * ohw];
+        if p.is_depthwise() {
+            depthwise(p, xb, yb, threads);
+            continue;
+        }
+        let col: &[f32] = if p.is_pointwise() {
+            xb
+        } else {
+            im2col(p, xb, scratch, threads);
+            &scratch[..p.cin * p.kh * p.kw * ohw]
+        };
+        for g in 0..p.group {
+            gemm_rm(
+                cog,
+                ohw,
+                kg,
+                &mut yb[g * cog * ohw..(g + 1) * cog * ohw],
+                ohw,
+                &p.weight[g * cog * kg..(g + 1) * cog * kg],
+                kg,
+                &col[g * kg * ohw..(g + 1) * kg * ohw],
+                ohw,
+                threads,
+            );
+        }
+        bias_act_rows(p, yb, threads);
+    }
+}
+
+/// Max pooling with `-inf` padding (NCHW, `planes` = n * c).
+pub fn maxpool(
+    p: &PoolParams,
+    x: &[f32],
+    in_hw: (usize, usize),
+    y: &mut [f32],
+    out_hw: (usize, usize),
+    threads: usize,
+) {
+    let ((h, w), (oh, ow)) = (in_hw, out_hw);
+    let work = |(c, out): (usize, &mut [f32])| {
+        let plane = &x[c * h * w..(c + 1) * h * w];
+        for oy in 0..oh {
+            let y0 = (oy * p.sh) as isize - p.ph as isize;
+            let (ya, yb) = (
+                y0.max(0) as usize,
+                ((y0 + p.kh as isize).min(h as isize)).max(0) as usize,
+            );
+            for ox in 0..ow {
+                let x0 = (ox * p.sw) as isize - p.pw as isize;
+                let (xa, xb) = (
+                    x0.max(0) as usize,
+                    ((x0 + p.kw as isize).min(w as isize)).max(0) as usize,
+                );
+                let mut m = f32::NEG_INFINITY;
+                for iy in ya..yb {
+                    for &v in &plane[iy * w + xa..iy * w + xb] {
+                        m = m.max(v);
+                    }
+                }
+                out[oy * ow + ox] = m;
+            }
+        }
+    };
+    if threads > 1 {
+        y.par_chunks_mut(oh * ow).enumerate().for_each(work);
+    } else {
+        y.chunks_mut(oh * ow).enumerate().for_each(work);
+    }
+}
+
+/// Nearest resize of the last two axes with precomputed source rows and columns.
+pub fn resize_nearest(x: &[f32], in_hw: (usize, usize), y: &mut [f32], rows: &[u32], cols: &[u32]) {
+    let (h, w) = in_hw;
+    let (oh, ow) = (rows.len(), cols.len());
+    for (c, out) in y.chunks_mut(oh * ow).enumerate() {
+        let plane = &x[c * h * w..(c + 1) * h * w];
+        for (oy, &sy) in rows.iter().enumerate() {
+            let src = &plane[sy as usize * w..(sy as usize + 1) * w];
+            for (o, &sx) in out[oy * ow..(oy + 1) * ow].iter_mut().zip(cols) {
+                *o = src[sx as usize];
+            }
+        }
+    }
+}
+
+/// Copies one input of a concatenation along `axis` into `y` (of `out_shape`), starting at
+/// `offset` along the axis.
+pub fn concat_part(
+    x: &[f32],
+    shape: &[usize],
+    axis: usize,
+    out_shape: &[usize],
+    offset: usize,
+    y: &mut [f32],
+) {
+    let outer: usize = shape[..axis].iter().product();
+    let inner: usize = shape[axis + 1..].iter().product();
+    let chunk = shape[axis] * inner;
+    let total = out_shape[axis] * inner;
+    for o in 0..outer {
+        let dst = o * total + offset * inner;
+        y[dst..dst + chunk].copy_from_slice(&x[o * chunk..(o + 1) * chunk]);
+    }
+}
+
+/// Copies `k` entries of axis `axis` starting at `offset` out of `x` (of `shape`) into `y`.
+pub fn split_part(x: &[f32], shape: &[usize], axis: usize, offset: usize, k: usize, y: &mut [f32]) {
+    let outer: usize = shape[..axis].iter().product();
+    let inner: usize = shape[axis + 1..].iter().product();
+    let total = shape[axis] * inner;
+    let chunk = k * inner;
+    for o in 0..outer {
+        let src = o * total + offset * inner;
+        y[o * chunk..(o + 1) * chunk].copy_from_slice(&x[src..src + chunk]);
+    }
+}
+
+/// Highest rank [`transpose`] handles (the planner checks it).
+pub const MAX_RANK: usize = 8;
+
+/// General transpose: output axis `d` is input axis `perm[d]`. The innermost output axis runs
+/// in a tight strided loop.
+pub fn transpose(x: &[f32], shape: &[usize], perm: &[usize], y: &mut [f32]) {
+    let rank = shape.len();
+    if rank == 0 || rank > MAX_RANK {
+        y.copy_from_slice(x);
+        return;
+    }
+    let mut st = [0usize; MAX_RANK];
+    let mut acc = 1;
+    for d in (0..rank).rev() {
+        st[d] = acc;
+        acc *= shape[d];
+    }
+    let mut out = [0usize; MAX_RANK];
+    let mut ost = [0usize; MAX_RANK];
+    for d in 0..rank {
+        out[d] = shape[perm[d]];
+        ost[d] = st[perm[d]];
+    }
+    let inner = out[rank - 1];
+    let inner_stride = ost[rank - 1];
+    if inner == 0 {
+        return;
+    }
+    let mut coord = [0usize; MAX_RANK];
+    let mut base = 0usize;
+    for row in y.chunks_mut(inner) {
+        for (i, o) in row.iter_mut().enumerate() {
+            *o = x[base + i * inner_stride];
+        }
+        for d in (0..rank - 1).rev() {
+            coord[d] += 1;
+            base += ost[d];
+            if coord[d] < out[d] {
+                break;
+            }
+            base -= coord[d] * ost[d];
+            coord[d] = 0;
+        }
+    }
+}
+
+/// Elementwise binary op.
+pub fn binary(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f32]) {
+    match bcast {
+        Bcast::Same => match kind {
+            BinKind::Add => y
+                .iter_mut()
+                .zip(a.iter().zip(b))
+                .for_each(|(o, (x, z))| *o = x + z),
+            BinKind::Mul => y
+                .iter_mut()
+                .zip(a.iter().zip(b))
+                .for_each(|(o, (x, z))| *o = x * z),
+            _ => y
+                .iter_mut()
+                .zip(a.iter().zip(b))
+                .for_each(|(o, (x, z))| *o = kind.apply(*x, *z)),
+        },
+        Bcast::ScalarA => y
+            .iter_mut()
+            .zip(b)
+            .for_each(|(o, z)| *o = kind.apply(a[0], *z)),
+        Bcast::ScalarB => {
+            let s = b[0];
+            match kind {
+                BinKind::Mul => y.iter_mut().zip(a).for_each(|(o, x)| *o = x * s),
+                BinKind::Add => y.iter_mut().zip(a).for_each(|(o, x)| *o = x + s),
+                BinKind::Pow if s == 2.0 => y.iter_mut().zip(a).for_each(|(o, x)| *o = x * x),
+                _ => y
+                    .iter_mut()
+                    .zip(a)
+                    .for_each(|(o, x)| *o = kind.apply(*x, s)),
+            }
+        }
+        Bcast::Index(ia, ib) => {
+            for ((o, &i), &j) in y.iter_mut().zip(ia).zip(ib) {
+                *o = kind.apply(a[i as usize], b[j as usize]);
+            }
+        }
+    }
+}
+
+/// Standalone activation (one not fused into a convolution).
+pub fn activation(act: Act, x: &[f32], y: &mut [f32]) {
+    y.copy_from_slice(x);
+    bias_act(y, 0.0, act);
+}
+
+/// `y[i] = x[index[i]]`.
+pub fn gather(x: &[f32], index: &[u32], y: &mut [f32]) {
+    for (o, &i) in y.iter_mut().zip(index) {
+        *o = x[i as usize];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Straightforward reference convolution.
+    fn naive(p: &ConvParams, x: &[f32]) -> Vec<f32> {
+        let mut y = vec![0.0; p.n * p.cout * p.oh * p.ow];
+        let cig = p.cin / p.group;
+        let cog = p.cout / p.group;
+        for b in 0..p.n {
+            for co in 0..p.cout {
+                let g = co / cog;
+                for oy in 0..p.oh {
+                    for ox in 0..p.ow {
+                        let mut s = p.bias[co];
+                        for ci in 0..cig {
+                            for ky in 0..p.kh {
+                                for kx in 0..p.kw {
+                                    let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
+                                    let ix = (ox * p.sw + kx * p.dw) as isize - p.pw as isize;
+                                    if iy < 0 || ix < 0 || iy >= p.h as isize || ix >= p.w as isize
+                                    {
+                                        continue;
+                                    }
+                                    let c = g * cig + ci;
+                                    let xv = x
+                                        [((b * p.cin + c) * p.h + iy as usize) * p.w + ix as usize];
+                                    let wv = p.weight[((co * cig + ci) * p.kh + ky) * p.kw + kx];
+                                    s += xv * wv;
+                                }
+                            }
+                        }
+                        let v = match p.act {
+                            Act::None => s,
+                            Act::Relu => s.max(0.0),
+                            Act::Sigmoid => 1.0 / (1.0 + (-s).exp()),
+                            Act::Silu => s / (1.0 + (-s).exp()),
+                        };
+                        y[((b * p.cout + co) * p.oh + oy) * p.ow + ox] = v;
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn params(
+        cin: usize,
+        cout: usize,
+        hw: (usize, usize),
+        k: usize,
+        s: usize,
+        pad: usize,
+        d: usize,
+        group: usize,
+        act: Act,
+    ) -> ConvParams {
+        let (h, w) = hw;
+        let eff = d * (k - 1) + 1;
+        let oh = (h + 2 * pad - eff) / s + 1;
+        let ow = (w + 2 * pad - eff) / s + 1;
+        let nw = cout * cin / group * k * k;
+        ConvParams {
+            n: 2,
+            cin,
+            h,
+            w,
+            cout,
+            oh,
+            ow,
+            kh: k,
+            kw: k,
+            sh: s,
+            sw: s,
+            ph: pad,
+            pw: pad,
+            dh: d,
+            dw: d,
+            group,
+            weight: (0..nw)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 97.0)
+                .collect(),
+            bias: (0..cout).map(|i| i as f32 * 0.1 - 0.3).collect(),
+            act,
+        }
+    }
+
+    #[test]
+    fn conv_matches_naive() {
+        let cases = [
+            params(3, 8, (9, 11), 3, 1, 1, 1, 1, Act::Silu),
+            params(4, 6, (10, 7), 3, 2, 1, 1, 1, Act::None),
+            params(3, 5, (13, 13), 6, 2, 2, 1, 1, Act::Relu),
+            params(8, 16, (5, 6), 1, 1, 0, 1, 1, Act::Sigmoid),
+            params(6, 6, (8, 9), 3, 1, 1, 1, 6, Act::Silu),
+            params(6, 6, (8, 9), 5, 2, 2, 1, 6, Act::None),
+            params(8, 4, (7, 7), 3, 1, 2, 2, 2, Act::Relu),
+        ];
+        for p in cases {
+            let x: Vec<f32> = (0..p.n * p.cin * p.h * p.w)
+                .map(|i| ((i * 7919 % 256) as f32) / 255.0 - 0.4)
+                .collect();
+            let want = naive(&p, &x);
+            for threads in [1, 2] {
+                let mut y = vec![f32::NAN; want.len()];
+                let mut scratch = vec![0.0; p.scratch_len()];
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| conv(&p, &x, &mut y, &mut scratch, threads));
+                let err = y
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f32::max);
+                assert!(err < 1e-4, "{p:?}: max error {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn maxpool_pads_with_neg_inf() {
+        let p = PoolParams {
+            kh: 3,
+            kw: 3,
+            sh: 1,
+            sw: 1,
+            ph: 1,
+            pw: 1,
+        };
+        let x: Vec<f32> = vec![-5.0, -1.0, -3.0, -4.0];
+        let mut y = vec![0.0; 4];
+        maxpool(&p, &x, (2, 2), &mut y, (2, 2), 1);
+        assert_eq!(y, vec![-1.0; 4]);
+    }
+
+    #[test]
+    fn transpose_matches_index_map() {
+        let shape = [2, 3, 4, 5];
+        let perm = [0, 2, 3, 1];
+        let x: Vec<f32> = (0..120).map(|i| i as f32).collect();
+        let mut y = vec![0.0; 120];
+        transpose(&x, &shape, &perm, &mut y);
+        let (_, idx) = crate::detector::plan::transpose_index(&shape, &perm);
+        let want: Vec<f32> = idx.iter().map(|&i| x[i]).collect();
+        assert_eq!(y, want);
+    }
+}
