@@ -38,6 +38,12 @@ enum Command {
     Info(cli::info::Args),
     /// Evaluate an estimated trajectory against ground truth (ATE, rotation error, RPE).
     Eval(cli::eval::Args),
+    /// Detect objects in images with a YOLOv5 ONNX model (CPU engine).
+    Detect(cli::detect::Args),
+    /// Time the detector's inference (median and p95 latency).
+    DetectBench(cli::detect::BenchArgs),
+    /// What the planner makes of an ONNX model: layers, output shapes, parameter count.
+    ModelInfo(cli::detect::InfoArgs),
 }
 
 fn main() -> ExitCode {
@@ -51,6 +57,9 @@ fn main() -> ExitCode {
                 Command::Demo(a) => cli::demo::run(&ctx, a),
                 Command::Info(a) => cli::info::run(&ctx, a),
                 Command::Eval(a) => cli::eval::run(&ctx, a),
+                Command::Detect(a) => cli::detect::run(&ctx, a),
+                Command::DetectBench(a) => cli::detect::bench(&ctx, a),
+                Command::ModelInfo(a) => cli::detect::info(&ctx, a),
             }
         });
     match result {

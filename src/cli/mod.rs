@@ -1,6 +1,7 @@
 //! Subcommands and what they share: the loaded config and logging.
 
 pub mod demo;
+pub mod detect;
 pub mod eval;
 pub mod info;
 

@@ -36,7 +36,8 @@ pub fn exp_fast(x: f32) -> f32 {
     // Adding then subtracting 1.5 * 2^23 rounds to the nearest integer without a libm call.
     const ROUND: f32 = 12_582_912.0;
     let x = x.clamp(-87.0, 88.0);
-    let k = (x * LOG2E + ROUND) - ROUND;
+    let t = x * LOG2E + ROUND;
+    let k = t - ROUND;
     let r = x - k * LN2_HI - k * LN2_LO;
     // Taylor/minimax polynomial of e^r on |r| <= ln2/2.
     let p = 1.0
@@ -44,7 +45,10 @@ pub fn exp_fast(x: f32) -> f32 {
             + r * (0.5
                 + r * (0.166_666_67
                     + r * (0.041_666_668 + r * (0.008_333_452 + r * 0.001_388_89)))));
-    let scale = f32::from_bits(((k as i32 + 127) as u32) << 23);
+    // t's low mantissa bits hold k exactly (|k| < 2^22): 2^k from integer ops only, which keeps
+    // the loop vectorisable (a float-to-int `as` cast is saturating and blocks it).
+    let kbits = t.to_bits().wrapping_sub(ROUND.to_bits());
+    let scale = f32::from_bits(kbits.wrapping_add(127) << 23);
     p * scale
 }
 

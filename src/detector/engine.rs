@@ -51,7 +51,7 @@ impl Engine {
             .build()
             .map_err(|e| DetectorError::Model(format!("cannot start {threads} threads: {e}")))?;
         let buffers = plan.buffer_lens.iter().map(|&n| vec![0.0; n]).collect();
-        let scratch = vec![0.0; plan.scratch_len];
+        let scratch = vec![0.0; plan.scratch_len * threads];
         Ok(Engine {
             plan,
             buffers,
@@ -95,6 +95,27 @@ impl Engine {
             Slot::Const => v.init.as_deref().unwrap_or(&[]),
             Slot::Unused => &[],
         }
+    }
+
+    /// Runs every step and adds each step's wall time (seconds) to `times[step]`.
+    pub fn run_timed(&mut self, times: &mut [f64]) {
+        let threads = self.threads;
+        let Engine {
+            plan,
+            buffers,
+            scratch,
+            pool,
+            ..
+        } = self;
+        pool.install(|| {
+            for (i, step) in plan.steps.iter().enumerate() {
+                let t = std::time::Instant::now();
+                run_step(plan, step, buffers, scratch, threads);
+                if let Some(slot) = times.get_mut(i) {
+                    *slot += t.elapsed().as_secs_f64();
+                }
+            }
+        });
     }
 
     /// Runs every step on the current input.

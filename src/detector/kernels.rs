@@ -12,56 +12,46 @@ use rayon::prelude::*;
 use super::activation::{Act, bias_act};
 use super::plan::{Bcast, BinKind, ConvParams, PoolParams};
 
-/// Rows per rayon task in the light passes (im2col rows, output rows): enough work per task to
-/// hide scheduling, few enough tasks to balance two to a few cores.
-fn rows_per_task(rows: usize, row_len: usize, threads: usize) -> usize {
-    if threads <= 1 {
-        return rows.max(1);
-    }
-    let min_rows = (16_384 / row_len.max(1)).max(1);
-    rows.div_ceil(threads * 4).max(min_rows).max(1)
-}
-
 /// `dst[m, n] = lhs[m, k] x rhs[k, n]`, all row-major with the given row strides.
+///
+/// # Safety
+/// `dst` must be valid for writes at `i * dst_rs + j` (`i < m`, `j < n`), `lhs` for reads at
+/// `i * lhs_rs + l` and `rhs` at `l * rhs_rs + j` (`l < k`), and `dst` must not overlap either.
 #[allow(clippy::too_many_arguments)]
-fn gemm_rm(
+unsafe fn gemm_rm(
     m: usize,
     n: usize,
     k: usize,
-    dst: &mut [f32],
+    dst: *mut f32,
     dst_rs: usize,
-    lhs: &[f32],
+    lhs: *const f32,
     lhs_rs: usize,
-    rhs: &[f32],
+    rhs: *const f32,
     rhs_rs: usize,
     threads: usize,
 ) {
     if m == 0 || n == 0 {
         return;
     }
-    assert!(dst.len() >= (m - 1) * dst_rs + n);
-    assert!(k == 0 || lhs.len() >= (m - 1) * lhs_rs + k);
-    assert!(k == 0 || rhs.len() >= (k - 1) * rhs_rs + n);
     let par = if threads > 1 {
         gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None
     };
-    // SAFETY: the asserts above keep every access of the strided views inside the slices;
-    // dst does not alias lhs or rhs (distinct borrows).
+    // SAFETY: forwarded to the caller.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             dst_rs as isize,
             false,
-            lhs.as_ptr(),
+            lhs,
             1,
             lhs_rs as isize,
-            rhs.as_ptr(),
+            rhs,
             1,
             rhs_rs as isize,
             0.0,
@@ -74,64 +64,120 @@ fn gemm_rm(
     }
 }
 
-/// im2col of one image: row `(c * kh + ky) * kw + kx`, column `oy * ow + ox`.
-fn im2col(p: &ConvParams, x: &[f32], col: &mut [f32], threads: usize) {
-    let (ohw, kk) = (p.oh * p.ow, p.kh * p.kw);
-    let rows = p.cin * kk;
-    let col = &mut col[..rows * ohw];
-    let chunk = rows_per_task(rows, ohw, threads);
-    let work = |(ci, block): (usize, &mut [f32])| {
-        for (r, row) in block.chunks_mut(ohw).enumerate() {
-            let r = ci * chunk + r;
-            let (c, ky, kx) = (r / kk, (r % kk) / p.kw, r % p.kw);
-            let plane = &x[c * p.h * p.w..(c + 1) * p.h * p.w];
-            for oy in 0..p.oh {
-                let out = &mut row[oy * p.ow..(oy + 1) * p.ow];
-                let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
-                if iy < 0 || iy >= p.h as isize {
-                    out.fill(0.0);
-                    continue;
-                }
-                let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
-                let x0 = kx * p.dw;
-                // Output columns whose input column lies inside the image.
-                let lo = p.pw.saturating_sub(x0).div_ceil(p.sw).min(p.ow);
-                let hi = ((p.w + p.pw).saturating_sub(x0))
-                    .div_ceil(p.sw)
-                    .clamp(lo, p.ow);
-                out[..lo].fill(0.0);
-                out[hi..].fill(0.0);
-                if p.sw == 1 {
-                    let s0 = lo + x0 - p.pw;
-                    out[lo..hi].copy_from_slice(&src[s0..s0 + hi - lo]);
-                } else {
-                    for (ox, o) in out[lo..hi].iter_mut().enumerate() {
-                        *o = src[(lo + ox) * p.sw + x0 - p.pw];
-                    }
-                }
+/// im2col of output columns `j0..j0 + nb` of one image into `col` (`[cin * kh * kw, nb]`):
+/// row `(c * kh + ky) * kw + kx`, column `j - j0` for output pixel `j = oy * ow + ox`.
+pub fn im2col_tile(p: &ConvParams, x: &[f32], j0: usize, nb: usize, col: &mut [f32]) {
+    let kk = p.kh * p.kw;
+    let j1 = j0 + nb;
+    for (r, row) in col.chunks_mut(nb).take(p.cin * kk).enumerate() {
+        let (c, ky, kx) = (r / kk, (r % kk) / p.kw, r % p.kw);
+        let plane = &x[c * p.h * p.w..(c + 1) * p.h * p.w];
+        let x0 = kx * p.dw;
+        // Output columns whose input column lies inside the image.
+        let lo = p.pw.saturating_sub(x0).div_ceil(p.sw).min(p.ow);
+        let hi = ((p.w + p.pw).saturating_sub(x0))
+            .div_ceil(p.sw)
+            .clamp(lo, p.ow);
+        let mut j = j0;
+        while j < j1 {
+            let (oy, ox0) = (j / p.ow, j % p.ow);
+            let ox1 = (ox0 + (j1 - j)).min(p.ow);
+            let out = &mut row[j - j0..j - j0 + (ox1 - ox0)];
+            j += ox1 - ox0;
+            let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
+            if iy < 0 || iy >= p.h as isize {
+                out.fill(0.0);
+                continue;
+            }
+            let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
+            let (a, b) = (lo.clamp(ox0, ox1), hi.clamp(ox0, ox1));
+            out[..a - ox0].fill(0.0);
+            out[b - ox0..].fill(0.0);
+            let seg = &mut out[a - ox0..b - ox0];
+            if p.sw == 1 {
+                let s0 = a + x0 - p.pw;
+                seg.copy_from_slice(&src[s0..s0 + (b - a)]);
+            } else if a < b {
+                let start = a * p.sw + x0 - p.pw;
+                strided_copy(&src[start..], p.sw, seg);
             }
         }
-    };
-    if threads > 1 {
-        col.par_chunks_mut(chunk * ohw).enumerate().for_each(work);
-    } else {
-        col.chunks_mut(chunk * ohw).enumerate().for_each(work);
     }
 }
 
-/// Bias + activation over the `[cout, ohw]` output of one image.
-fn bias_act_rows(p: &ConvParams, y: &mut [f32], threads: usize) {
-    let ohw = p.oh * p.ow;
-    let chunk = rows_per_task(p.cout, ohw, threads);
-    let work = |(ci, block): (usize, &mut [f32])| {
-        for (r, row) in block.chunks_mut(ohw).enumerate() {
-            bias_act(row, p.bias[ci * chunk + r], p.act);
+/// `dst[i] = src[i * stride]`; stride 2 (every downsampling convolution) as a vectorisable
+/// de-interleave.
+fn strided_copy(src: &[f32], stride: usize, dst: &mut [f32]) {
+    if stride == 2 {
+        let pairs = (src.len() / 2).min(dst.len());
+        for (o, pair) in dst[..pairs].iter_mut().zip(src.chunks_exact(2)) {
+            *o = pair[0];
         }
-    };
-    if threads > 1 {
-        y.par_chunks_mut(chunk * ohw).enumerate().for_each(work);
+        for (i, o) in dst[pairs..].iter_mut().enumerate() {
+            *o = src[(pairs + i) * 2];
+        }
     } else {
-        y.chunks_mut(chunk * ohw).enumerate().for_each(work);
+        for (o, v) in dst.iter_mut().zip(src.iter().step_by(stride)) {
+            *o = *v;
+        }
+    }
+}
+
+/// A raw output pointer shared by tasks that write disjoint columns.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: tasks write disjoint elements (distinct column tiles); see `conv_tile`.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+/// One column tile of a (non-depthwise) convolution of one image: im2col (unless pointwise),
+/// one GEMM per group into the output columns, then bias + activation while the tile is hot.
+///
+/// # Safety
+/// `y` must point to the image's `[cout, oh * ow]` output, and no other thread may touch
+/// columns `j0..j0 + nb` of it meanwhile.
+unsafe fn conv_tile(
+    p: &ConvParams,
+    x: &[f32],
+    y: OutPtr,
+    j0: usize,
+    nb: usize,
+    col: &mut [f32],
+    gemm_threads: usize,
+) {
+    let ohw = p.oh * p.ow;
+    let (cog, kg) = (p.cout / p.group, p.k_per_group());
+    let pointwise = p.is_pointwise();
+    if !pointwise {
+        im2col_tile(p, x, j0, nb, col);
+    }
+    for g in 0..p.group {
+        let (rhs, rhs_rs) = if pointwise {
+            (x[g * kg * ohw + j0..].as_ptr(), ohw)
+        } else {
+            (col[g * kg * nb..].as_ptr(), nb)
+        };
+        // SAFETY: rows g*cog.. of the output tile, weights of group g, and rhs rows of group g
+        // are inside their buffers (shapes checked by the planner).
+        unsafe {
+            gemm_rm(
+                cog,
+                nb,
+                kg,
+                y.0.add(g * cog * ohw + j0),
+                ohw,
+                p.weight[g * cog * kg..].as_ptr(),
+                kg,
+                rhs,
+                rhs_rs,
+                gemm_threads,
+            );
+        }
+    }
+    for co in 0..p.cout {
+        // SAFETY: this tile's part of output row `co`, written only by this task.
+        let row = unsafe { std::slice::from_raw_parts_mut(y.0.add(co * ohw + j0), nb) };
+        bias_act(row, p.bias[co], p.act);
     }
 }
 
@@ -172,11 +218,19 @@ fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
     }
 }
 
-/// Convolution of `x` (`[n, cin, h, w]`) into `y` (`[n, cout, oh, ow]`).
+/// Convolution of `x` (`[n, cin, h, w]`) into `y` (`[n, cout, oh, ow]`). `scratch` holds
+/// `threads` im2col tiles of [`ConvParams::scratch_len`] floats.
+///
+/// Output columns are processed in tiles small enough that the im2col block and the output tile
+/// stay in L2; with enough tiles each thread takes every `threads`-th tile (GEMM single-threaded
+/// inside), otherwise the tiles run in turn with the GEMM itself parallel.
 pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threads: usize) {
     let (chw, ohw) = (p.cin * p.h * p.w, p.oh * p.ow);
-    let cog = p.cout / p.group;
-    let kg = p.k_per_group();
+    assert!(x.len() >= p.n * chw && y.len() >= p.n * p.cout * ohw);
+    let nb = p.tile_cols();
+    let tiles = ohw.div_ceil(nb);
+    let per = p.scratch_len();
+    assert!(scratch.len() >= per * threads.max(1));
     for b in 0..p.n {
         let xb = &x[b * chw..(b + 1) * chw];
         let yb = &mut y[b * p.cout * ohw..(b + 1) * p.cout * ohw];
@@ -184,27 +238,40 @@ pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threa
             depthwise(p, xb, yb, threads);
             continue;
         }
-        let col: &[f32] = if p.is_pointwise() {
-            xb
+        let out = OutPtr(yb.as_mut_ptr());
+        if threads > 1 && tiles >= 2 * threads {
+            let work = |w: usize, col: &mut [f32]| {
+                for t in (w..tiles).step_by(threads) {
+                    let j0 = t * nb;
+                    // SAFETY: tile t is processed by worker t % threads only.
+                    unsafe { conv_tile(p, xb, out, j0, nb.min(ohw - j0), col, 1) };
+                }
+            };
+            if per == 0 {
+                (0..threads).into_par_iter().for_each(|w| work(w, &mut []));
+            } else {
+                scratch[..per * threads]
+                    .par_chunks_mut(per)
+                    .enumerate()
+                    .for_each(|(w, col)| work(w, col));
+            }
         } else {
-            im2col(p, xb, scratch, threads);
-            &scratch[..p.cin * p.kh * p.kw * ohw]
-        };
-        for g in 0..p.group {
-            gemm_rm(
-                cog,
-                ohw,
-                kg,
-                &mut yb[g * cog * ohw..(g + 1) * cog * ohw],
-                ohw,
-                &p.weight[g * cog * kg..(g + 1) * cog * kg],
-                kg,
-                &col[g * kg * ohw..(g + 1) * kg * ohw],
-                ohw,
-                threads,
-            );
+            for t in 0..tiles {
+                let j0 = t * nb;
+                // SAFETY: tiles run one after another on this thread.
+                unsafe {
+                    conv_tile(
+                        p,
+                        xb,
+                        out,
+                        j0,
+                        nb.min(ohw - j0),
+                        &mut scratch[..per],
+                        threads,
+                    )
+                };
+            }
         }
-        bias_act_rows(p, yb, threads);
     }
 }
 
@@ -502,7 +569,7 @@ mod tests {
             let want = naive(&p, &x);
             for threads in [1, 2] {
                 let mut y = vec![f32::NAN; want.len()];
-                let mut scratch = vec![0.0; p.scratch_len()];
+                let mut scratch = vec![0.0; p.scratch_len() * threads];
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()

@@ -102,12 +102,20 @@ impl ConvParams {
         self.group > 1 && self.group == self.cin && self.cout == self.cin
     }
 
-    /// Scratch floats the im2col matrix needs (0 when not used).
+    /// Output columns per tile: the im2col block (`cin * kh * kw` rows) stays near 512 KiB so
+    /// it and the output tile live in L2 while the GEMM reads them.
+    pub fn tile_cols(&self) -> usize {
+        let k = (self.cin * self.kh * self.kw).max(1);
+        let ohw = (self.oh * self.ow).max(1);
+        (131_072 / k).clamp(256, 4096).min(ohw)
+    }
+
+    /// Scratch floats one thread's im2col tile needs (0 when not used).
     pub fn scratch_len(&self) -> usize {
         if self.is_pointwise() || self.is_depthwise() {
             0
         } else {
-            self.cin * self.kh * self.kw * self.oh * self.ow
+            self.cin * self.kh * self.kw * self.tile_cols()
         }
     }
 }
@@ -258,7 +266,7 @@ pub struct Plan {
     pub slots: Vec<Slot>,
     /// Length of every engine buffer.
     pub buffer_lens: Vec<usize>,
-    /// Length of the shared im2col scratch buffer.
+    /// Length of one thread's im2col scratch buffer.
     pub scratch_len: usize,
     pub stats: PlanStats,
 }

@@ -1,0 +1,364 @@
+//! `rpeod detect`, `rpeod detect-bench` and `rpeod model-info`: the YOLOv5 detector on images,
+//! its latency, and what the planner made of a model.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context as _;
+use rpeod::detector::plan::Op;
+use rpeod::detector::yolo::{draw_detections, load_image};
+use rpeod::detector::{Detector, DetectorError, DetectorOptions, Engine, PlanOptions};
+
+use super::{Context, print_json};
+
+/// Where inference runs.
+#[derive(Clone, Copy, Debug, PartialEq, clap::ValueEnum)]
+pub enum Backend {
+    Cpu,
+    /// Not implemented yet: refused with an error, never a silent fallback to the CPU.
+    Gpu,
+}
+
+fn check_backend(b: Backend) -> anyhow::Result<()> {
+    match b {
+        Backend::Cpu => Ok(()),
+        Backend::Gpu => Err(DetectorError::BackendNotImplemented("gpu".into()).into()),
+    }
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// ONNX model (a YOLOv5 export: input 1x3xSxS, output [1, n, 5 + classes]).
+    #[arg(long, value_name = "FILE")]
+    pub model: PathBuf,
+    /// Minimum confidence (objectness x class score).
+    #[arg(long, default_value_t = 0.25)]
+    pub conf: f32,
+    /// NMS IoU threshold.
+    #[arg(long, default_value_t = 0.45)]
+    pub iou: f32,
+    /// Most detections kept per image.
+    #[arg(long, default_value_t = 300)]
+    pub max_det: usize,
+    /// Network input size (square letterbox).
+    #[arg(long, default_value_t = 640)]
+    pub size: usize,
+    /// Worker threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
+    pub backend: Backend,
+    /// Print one JSON object per image: {"image": path, "detections": [[x1,y1,x2,y2,score,class], ...]}.
+    #[arg(long)]
+    pub json: bool,
+    /// Write annotated copies (PNG) of the images to this folder.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Images, or folders of .jpg/.jpeg/.png images (sorted by name).
+    #[arg(required = true, value_name = "IMAGE_OR_DIR")]
+    pub inputs: Vec<PathBuf>,
+}
+
+fn is_image(p: &Path) -> bool {
+    p.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png"))
+}
+
+/// Expands folders into their image files.
+fn collect_images(inputs: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in inputs {
+        if p.is_dir() {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("cannot list {}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.is_file() && is_image(f))
+                .collect();
+            files.sort();
+            anyhow::ensure!(
+                !files.is_empty(),
+                "{}: no .jpg/.jpeg/.png images",
+                p.display()
+            );
+            out.extend(files);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    Ok(out)
+}
+
+/// Class names from `coco.names` beside the model, if present.
+fn class_names(model: &Path) -> Vec<String> {
+    let names = model.with_file_name("coco.names");
+    std::fs::read_to_string(names)
+        .map(|s| s.lines().map(|l| l.trim().to_string()).collect())
+        .unwrap_or_default()
+}
+
+fn check_options(conf: f32, iou: f32, size: usize) -> anyhow::Result<()> {
+    anyhow::ensure!((0.0..=1.0).contains(&conf), "--conf must be within [0, 1]");
+    anyhow::ensure!((0.0..=1.0).contains(&iou), "--iou must be within [0, 1]");
+    anyhow::ensure!(
+        size >= 32 && size % 32 == 0,
+        "--size must be a positive multiple of 32"
+    );
+    Ok(())
+}
+
+pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
+    check_backend(args.backend)?;
+    check_options(args.conf, args.iou, args.size)?;
+    let images = collect_images(&args.inputs)?;
+    let opts = DetectorOptions {
+        conf: args.conf,
+        iou: args.iou,
+        max_det: args.max_det,
+        size: args.size,
+        threads: args.threads,
+    };
+    let mut det = Detector::from_file(&args.model, opts)
+        .with_context(|| format!("cannot load the model {}", args.model.display()))?;
+    let names = class_names(&args.model);
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    for path in images {
+        let mut img = load_image(&path)?;
+        let t = Instant::now();
+        let dets = det.detect(&img);
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        if args.json {
+            let rows: Vec<[f64; 6]> = dets
+                .iter()
+                .map(|d| {
+                    [
+                        d.x1 as f64,
+                        d.y1 as f64,
+                        d.x2 as f64,
+                        d.y2 as f64,
+                        d.score as f64,
+                        d.class as f64,
+                    ]
+                })
+                .collect();
+            print_json(
+                &serde_json::json!({"image": path.display().to_string(), "detections": rows}),
+            )?;
+        } else {
+            println!("{}: {} detections ({ms:.1} ms)", path.display(), dets.len());
+            for d in &dets {
+                let name = names.get(d.class).map_or("?", String::as_str);
+                println!(
+                    "  {name:>14} ({:>2}) {:.3}  [{:.1}, {:.1}, {:.1}, {:.1}]",
+                    d.class, d.score, d.x1, d.y1, d.x2, d.y2
+                );
+            }
+        }
+        if let Some(dir) = &args.out {
+            draw_detections(&mut img, &dets);
+            let stem = path
+                .file_stem()
+                .map_or("image".into(), |s| s.to_string_lossy().into_owned());
+            let file = dir.join(format!("{stem}.png"));
+            img.save(&file)
+                .with_context(|| format!("cannot write {}", file.display()))?;
+        }
+    }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    #[arg(long, value_name = "FILE")]
+    pub model: PathBuf,
+    /// Input size (the model must support it).
+    #[arg(long, default_value_t = 640)]
+    pub size: usize,
+    /// Worker threads (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Timed runs (after 3 warm-up runs).
+    #[arg(long, default_value_t = 30)]
+    pub iters: usize,
+    #[arg(long, value_enum, default_value_t = Backend::Cpu)]
+    pub backend: Backend,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    /// Also print the 15 slowest steps (mean ms) on stderr.
+    #[arg(long)]
+    pub profile: bool,
+}
+
+pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
+    check_backend(args.backend)?;
+    anyhow::ensure!(args.iters > 0, "--iters must be positive");
+    anyhow::ensure!(args.size > 0, "--size must be positive");
+    let opts = PlanOptions {
+        input_hw: Some((args.size, args.size)),
+    };
+    let mut e = Engine::from_file(&args.model, &opts, args.threads)
+        .with_context(|| format!("cannot load the model {}", args.model.display()))?;
+    for (i, x) in e.input_mut().iter_mut().enumerate() {
+        *x = ((i as u64 * 7919) % 256) as f32 / 255.0;
+    }
+    for _ in 0..3 {
+        e.run();
+    }
+    let mut ms: Vec<f64> = (0..args.iters)
+        .map(|_| {
+            let t = Instant::now();
+            e.run();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    if args.profile {
+        let mut times = vec![0.0; e.plan().steps.len()];
+        for _ in 0..args.iters {
+            e.run_timed(&mut times);
+        }
+        let mut order: Vec<usize> = (0..times.len()).collect();
+        order.sort_by(|&a, &b| times[b].total_cmp(&times[a]));
+        let total: f64 = times.iter().sum();
+        for &i in order.iter().take(15) {
+            let s = &e.plan().steps[i];
+            let detail = match &s.op {
+                Op::Conv(c) => format!(
+                    "k{}x{} s{} {}->{} {}x{}",
+                    c.kh, c.kw, c.sh, c.cin, c.cout, c.oh, c.ow
+                ),
+                _ => String::new(),
+            };
+            eprintln!(
+                "{:>7.3} ms {:>5.1}%  {:<10} {:<28} {}",
+                times[i] * 1e3 / args.iters as f64,
+                100.0 * times[i] / total,
+                s.op.kind(),
+                detail,
+                s.name
+            );
+        }
+    }
+    let pick = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
+    let (median, p95, min) = (pick(0.5), pick(0.95), ms[0]);
+    if args.json {
+        print_json(&serde_json::json!({
+            "model": args.model.display().to_string(),
+            "size": args.size,
+            "threads": e.threads(),
+            "iters": args.iters,
+            "backend": "cpu",
+            "ms_median": median,
+            "ms_p95": p95,
+            "ms_min": min,
+        }))
+    } else {
+        println!(
+            "{} at {}x{}, {} threads, {} runs: median {median:.2} ms, p95 {p95:.2} ms, min {min:.2} ms",
+            args.model.display(),
+            args.size,
+            args.size,
+            e.threads(),
+            args.iters
+        );
+        Ok(())
+    }
+}
+
+#[derive(clap::Args)]
+pub struct InfoArgs {
+    #[arg(long, value_name = "FILE")]
+    pub model: PathBuf,
+    /// Input size to plan for (default: the model's own).
+    #[arg(long)]
+    pub size: Option<usize>,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn info(_ctx: &Context, args: InfoArgs) -> anyhow::Result<()> {
+    let opts = PlanOptions {
+        input_hw: args.size.map(|s| (s, s)),
+    };
+    let e = Engine::from_file(&args.model, &opts, 1)
+        .with_context(|| format!("cannot load the model {}", args.model.display()))?;
+    let plan = e.plan();
+    let st = &plan.stats;
+    let shape = |id: usize| plan.values[id].shape.clone();
+    let layers: Vec<serde_json::Value> = plan
+        .steps
+        .iter()
+        .map(|s| {
+            let detail = match &s.op {
+                Op::Conv(c) => format!(
+                    "k{}x{} s{} g{} {}->{}",
+                    c.kh, c.kw, c.sh, c.group, c.cin, c.cout
+                ),
+                _ => String::new(),
+            };
+            serde_json::json!({
+                "name": s.name,
+                "op": s.op.kind(),
+                "detail": detail,
+                "outputs": s.outputs.iter().map(|&o| shape(o)).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    let outputs: Vec<serde_json::Value> = plan
+        .outputs
+        .iter()
+        .map(|(n, id)| serde_json::json!({"name": n, "shape": shape(*id)}))
+        .collect();
+    if args.json {
+        return print_json(&serde_json::json!({
+            "model": args.model.display().to_string(),
+            "producer": st.producer,
+            "opset": st.opset,
+            "input": {"name": plan.input_name, "shape": plan.input_shape()},
+            "outputs": outputs,
+            "parameters": st.parameters,
+            "onnx_nodes": st.onnx_nodes,
+            "folded_nodes": st.folded_nodes,
+            "fused_activations": st.fused_activations,
+            "steps": plan.steps.len(),
+            "buffers": plan.buffer_lens.len(),
+            "activation_mib": plan.activation_floats() as f64 * 4.0 / (1 << 20) as f64,
+            "layers": layers,
+        }));
+    }
+    println!(
+        "{} ({}, opset {})",
+        args.model.display(),
+        st.producer,
+        st.opset
+    );
+    println!("input  {} {:?}", plan.input_name, plan.input_shape());
+    for (n, id) in &plan.outputs {
+        println!("output {n} {:?}", shape(*id));
+    }
+    println!(
+        "{} parameters; {} ONNX nodes -> {} steps ({} folded to constants, {} activations fused); \
+         {} buffers, {:.1} MiB of activations",
+        st.parameters,
+        st.onnx_nodes,
+        plan.steps.len(),
+        st.folded_nodes,
+        st.fused_activations,
+        plan.buffer_lens.len(),
+        plan.activation_floats() as f64 * 4.0 / (1 << 20) as f64
+    );
+    for (i, l) in layers.iter().enumerate() {
+        println!(
+            "{i:>4} {:<12} {:<24} {:<36} {}",
+            l["op"].as_str().unwrap_or(""),
+            l["detail"].as_str().unwrap_or(""),
+            l["name"].as_str().unwrap_or(""),
+            l["outputs"]
+        );
+    }
+    Ok(())
+}
