@@ -118,8 +118,13 @@ pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
         size: args.size,
         threads: args.threads,
     };
-    let mut det = Detector::from_file(&args.model, opts)
-        .with_context(|| format!("cannot load the model {}", args.model.display()))?;
+    let mut det = Detector::from_file(&args.model, opts).with_context(|| {
+        format!(
+            "cannot plan the model {} for a {s}x{s} input (exports with a fixed size only run at it)",
+            args.model.display(),
+            s = args.size
+        )
+    })?;
     let names = class_names(&args.model);
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -199,8 +204,13 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
     let opts = PlanOptions {
         input_hw: Some((args.size, args.size)),
     };
-    let mut e = Engine::from_file(&args.model, &opts, args.threads)
-        .with_context(|| format!("cannot load the model {}", args.model.display()))?;
+    let mut e = Engine::from_file(&args.model, &opts, args.threads).with_context(|| {
+        format!(
+            "cannot plan the model {} for a {s}x{s} input (exports with a fixed size only run at it)",
+            args.model.display(),
+            s = args.size
+        )
+    })?;
     for (i, x) in e.input_mut().iter_mut().enumerate() {
         *x = ((i as u64 * 7919) % 256) as f32 / 255.0;
     }

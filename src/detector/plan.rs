@@ -1587,7 +1587,8 @@ fn assign_buffers(
             last[v] = Some(i);
         }
     }
-    for &k in keep {
+    // The input keeps its own buffer so a run can be repeated without refilling it.
+    for &k in keep.iter().chain([&input]) {
         last[k] = Some(usize::MAX);
     }
     for (v, val) in values.iter().enumerate() {
