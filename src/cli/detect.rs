@@ -192,9 +192,12 @@ pub struct BenchArgs {
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
-    /// Also print the 15 slowest steps (mean ms) on stderr.
+    /// Also print the slowest steps (mean ms per run) on stderr.
     #[arg(long)]
     pub profile: bool,
+    /// How many steps `--profile` lists.
+    #[arg(long, default_value_t = 15)]
+    pub profile_top: usize,
 }
 
 pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
@@ -233,7 +236,7 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
         let mut order: Vec<usize> = (0..times.len()).collect();
         order.sort_by(|&a, &b| times[b].total_cmp(&times[a]));
         let total: f64 = times.iter().sum();
-        for &i in order.iter().take(15) {
+        for &i in order.iter().take(args.profile_top) {
             let s = &e.plan().steps[i];
             let detail = match &s.op {
                 Op::Conv(c) => format!(

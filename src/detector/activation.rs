@@ -77,8 +77,85 @@ fn bias_act_avx2(v: &mut [f32], bias: f32, act: Act) {
     bias_act_generic(v, bias, act)
 }
 
+/// AVX-512 version: the same exponential with `scalef` for the 2^k step and a Newton-refined
+/// `rcp14` instead of a division (relative error ~1e-7, as the portable version).
+#[cfg(all(target_arch = "x86_64", rpeod_avx512))]
+#[clippy::msrv = "1.89"]
+#[target_feature(enable = "avx512f")]
+fn bias_act_avx512(v: &mut [f32], bias: f32, act: Act) {
+    use std::arch::x86_64::*;
+    let (lo, hi) = (_mm512_set1_ps(-87.0), _mm512_set1_ps(88.0));
+    let log2e = _mm512_set1_ps(std::f32::consts::LOG2_E);
+    let (ln2_hi, ln2_lo) = (_mm512_set1_ps(0.693_359_4), _mm512_set1_ps(-2.121_944_4e-4));
+    let c = [
+        0.001_388_89f32,
+        0.008_333_452,
+        0.041_666_668,
+        0.166_666_67,
+        0.5,
+        1.0,
+        1.0,
+    ]
+    .map(|x| _mm512_set1_ps(x));
+    let one = _mm512_set1_ps(1.0);
+    let two = _mm512_set1_ps(2.0);
+    let b = _mm512_set1_ps(bias);
+    let zero = _mm512_setzero_ps();
+    let exp = |x: __m512| {
+        let x = _mm512_min_ps(_mm512_max_ps(x, lo), hi);
+        let k = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(x, log2e),
+        );
+        let r = _mm512_fnmadd_ps(k, ln2_hi, x);
+        let r = _mm512_fnmadd_ps(k, ln2_lo, r);
+        let mut p = c[0];
+        for ci in &c[1..] {
+            p = _mm512_fmadd_ps(p, r, *ci);
+        }
+        _mm512_scalef_ps(p, k)
+    };
+    let recip = |d: __m512| {
+        let r = _mm512_rcp14_ps(d);
+        _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, two))
+    };
+    let f = |x: __m512| {
+        let y = _mm512_add_ps(x, b);
+        match act {
+            Act::None => y,
+            Act::Relu => _mm512_max_ps(y, zero),
+            Act::Sigmoid => recip(_mm512_add_ps(one, exp(_mm512_sub_ps(zero, y)))),
+            Act::Silu => _mm512_mul_ps(y, recip(_mm512_add_ps(one, exp(_mm512_sub_ps(zero, y))))),
+        }
+    };
+    let mut chunks = v.chunks_exact_mut(16);
+    for ch in &mut chunks {
+        // SAFETY: `ch` holds exactly 16 floats.
+        unsafe {
+            let x = _mm512_loadu_ps(ch.as_ptr());
+            _mm512_storeu_ps(ch.as_mut_ptr(), f(x));
+        }
+    }
+    let rest = chunks.into_remainder();
+    if !rest.is_empty() {
+        let mask: __mmask16 = (1u32 << rest.len()).wrapping_sub(1) as u16;
+        // SAFETY: the mask limits the access to the `rest.len()` floats of `rest`.
+        unsafe {
+            let x = _mm512_maskz_loadu_ps(mask, rest.as_ptr());
+            _mm512_mask_storeu_ps(rest.as_mut_ptr(), mask, f(x));
+        }
+    }
+}
+
 /// `v[i] = act(v[i] + bias)` in place.
 pub fn bias_act(v: &mut [f32], bias: f32, act: Act) {
+    #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            unsafe { bias_act_avx512(v, bias, act) };
+            return;
+        }
+    }
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
@@ -107,6 +184,30 @@ mod tests {
         assert!(worst < 1e-6, "worst relative error {worst}");
         assert_eq!(exp_fast(-1000.0), exp_fast(-87.0));
         assert!(exp_fast(1000.0).is_finite());
+    }
+
+    #[test]
+    fn vector_path_matches_scalar_formula() {
+        // 37 values: two full vectors and a masked tail on AVX-512 machines.
+        for act in [Act::None, Act::Relu, Act::Sigmoid, Act::Silu] {
+            let x: Vec<f32> = (0..37).map(|i| (i as f32 - 18.0) * 2.7).collect();
+            let mut v = x.clone();
+            bias_act(&mut v, 0.25, act);
+            for (a, &xi) in v.iter().zip(&x) {
+                let y = (xi + 0.25) as f64;
+                let s = 1.0 / (1.0 + (-y).exp());
+                let want = match act {
+                    Act::None => y,
+                    Act::Relu => y.max(0.0),
+                    Act::Sigmoid => s,
+                    Act::Silu => y * s,
+                };
+                assert!(
+                    (*a as f64 - want).abs() <= 1e-6 * want.abs().max(1.0),
+                    "{act:?} {xi}: {a} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]
