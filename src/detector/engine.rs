@@ -170,6 +170,9 @@ fn run_step(
     }
     let out0 = step.outputs[0];
     let Some(ob) = slot(out0) else { return };
+    if matches!(step.op, Op::Copy) && slot(step.inputs[0]) == Some(ob) {
+        return; // the planner aliased the reshape's output to its input
+    }
     // Move the output buffer out (no copy) so the inputs can be borrowed beside it.
     let mut ybuf = std::mem::take(&mut buffers[ob]);
     {
@@ -199,7 +202,10 @@ fn run_step(
                     offset += shape(i)[*axis];
                 }
             }
-            Op::Transpose { perm } => kernels::transpose(input(0), shape(0), perm, y),
+            Op::Transpose {
+                batched: Some(b), ..
+            } => kernels::transpose_2d(input(0), *b, y),
+            Op::Transpose { perm, .. } => kernels::transpose(input(0), shape(0), perm, y),
             Op::Gather { index } => kernels::gather(input(0), index, y),
             Op::Copy => y.copy_from_slice(input(0)),
             Op::Split { .. } => {}

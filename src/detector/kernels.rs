@@ -275,6 +275,9 @@ pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threa
     }
 }
 
+/// Widest input [`maxpool`] handles (the planner checks it).
+pub const MAX_POOL_WIDTH: usize = 4096;
+
 /// Max pooling with `-inf` padding (NCHW, `planes` = n * c).
 pub fn maxpool(
     p: &PoolParams,
@@ -287,25 +290,31 @@ pub fn maxpool(
     let ((h, w), (oh, ow)) = (in_hw, out_hw);
     let work = |(c, out): (usize, &mut [f32])| {
         let plane = &x[c * h * w..(c + 1) * h * w];
+        // Separable: the maximum over the window's rows into `colmax` (a vectorisable running
+        // max over whole rows), then over the window's columns.
+        let mut colmax = [f32::NEG_INFINITY; MAX_POOL_WIDTH];
+        let colmax = &mut colmax[..w];
         for oy in 0..oh {
             let y0 = (oy * p.sh) as isize - p.ph as isize;
             let (ya, yb) = (
                 y0.max(0) as usize,
                 ((y0 + p.kh as isize).min(h as isize)).max(0) as usize,
             );
-            for ox in 0..ow {
+            colmax.fill(f32::NEG_INFINITY);
+            for iy in ya..yb {
+                for (m, &v) in colmax.iter_mut().zip(&plane[iy * w..(iy + 1) * w]) {
+                    *m = m.max(v);
+                }
+            }
+            for (ox, o) in out[oy * ow..(oy + 1) * ow].iter_mut().enumerate() {
                 let x0 = (ox * p.sw) as isize - p.pw as isize;
                 let (xa, xb) = (
                     x0.max(0) as usize,
                     ((x0 + p.kw as isize).min(w as isize)).max(0) as usize,
                 );
-                let mut m = f32::NEG_INFINITY;
-                for iy in ya..yb {
-                    for &v in &plane[iy * w + xa..iy * w + xb] {
-                        m = m.max(v);
-                    }
-                }
-                out[oy * ow + ox] = m;
+                *o = colmax[xa..xb.max(xa)]
+                    .iter()
+                    .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
             }
         }
     };
@@ -405,6 +414,27 @@ pub fn transpose(x: &[f32], shape: &[usize], perm: &[usize], y: &mut [f32]) {
             }
             base -= coord[d] * ost[d];
             coord[d] = 0;
+        }
+    }
+}
+
+/// `[b, r, c] -> [b, c, r]` in 16 x 16 blocks, so both sides touch whole cache lines.
+pub fn transpose_2d(x: &[f32], (b, r, c): (usize, usize, usize), y: &mut [f32]) {
+    const T: usize = 16;
+    for n in 0..b {
+        let xs = &x[n * r * c..(n + 1) * r * c];
+        let ys = &mut y[n * r * c..(n + 1) * r * c];
+        for i0 in (0..r).step_by(T) {
+            let i1 = (i0 + T).min(r);
+            for j0 in (0..c).step_by(T) {
+                let j1 = (j0 + T).min(c);
+                for i in i0..i1 {
+                    let row = &xs[i * c + j0..i * c + j1];
+                    for (dj, &v) in row.iter().enumerate() {
+                        ys[(j0 + dj) * r + i] = v;
+                    }
+                }
+            }
         }
     }
 }
@@ -602,6 +632,45 @@ mod tests {
     }
 
     #[test]
+    fn maxpool_matches_naive() {
+        for (k, st, pad, h, w) in [(5, 1, 2, 9, 11), (3, 2, 1, 8, 7), (2, 2, 0, 6, 6)] {
+            let p = PoolParams {
+                kh: k,
+                kw: k,
+                sh: st,
+                sw: st,
+                ph: pad,
+                pw: pad,
+            };
+            let (oh, ow) = ((h + 2 * pad - k) / st + 1, (w + 2 * pad - k) / st + 1);
+            let x: Vec<f32> = (0..2 * h * w)
+                .map(|i| ((i * 7919 % 97) as f32) - 50.0)
+                .collect();
+            let mut y = vec![0.0; 2 * oh * ow];
+            maxpool(&p, &x, (h, w), &mut y, (oh, ow), 1);
+            for c in 0..2 {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let mut m = f32::NEG_INFINITY;
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let (iy, ix) = (
+                                    (oy * st + ky) as isize - pad as isize,
+                                    (ox * st + kx) as isize - pad as isize,
+                                );
+                                if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                                    m = m.max(x[c * h * w + iy as usize * w + ix as usize]);
+                                }
+                            }
+                        }
+                        assert_eq!(y[(c * oh + oy) * ow + ox], m);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
     fn transpose_matches_index_map() {
         let shape = [2, 3, 4, 5];
         let perm = [0, 2, 3, 1];
@@ -611,5 +680,22 @@ mod tests {
         let (_, idx) = crate::detector::plan::transpose_index(&shape, &perm);
         let want: Vec<f32> = idx.iter().map(|&i| x[i]).collect();
         assert_eq!(y, want);
+        // The Detect head's permutation, as a blocked batched 2-D transpose.
+        use crate::detector::plan::as_batched_2d;
+        for (shape, perm) in [
+            (vec![1, 3, 5, 4, 7], vec![0, 1, 3, 4, 2]),
+            (vec![2, 19, 33], vec![0, 2, 1]),
+            (vec![19, 1, 33], vec![2, 1, 0]),
+        ] {
+            let n: usize = shape.iter().product();
+            let x: Vec<f32> = (0..n).map(|i| i as f32).collect();
+            let mut y = vec![0.0; n];
+            let b = as_batched_2d(&shape, &perm).expect("a batched 2-D transpose");
+            transpose_2d(&x, b, &mut y);
+            let (_, idx) = crate::detector::plan::transpose_index(&shape, &perm);
+            let want: Vec<f32> = idx.iter().map(|&i| x[i]).collect();
+            assert_eq!(y, want, "{shape:?} {perm:?}");
+        }
+        assert_eq!(as_batched_2d(&[2, 3, 4], &[1, 0, 2]), None);
     }
 }

@@ -193,8 +193,11 @@ pub enum Op {
     Split {
         axis: usize,
     },
+    /// `batched`: the same permutation seen as `[b, r, c] -> [b, c, r]` when it is one (the
+    /// Detect head's `(0, 1, 3, 4, 2)` is), run as a cache-blocked 2-D transpose.
     Transpose {
         perm: Vec<usize>,
+        batched: Option<(usize, usize, usize)>,
     },
     /// Output element `i` = input element `index[i]` (Slice, Gather).
     Gather {
@@ -645,8 +648,9 @@ impl Planner {
                     ));
                 }
                 let out = perm.iter().map(|&p| s[p]).collect();
+                let batched = as_batched_2d(&s, &perm);
                 let id = self.rt(&x, &node.input[0]);
-                self.push_step(node, Op::Transpose { perm }, vec![id], vec![out])
+                self.push_step(node, Op::Transpose { perm, batched }, vec![id], vec![out])
             }
             "Reshape" | "Flatten" | "Squeeze" | "Unsqueeze" | "Identity" => {
                 let x = self.req_input(node, 0)?;
@@ -823,6 +827,15 @@ impl Planner {
         let [n, c, h, w] = s[..] else {
             return Err(node_err(node, format!("input is not NCHW: {s:?}")));
         };
+        if w > super::kernels::MAX_POOL_WIDTH {
+            return Err(node_err(
+                node,
+                format!(
+                    "input width {w} is above {}",
+                    super::kernels::MAX_POOL_WIDTH
+                ),
+            ));
+        }
         let k = node
             .attr_ints("kernel_shape")
             .ok_or_else(|| node_err(node, "kernel_shape is required"))?;
@@ -1109,6 +1122,27 @@ fn transpose_perm(node: &NodeProto, rank: usize) -> Result<Vec<usize>, DetectorE
         ));
     }
     Ok(perm)
+}
+
+/// `(b, r, c)` when transposing `shape` by `perm` is `[b, r, c] -> [b, c, r]` after merging
+/// axes that stay adjacent and dropping unit axes.
+pub fn as_batched_2d(shape: &[usize], perm: &[usize]) -> Option<(usize, usize, usize)> {
+    // Runs of output axes that are consecutive input axes: (first input axis, size).
+    let mut groups: Vec<(usize, usize, usize)> = Vec::new(); // (start, end, size)
+    for &p in perm.iter().filter(|&&p| shape[p] != 1) {
+        match groups.last_mut() {
+            Some(g) if g.1 == p || (g.1..p).all(|a| shape[a] == 1) && g.1 <= p => {
+                g.1 = p + 1;
+                g.2 *= shape[p];
+            }
+            _ => groups.push((p, p + 1, shape[p])),
+        }
+    }
+    match groups[..] {
+        [g1, g2] if g2.0 < g1.0 => Some((1, g2.2, g1.2)),
+        [g0, g1, g2] if g0.0 < g2.0 && g2.0 < g1.0 => Some((g0.2, g2.2, g1.2)),
+        _ => None,
+    }
 }
 
 /// Output shape of the shape-only operators.
@@ -1629,6 +1663,17 @@ fn assign_buffers(
         free.push(b);
     }
     for (i, s) in steps.iter().enumerate() {
+        // A reshape whose input dies here takes over the input's buffer: no copy at run time.
+        if let (Op::Copy, [src], [dst]) = (&s.op, &s.inputs[..], &s.outputs[..])
+            && let Slot::Buf(b) = slots[*src]
+            && last[*src] == Some(i)
+        {
+            slots[*dst] = Slot::Buf(b);
+            if last[*dst].is_none() {
+                free.push(b);
+            }
+            continue;
+        }
         for &o in &s.outputs {
             let b = take(values[o].len(), &mut lens, &mut free);
             slots[o] = Slot::Buf(b);
