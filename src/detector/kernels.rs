@@ -130,6 +130,13 @@ struct OutPtr(*mut f32);
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
+impl OutPtr {
+    /// The element `off` past the start (a method, so closures capture the `Sync` wrapper).
+    fn at(self, off: usize) -> *mut f32 {
+        self.0.wrapping_add(off)
+    }
+}
+
 /// One column tile of a (non-depthwise) convolution of one image: im2col (unless pointwise),
 /// one GEMM per group into the output columns, then bias + activation while the tile is hot.
 ///
@@ -150,6 +157,48 @@ unsafe fn conv_tile(
     let pointwise = p.is_pointwise();
     if !pointwise {
         im2col_tile(p, x, j0, nb, col);
+    }
+    #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
+    if super::microkernel::available() {
+        let col: &[f32] = col;
+        // Row blocks of whole 6-row micro-tiles, one per thread when the caller has threads
+        // to spare (tiles too few to spread).
+        let per = cog.div_ceil(gemm_threads.max(1)).div_ceil(6) * 6;
+        let work = |(g, r0): (usize, usize)| {
+            let rows = per.min(cog - r0);
+            let (rhs, rhs_rs) = if pointwise {
+                (x[g * kg * ohw + j0..].as_ptr(), ohw)
+            } else {
+                (col[g * kg * nb..].as_ptr(), nb)
+            };
+            let co = g * cog + r0;
+            // SAFETY: AVX-512F is available; weights rows co.., rhs rows of group g, output
+            // rows co.. columns j0..j0+nb and bias co.. are inside their buffers, and this
+            // task alone writes those output elements.
+            unsafe {
+                super::microkernel::gemm_bias_act(
+                    rows,
+                    nb,
+                    kg,
+                    p.weight[co * kg..].as_ptr(),
+                    kg,
+                    rhs,
+                    rhs_rs,
+                    y.at(co * ohw + j0),
+                    ohw,
+                    p.bias[co..].as_ptr(),
+                    p.act,
+                )
+            }
+        };
+        let per_group = cog.div_ceil(per);
+        let block = |i: usize| work((i / per_group, (i % per_group) * per));
+        if gemm_threads > 1 {
+            (0..p.group * per_group).into_par_iter().for_each(block);
+        } else {
+            (0..p.group * per_group).for_each(block);
+        }
+        return;
     }
     for g in 0..p.group {
         let (rhs, rhs_rs) = if pointwise {

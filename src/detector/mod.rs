@@ -10,6 +10,10 @@
 pub mod activation;
 pub mod engine;
 pub mod kernels;
+/// Compiled only where AVX-512 is stable in the compiler (cfg `rpeod_avx512`, see build.rs).
+#[cfg(all(target_arch = "x86_64", rpeod_avx512))]
+#[clippy::msrv = "1.89"]
+pub mod microkernel;
 pub mod onnx;
 pub mod plan;
 pub mod tensor;
