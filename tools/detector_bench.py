@@ -47,8 +47,11 @@ def size_variant(model_path, size, base=640):
         if vi.name == g.input[0].name:
             dims[2].dim_value = size
             dims[3].dim_value = size
-        else:
-            vi.type.tensor_type.shape.ClearField('dim')
+        elif len(dims) == 3:  # [1, anchors, 85]: anchors scale with the area
+            dims[1].dim_value = int(round(dims[1].dim_value * f * f))
+        elif len(dims) == 5:  # [1, 3, h, w, 85] per head level
+            dims[2].dim_value = int(dims[2].dim_value * f)
+            dims[3].dim_value = int(dims[3].dim_value * f)
     for n in g.node:
         if n.op_type != 'Constant':
             continue
