@@ -512,3 +512,19 @@ fn shape_errors_name_the_node() {
     assert!(err.to_string().contains("bad_add (Add)"), "{err}");
     assert!(err.to_string().contains("broadcast"), "{err}");
 }
+
+#[test]
+fn every_truncation_fails_cleanly() {
+    // Cut points across the whole file: headers, initializers, the node list. Each either fails
+    // to decode or plans into a clear error (or, for a complete prefix, a valid plan); no panic.
+    let Some(m) = model() else { return };
+    let bytes = std::fs::read(&m).unwrap();
+    for i in 1..24 {
+        let cut = bytes.len() * i / 24 + i * 7;
+        let r = decode_model(&bytes[..cut.min(bytes.len() - 1)], "cut")
+            .and_then(|mp| Plan::new(&mp, &PlanOptions::default()));
+        if let Err(e) = r {
+            assert!(!e.to_string().is_empty());
+        }
+    }
+}

@@ -696,6 +696,9 @@ impl Planner {
                 format!("weights are not 4-D: {:?}", w.shape),
             ));
         };
+        if cout == 0 || kh == 0 || kw == 0 {
+            return Err(node_err(node, format!("empty weights {:?}", w.shape)));
+        }
         let group = node.attr_i("group").unwrap_or(1);
         let group = usize::try_from(group)
             .ok()

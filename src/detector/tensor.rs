@@ -106,7 +106,11 @@ pub fn from_proto(t: &TensorProto, what: &str) -> Result<ConstTensor, DetectorEr
         .iter()
         .map(|&d| usize::try_from(d).map_err(|_| bad(format!("negative dimension {d}"))))
         .collect::<Result<Vec<_>, _>>()?;
-    let n: usize = shape.iter().product();
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .filter(|&n| n <= 1 << 32)
+        .ok_or_else(|| bad(format!("shape {shape:?} is too large")))?;
     let raw = t.raw_data.as_deref().filter(|r| !r.is_empty());
     let dt = t.data_type.unwrap_or(0);
     let check = |len: usize| {
