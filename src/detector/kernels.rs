@@ -473,10 +473,12 @@ pub fn transpose_2d(x: &[f32], (b, r, c): (usize, usize, usize), y: &mut [f32]) 
     for n in 0..b {
         let xs = &x[n * r * c..(n + 1) * r * c];
         let ys = &mut y[n * r * c..(n + 1) * r * c];
-        for i0 in (0..r).step_by(T) {
-            let i1 = (i0 + T).min(r);
-            for j0 in (0..c).step_by(T) {
-                let j1 = (j0 + T).min(c);
+        // Column stripes outermost: each input cache line is read once and the stripe's output
+        // rows (contiguous) are written once, whatever the sizes.
+        for j0 in (0..c).step_by(T) {
+            let j1 = (j0 + T).min(c);
+            for i0 in (0..r).step_by(T) {
+                let i1 = (i0 + T).min(r);
                 for i in i0..i1 {
                     let row = &xs[i * c + j0..i * c + j1];
                     for (dj, &v) in row.iter().enumerate() {
