@@ -182,8 +182,10 @@ fn run_step(
         let y = &mut ybuf[..plan.values[out0].len()];
         match &step.op {
             Op::Conv(p) => kernels::conv(p, input(0), y, scratch, threads),
-            Op::Act(a) => kernels::activation(*a, input(0), y),
-            Op::Binary { kind, bcast } => kernels::binary(*kind, bcast, input(0), input(1), y),
+            Op::Act(a) => kernels::activation(*a, input(0), y, threads),
+            Op::Binary { kind, bcast } => {
+                kernels::binary(*kind, bcast, input(0), input(1), y, threads)
+            }
             Op::MaxPool(p) => {
                 let s = shape(0);
                 let o = &plan.values[out0].shape;
@@ -204,7 +206,7 @@ fn run_step(
             }
             Op::Transpose {
                 batched: Some(b), ..
-            } => kernels::transpose_2d(input(0), *b, y),
+            } => kernels::transpose_2d(input(0), *b, y, threads),
             Op::Transpose { perm, .. } => kernels::transpose(input(0), shape(0), perm, y),
             Op::Gather { index } => kernels::gather(input(0), index, y),
             Op::Copy => y.copy_from_slice(input(0)),

@@ -467,31 +467,39 @@ pub fn transpose(x: &[f32], shape: &[usize], perm: &[usize], y: &mut [f32]) {
     }
 }
 
-/// `[b, r, c] -> [b, c, r]` in 16 x 16 blocks, so both sides touch whole cache lines.
-pub fn transpose_2d(x: &[f32], (b, r, c): (usize, usize, usize), y: &mut [f32]) {
+/// `[b, r, c] -> [b, c, r]` in stripes of 16 columns: each input cache line is read once and
+/// each stripe's output rows (contiguous, a few KiB) are written once; stripes are spread over
+/// the pool when `threads > 1`.
+pub fn transpose_2d(x: &[f32], (b, r, c): (usize, usize, usize), y: &mut [f32], threads: usize) {
     const T: usize = 16;
+    if r == 0 || c == 0 {
+        return;
+    }
     for n in 0..b {
         let xs = &x[n * r * c..(n + 1) * r * c];
         let ys = &mut y[n * r * c..(n + 1) * r * c];
-        // Column stripes outermost: each input cache line is read once and the stripe's output
-        // rows (contiguous) are written once, whatever the sizes.
-        for j0 in (0..c).step_by(T) {
-            let j1 = (j0 + T).min(c);
-            for i0 in (0..r).step_by(T) {
-                let i1 = (i0 + T).min(r);
-                for i in i0..i1 {
-                    let row = &xs[i * c + j0..i * c + j1];
-                    for (dj, &v) in row.iter().enumerate() {
-                        ys[(j0 + dj) * r + i] = v;
-                    }
+        let stripe = |(s, out): (usize, &mut [f32])| {
+            let j0 = s * T;
+            let w = out.len() / r;
+            for i in 0..r {
+                let row = &xs[i * c + j0..i * c + j0 + w];
+                for (dj, &v) in row.iter().enumerate() {
+                    out[dj * r + i] = v;
                 }
             }
+        };
+        if threads > 1 && r * c >= 2 * PAR_CHUNK {
+            ys.par_chunks_mut(T * r).enumerate().for_each(stripe);
+        } else {
+            ys.chunks_mut(T * r).enumerate().for_each(stripe);
         }
     }
 }
 
-/// Elementwise binary op.
-pub fn binary(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f32]) {
+/// Elements per rayon task in the elementwise passes (large enough to amortise a task).
+const PAR_CHUNK: usize = 32_768;
+
+fn binary_serial(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f32]) {
     match bcast {
         Bcast::Same => match kind {
             BinKind::Add => y
@@ -531,10 +539,35 @@ pub fn binary(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f32])
     }
 }
 
+/// Elementwise binary op (chunks spread over the pool when large and `threads > 1`).
+pub fn binary(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f32], threads: usize) {
+    if threads <= 1 || y.len() < 2 * PAR_CHUNK || matches!(bcast, Bcast::Index(..)) {
+        return binary_serial(kind, bcast, a, b, y);
+    }
+    y.par_chunks_mut(PAR_CHUNK).enumerate().for_each(|(i, yc)| {
+        let r = i * PAR_CHUNK..i * PAR_CHUNK + yc.len();
+        let (ac, bc) = match bcast {
+            Bcast::Same => (&a[r.clone()], &b[r]),
+            Bcast::ScalarA => (a, &b[r]),
+            _ => (&a[r], b),
+        };
+        binary_serial(kind, bcast, ac, bc, yc)
+    });
+}
+
 /// Standalone activation (one not fused into a convolution).
-pub fn activation(act: Act, x: &[f32], y: &mut [f32]) {
-    y.copy_from_slice(x);
-    bias_act(y, 0.0, act);
+pub fn activation(act: Act, x: &[f32], y: &mut [f32], threads: usize) {
+    let work = |(yc, xc): (&mut [f32], &[f32])| {
+        yc.copy_from_slice(xc);
+        bias_act(yc, 0.0, act);
+    };
+    if threads > 1 && y.len() >= 2 * PAR_CHUNK {
+        y.par_chunks_mut(PAR_CHUNK)
+            .zip(x.par_chunks(PAR_CHUNK))
+            .for_each(work);
+    } else {
+        work((y, x));
+    }
 }
 
 /// `y[i] = x[index[i]]`.
@@ -742,7 +775,10 @@ mod tests {
             let x: Vec<f32> = (0..n).map(|i| i as f32).collect();
             let mut y = vec![0.0; n];
             let b = as_batched_2d(&shape, &perm).expect("a batched 2-D transpose");
-            transpose_2d(&x, b, &mut y);
+            transpose_2d(&x, b, &mut y, 1);
+            let mut y2 = vec![0.0; n];
+            transpose_2d(&x, b, &mut y2, 2);
+            assert_eq!(y, y2);
             let (_, idx) = crate::detector::plan::transpose_index(&shape, &perm);
             let want: Vec<f32> = idx.iter().map(|&i| x[i]).collect();
             assert_eq!(y, want, "{shape:?} {perm:?}");
