@@ -161,6 +161,7 @@ fn run_step(
                     offset,
                     k,
                     &mut y[..plan.values[o].len()],
+                    threads,
                 );
                 buffers[b] = y;
             }
@@ -200,7 +201,7 @@ fn run_step(
                 let out_shape = &plan.values[out0].shape;
                 let mut offset = 0;
                 for i in 0..step.inputs.len() {
-                    kernels::concat_part(input(i), shape(i), *axis, out_shape, offset, y);
+                    kernels::concat_part(input(i), shape(i), *axis, out_shape, offset, y, threads);
                     offset += shape(i)[*axis];
                 }
             }

@@ -66,10 +66,32 @@ unsafe fn gemm_rm(
 
 /// im2col of output columns `j0..j0 + nb` of one image into `col` (`[cin * kh * kw, nb]`):
 /// row `(c * kh + ky) * kw + kx`, column `j - j0` for output pixel `j = oy * ow + ox`.
-pub fn im2col_tile(p: &ConvParams, x: &[f32], j0: usize, nb: usize, col: &mut [f32]) {
+pub fn im2col_tile(
+    p: &ConvParams,
+    x: &[f32],
+    j0: usize,
+    nb: usize,
+    col: &mut [f32],
+    threads: usize,
+) {
+    let rows = p.cin * p.kh * p.kw;
+    let col = &mut col[..rows * nb];
+    if threads > 1 && rows * nb >= 2 * PAR_CHUNK {
+        let per = rows.div_ceil(threads * 2);
+        col.par_chunks_mut(per * nb)
+            .enumerate()
+            .for_each(|(t, part)| im2col_rows(p, x, j0, nb, t * per, part));
+    } else {
+        im2col_rows(p, x, j0, nb, 0, col);
+    }
+}
+
+/// Rows `r0..` of an im2col tile (as many as `col` holds).
+fn im2col_rows(p: &ConvParams, x: &[f32], j0: usize, nb: usize, r0: usize, col: &mut [f32]) {
     let kk = p.kh * p.kw;
     let j1 = j0 + nb;
-    for (r, row) in col.chunks_mut(nb).take(p.cin * kk).enumerate() {
+    for (r, row) in col.chunks_mut(nb).enumerate() {
+        let r = r0 + r;
         let (c, ky, kx) = (r / kk, (r % kk) / p.kw, r % p.kw);
         let plane = &x[c * p.h * p.w..(c + 1) * p.h * p.w];
         let x0 = kx * p.dw;
@@ -156,7 +178,7 @@ unsafe fn conv_tile(
     let (cog, kg) = (p.cout / p.group, p.k_per_group());
     let pointwise = p.is_pointwise();
     if !pointwise {
-        im2col_tile(p, x, j0, nb, col);
+        im2col_tile(p, x, j0, nb, col, gemm_threads);
     }
     #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
     if super::microkernel::available() {
@@ -398,26 +420,87 @@ pub fn concat_part(
     out_shape: &[usize],
     offset: usize,
     y: &mut [f32],
+    threads: usize,
 ) {
     let outer: usize = shape[..axis].iter().product();
     let inner: usize = shape[axis + 1..].iter().product();
     let chunk = shape[axis] * inner;
     let total = out_shape[axis] * inner;
-    for o in 0..outer {
-        let dst = o * total + offset * inner;
-        y[dst..dst + chunk].copy_from_slice(&x[o * chunk..(o + 1) * chunk]);
+    if chunk == 0 {
+        return;
+    }
+    let work = |(g, ys): (usize, &mut [f32])| {
+        for (i, yrow) in ys.chunks_mut(total).enumerate() {
+            let o = g * ROWS + i;
+            copy_small(
+                &mut yrow[offset * inner..offset * inner + chunk],
+                &x[o * chunk..(o + 1) * chunk],
+            );
+        }
+    };
+    if threads > 1 && outer * chunk >= 2 * PAR_CHUNK && outer >= 2 * ROWS {
+        y[..outer * total]
+            .par_chunks_mut(ROWS * total)
+            .enumerate()
+            .for_each(work);
+    } else {
+        y[..outer * total]
+            .chunks_mut(ROWS * total)
+            .enumerate()
+            .for_each(work);
+    }
+}
+
+/// Outer rows per task in concat/split.
+const ROWS: usize = 256;
+
+/// `dst.copy_from_slice(src)`, as a plain loop for the few-element rows of the Detect head's
+/// concatenations (a `memcpy` call per 2 floats costs more than the copy).
+#[inline]
+fn copy_small(dst: &mut [f32], src: &[f32]) {
+    if dst.len() < 16 {
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d = *s;
+        }
+    } else {
+        dst.copy_from_slice(src);
     }
 }
 
 /// Copies `k` entries of axis `axis` starting at `offset` out of `x` (of `shape`) into `y`.
-pub fn split_part(x: &[f32], shape: &[usize], axis: usize, offset: usize, k: usize, y: &mut [f32]) {
+#[allow(clippy::too_many_arguments)]
+pub fn split_part(
+    x: &[f32],
+    shape: &[usize],
+    axis: usize,
+    offset: usize,
+    k: usize,
+    y: &mut [f32],
+    threads: usize,
+) {
     let outer: usize = shape[..axis].iter().product();
     let inner: usize = shape[axis + 1..].iter().product();
     let total = shape[axis] * inner;
     let chunk = k * inner;
-    for o in 0..outer {
-        let src = o * total + offset * inner;
-        y[o * chunk..(o + 1) * chunk].copy_from_slice(&x[src..src + chunk]);
+    if chunk == 0 {
+        return;
+    }
+    let work = |(g, ys): (usize, &mut [f32])| {
+        for (i, yrow) in ys.chunks_mut(chunk).enumerate() {
+            let src = (g * ROWS + i) * total + offset * inner;
+            copy_small(yrow, &x[src..src + chunk]);
+        }
+    };
+    if threads > 1 && outer * chunk >= 2 * PAR_CHUNK && outer >= 2 * ROWS {
+        y[..outer * chunk]
+            .par_chunks_mut(ROWS * chunk)
+            .enumerate()
+            .for_each(work);
+    } else {
+        y[..outer * chunk]
+            .chunks_mut(ROWS * chunk)
+            .enumerate()
+            .for_each(work);
     }
 }
 
