@@ -298,8 +298,19 @@ fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
 pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threads: usize) {
     let (chw, ohw) = (p.cin * p.h * p.w, p.oh * p.ow);
     assert!(x.len() >= p.n * chw && y.len() >= p.n * p.cout * ohw);
-    let nb = p.tile_cols();
-    let tiles = ohw.div_ceil(nb);
+    let mut nb = p.tile_cols();
+    let mut tiles = ohw.div_ceil(nb);
+    if threads > 1 {
+        // A whole number of (smaller) tiles per thread, widths a multiple of 16 lanes, so the
+        // threads share the work evenly; never wider than the scratch tile.
+        let want = tiles.div_ceil(threads) * threads;
+        nb = ohw
+            .div_ceil(want)
+            .div_ceil(16)
+            .saturating_mul(16)
+            .clamp(1, nb);
+        tiles = ohw.div_ceil(nb);
+    }
     let per = p.scratch_len();
     assert!(scratch.len() >= per * threads.max(1));
     for b in 0..p.n {
@@ -310,7 +321,7 @@ pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threa
             continue;
         }
         let out = OutPtr(yb.as_mut_ptr());
-        if threads > 1 && tiles >= 2 * threads {
+        if threads > 1 && tiles >= threads {
             let work = |w: usize, col: &mut [f32]| {
                 for t in (w..tiles).step_by(threads) {
                     let j0 = t * nb;

@@ -63,14 +63,15 @@ fn sigmoid16(y: __m512) -> __m512 {
     _mm512_mul_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(2.0)))
 }
 
-/// One `R x 64` block (R <= 6) of C; `masks` select the valid columns of each 16-lane quarter.
+/// One `R x 16Q` block (R <= 6, Q <= 4) of C; `masks` select the valid columns of each 16-lane
+/// quarter. A ragged last block runs only the quarters it has, so no FMA is wasted on them.
 ///
 /// # Safety
 /// As [`gemm_bias_act`], for rows `0..R` and the columns the masks select.
 #[inline]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn block<const R: usize>(
+unsafe fn block<const R: usize, const Q: usize>(
     k: usize,
     a: *const f32,
     lda: usize,
@@ -82,21 +83,21 @@ unsafe fn block<const R: usize>(
     masks: [__mmask16; 4],
     act: Act,
 ) {
-    let mut acc = [[_mm512_setzero_ps(); 4]; R];
+    let mut acc = [[_mm512_setzero_ps(); Q]; R];
     for l in 0..k {
         // SAFETY: row l of B, columns selected by the masks, are in bounds (caller).
         let bl = unsafe { b.add(l * ldb) };
         // Quarters past the end are fully masked: no access, and `wrapping_add` keeps the
         // pointer arithmetic defined. (Plain loops, not closures, so everything is compiled
         // with this function's AVX-512 features and inlined.)
-        let mut bv = [_mm512_setzero_ps(); 4];
-        for q in 0..4 {
+        let mut bv = [_mm512_setzero_ps(); Q];
+        for q in 0..Q {
             bv[q] = unsafe { _mm512_maskz_loadu_ps(masks[q], bl.wrapping_add(16 * q)) };
         }
         for (r, row) in acc.iter_mut().enumerate() {
             // SAFETY: A[r, l] is in bounds (caller).
             let av = _mm512_set1_ps(unsafe { *a.add(r * lda + l) });
-            for q in 0..4 {
+            for q in 0..Q {
                 row[q] = _mm512_fmadd_ps(av, bv[q], row[q]);
             }
         }
@@ -104,7 +105,7 @@ unsafe fn block<const R: usize>(
     for (r, row) in acc.iter().enumerate() {
         // SAFETY: bias[r] and row r of C, masked columns, are in bounds (caller).
         let bv = _mm512_set1_ps(unsafe { *bias.add(r) });
-        for q in 0..4 {
+        for q in 0..Q {
             let v = act16(_mm512_add_ps(row[q], bv), act);
             unsafe { _mm512_mask_storeu_ps(c.wrapping_add(r * ldc + 16 * q), masks[q], v) };
         }
@@ -144,13 +145,31 @@ pub unsafe fn gemm_bias_act(
             unsafe {
                 let (a, c, bias) = (a.add(i0 * lda), c.add(i0 * ldc + j0), bias.add(i0));
                 let b = b.add(j0);
-                match m - i0 {
-                    1 => block::<1>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
-                    2 => block::<2>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
-                    3 => block::<3>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
-                    4 => block::<4>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
-                    5 => block::<5>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
-                    _ => block::<6>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                match (m - i0, nr.div_ceil(16)) {
+                    (1, 1) => block::<1, 1>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (2, 1) => block::<2, 1>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (3, 1) => block::<3, 1>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (4, 1) => block::<4, 1>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (5, 1) => block::<5, 1>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (_, 1) => block::<6, 1>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (1, 2) => block::<1, 2>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (2, 2) => block::<2, 2>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (3, 2) => block::<3, 2>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (4, 2) => block::<4, 2>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (5, 2) => block::<5, 2>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (_, 2) => block::<6, 2>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (1, 3) => block::<1, 3>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (2, 3) => block::<2, 3>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (3, 3) => block::<3, 3>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (4, 3) => block::<4, 3>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (5, 3) => block::<5, 3>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (_, 3) => block::<6, 3>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (1, _) => block::<1, 4>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (2, _) => block::<2, 4>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (3, _) => block::<3, 4>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (4, _) => block::<4, 4>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (5, _) => block::<5, 4>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
+                    (_, _) => block::<6, 4>(k, a, lda, b, ldb, c, ldc, bias, masks, act),
                 }
             }
         }
