@@ -42,6 +42,12 @@ enum Command {
     Simulate(cli::simulate::Args),
     /// Run the visual front end alone on a sequence (features, tracks, timing).
     Track(cli::track::Args),
+    /// Detect objects in images with a YOLOv5 ONNX model (CPU engine).
+    Detect(cli::detect::Args),
+    /// Time the detector's inference (median and p95 latency).
+    DetectBench(cli::detect::BenchArgs),
+    /// What the planner makes of an ONNX model: layers, output shapes, parameter count.
+    ModelInfo(cli::detect::InfoArgs),
 }
 
 fn main() -> ExitCode {
@@ -57,6 +63,9 @@ fn main() -> ExitCode {
                 Command::Eval(a) => cli::eval::run(&ctx, a),
                 Command::Simulate(a) => cli::simulate::run(&ctx, a),
                 Command::Track(a) => cli::track::run(&ctx, a),
+                Command::Detect(a) => cli::detect::run(&ctx, a),
+                Command::DetectBench(a) => cli::detect::bench(&ctx, a),
+                Command::ModelInfo(a) => cli::detect::info(&ctx, a),
             }
         });
     match result {

@@ -1,0 +1,882 @@
+//! CPU kernels. Shapes were checked by the planner; kernels only index.
+//!
+//! Convolution is the whole cost of a YOLO network, so it is a GEMM: `W[cout, k] x col[k, hw]`
+//! with the `gemm` crate's blocked SIMD kernels (runtime-dispatched AVX2/AVX-512 on x86), where
+//! `col` is the input itself for 1x1 stride-1 convolutions and an im2col matrix otherwise. Bias
+//! and activation are applied in one pass over each output row. Depthwise convolutions run
+//! directly (a GEMM with one row per group is all overhead). Work is split over the calling rayon
+//! pool: GEMM threads inside `gemm`, rows of im2col and of the output pass with `par_chunks`.
+
+use rayon::prelude::*;
+
+use super::activation::{Act, bias_act};
+use super::plan::{Bcast, BinKind, ConvParams, PoolParams};
+
+/// `dst[m, n] = lhs[m, k] x rhs[k, n]`, all row-major with the given row strides.
+///
+/// # Safety
+/// `dst` must be valid for writes at `i * dst_rs + j` (`i < m`, `j < n`), `lhs` for reads at
+/// `i * lhs_rs + l` and `rhs` at `l * rhs_rs + j` (`l < k`), and `dst` must not overlap either.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_rm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    lhs: *const f32,
+    lhs_rs: usize,
+    rhs: *const f32,
+    rhs_rs: usize,
+    threads: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: forwarded to the caller.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            dst_rs as isize,
+            false,
+            lhs,
+            1,
+            lhs_rs as isize,
+            rhs,
+            1,
+            rhs_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+/// im2col of output columns `j0..j0 + nb` of one image into `col` (`[cin * kh * kw, nb]`):
+/// row `(c * kh + ky) * kw + kx`, column `j - j0` for output pixel `j = oy * ow + ox`.
+pub fn im2col_tile(
+    p: &ConvParams,
+    x: &[f32],
+    j0: usize,
+    nb: usize,
+    col: &mut [f32],
+    threads: usize,
+) {
+    let rows = p.cin * p.kh * p.kw;
+    let col = &mut col[..rows * nb];
+    if threads > 1 && rows * nb >= 2 * PAR_CHUNK {
+        let per = rows.div_ceil(threads * 2);
+        col.par_chunks_mut(per * nb)
+            .enumerate()
+            .for_each(|(t, part)| im2col_rows(p, x, j0, nb, t * per, part));
+    } else {
+        im2col_rows(p, x, j0, nb, 0, col);
+    }
+}
+
+/// Rows `r0..` of an im2col tile (as many as `col` holds).
+fn im2col_rows(p: &ConvParams, x: &[f32], j0: usize, nb: usize, r0: usize, col: &mut [f32]) {
+    let kk = p.kh * p.kw;
+    let j1 = j0 + nb;
+    for (r, row) in col.chunks_mut(nb).enumerate() {
+        let r = r0 + r;
+        let (c, ky, kx) = (r / kk, (r % kk) / p.kw, r % p.kw);
+        let plane = &x[c * p.h * p.w..(c + 1) * p.h * p.w];
+        let x0 = kx * p.dw;
+        // Output columns whose input column lies inside the image.
+        let lo = p.pw.saturating_sub(x0).div_ceil(p.sw).min(p.ow);
+        let hi = ((p.w + p.pw).saturating_sub(x0))
+            .div_ceil(p.sw)
+            .clamp(lo, p.ow);
+        let mut j = j0;
+        while j < j1 {
+            let (oy, ox0) = (j / p.ow, j % p.ow);
+            let ox1 = (ox0 + (j1 - j)).min(p.ow);
+            let out = &mut row[j - j0..j - j0 + (ox1 - ox0)];
+            j += ox1 - ox0;
+            let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
+            if iy < 0 || iy >= p.h as isize {
+                out.fill(0.0);
+                continue;
+            }
+            let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
+            let (a, b) = (lo.clamp(ox0, ox1), hi.clamp(ox0, ox1));
+            out[..a - ox0].fill(0.0);
+            out[b - ox0..].fill(0.0);
+            let seg = &mut out[a - ox0..b - ox0];
+            if p.sw == 1 {
+                let s0 = a + x0 - p.pw;
+                seg.copy_from_slice(&src[s0..s0 + (b - a)]);
+            } else if a < b {
+                let start = a * p.sw + x0 - p.pw;
+                strided_copy(&src[start..], p.sw, seg);
+            }
+        }
+    }
+}
+
+/// `dst[i] = src[i * stride]`; stride 2 (every downsampling convolution) as a vectorisable
+/// de-interleave.
+fn strided_copy(src: &[f32], stride: usize, dst: &mut [f32]) {
+    if stride == 2 {
+        let pairs = (src.len() / 2).min(dst.len());
+        for (o, pair) in dst[..pairs].iter_mut().zip(src.chunks_exact(2)) {
+            *o = pair[0];
+        }
+        for (i, o) in dst[pairs..].iter_mut().enumerate() {
+            *o = src[(pairs + i) * 2];
+        }
+    } else {
+        for (o, v) in dst.iter_mut().zip(src.iter().step_by(stride)) {
+            *o = *v;
+        }
+    }
+}
+
+/// A raw output pointer shared by tasks that write disjoint columns.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: tasks write disjoint elements (distinct column tiles); see `conv_tile`.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// The element `off` past the start (a method, so closures capture the `Sync` wrapper).
+    fn at(self, off: usize) -> *mut f32 {
+        self.0.wrapping_add(off)
+    }
+}
+
+/// One column tile of a (non-depthwise) convolution of one image: im2col (unless pointwise),
+/// one GEMM per group into the output columns, then bias + activation while the tile is hot.
+///
+/// # Safety
+/// `y` must point to the image's `[cout, oh * ow]` output, and no other thread may touch
+/// columns `j0..j0 + nb` of it meanwhile.
+unsafe fn conv_tile(
+    p: &ConvParams,
+    x: &[f32],
+    y: OutPtr,
+    j0: usize,
+    nb: usize,
+    col: &mut [f32],
+    gemm_threads: usize,
+) {
+    let ohw = p.oh * p.ow;
+    let (cog, kg) = (p.cout / p.group, p.k_per_group());
+    let pointwise = p.is_pointwise();
+    if !pointwise {
+        im2col_tile(p, x, j0, nb, col, gemm_threads);
+    }
+    #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
+    if super::microkernel::available() {
+        let col: &[f32] = col;
+        // Row blocks of whole 6-row micro-tiles, one per thread when the caller has threads
+        // to spare (tiles too few to spread).
+        let per = cog.div_ceil(gemm_threads.max(1)).div_ceil(6) * 6;
+        let work = |(g, r0): (usize, usize)| {
+            let rows = per.min(cog - r0);
+            let (rhs, rhs_rs) = if pointwise {
+                (x[g * kg * ohw + j0..].as_ptr(), ohw)
+            } else {
+                (col[g * kg * nb..].as_ptr(), nb)
+            };
+            let co = g * cog + r0;
+            // SAFETY: AVX-512F is available; weights rows co.., rhs rows of group g, output
+            // rows co.. columns j0..j0+nb and bias co.. are inside their buffers, and this
+            // task alone writes those output elements.
+            unsafe {
+                super::microkernel::gemm_bias_act(
+                    rows,
+                    nb,
+                    kg,
+                    p.weight[co * kg..].as_ptr(),
+                    kg,
+                    rhs,
+                    rhs_rs,
+                    y.at(co * ohw + j0),
+                    ohw,
+                    p.bias[co..].as_ptr(),
+                    p.act,
+                )
+            }
+        };
+        let per_group = cog.div_ceil(per);
+        let block = |i: usize| work((i / per_group, (i % per_group) * per));
+        if gemm_threads > 1 {
+            (0..p.group * per_group).into_par_iter().for_each(block);
+        } else {
+            (0..p.group * per_group).for_each(block);
+        }
+        return;
+    }
+    for g in 0..p.group {
+        let (rhs, rhs_rs) = if pointwise {
+            (x[g * kg * ohw + j0..].as_ptr(), ohw)
+        } else {
+            (col[g * kg * nb..].as_ptr(), nb)
+        };
+        // SAFETY: rows g*cog.. of the output tile, weights of group g, and rhs rows of group g
+        // are inside their buffers (shapes checked by the planner).
+        unsafe {
+            gemm_rm(
+                cog,
+                nb,
+                kg,
+                y.0.add(g * cog * ohw + j0),
+                ohw,
+                p.weight[g * cog * kg..].as_ptr(),
+                kg,
+                rhs,
+                rhs_rs,
+                gemm_threads,
+            );
+        }
+    }
+    for co in 0..p.cout {
+        // SAFETY: this tile's part of output row `co`, written only by this task.
+        let row = unsafe { std::slice::from_raw_parts_mut(y.0.add(co * ohw + j0), nb) };
+        bias_act(row, p.bias[co], p.act);
+    }
+}
+
+/// Direct depthwise convolution (one filter per channel).
+fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
+    let (hw, ohw, kk) = (p.h * p.w, p.oh * p.ow, p.kh * p.kw);
+    let work = |(c, out): (usize, &mut [f32])| {
+        let plane = &x[c * hw..(c + 1) * hw];
+        let wt = &p.weight[c * kk..(c + 1) * kk];
+        out.fill(0.0);
+        for ky in 0..p.kh {
+            for kx in 0..p.kw {
+                let wv = wt[ky * p.kw + kx];
+                for oy in 0..p.oh {
+                    let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
+                    if iy < 0 || iy >= p.h as isize {
+                        continue;
+                    }
+                    let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
+                    let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
+                    let x0 = kx * p.dw;
+                    let lo = p.pw.saturating_sub(x0).div_ceil(p.sw).min(p.ow);
+                    let hi = ((p.w + p.pw).saturating_sub(x0))
+                        .div_ceil(p.sw)
+                        .clamp(lo, p.ow);
+                    for ox in lo..hi {
+                        row[ox] += wv * src[ox * p.sw + x0 - p.pw];
+                    }
+                }
+            }
+        }
+        bias_act(out, p.bias[c], p.act);
+    };
+    if threads > 1 {
+        y.par_chunks_mut(ohw).enumerate().for_each(work);
+    } else {
+        y.chunks_mut(ohw).enumerate().for_each(work);
+    }
+}
+
+/// Convolution of `x` (`[n, cin, h, w]`) into `y` (`[n, cout, oh, ow]`). `scratch` holds
+/// `threads` im2col tiles of [`ConvParams::scratch_len`] floats.
+///
+/// Output columns are processed in tiles small enough that the im2col block and the output tile
+/// stay in L2; with enough tiles each thread takes every `threads`-th tile (GEMM single-threaded
+/// inside), otherwise the tiles run in turn with the GEMM itself parallel.
+pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threads: usize) {
+    let (chw, ohw) = (p.cin * p.h * p.w, p.oh * p.ow);
+    assert!(x.len() >= p.n * chw && y.len() >= p.n * p.cout * ohw);
+    let mut nb = p.tile_cols();
+    let mut tiles = ohw.div_ceil(nb);
+    if threads > 1 {
+        // A whole number of (smaller) tiles per thread, widths a multiple of 16 lanes, so the
+        // threads share the work evenly; never wider than the scratch tile.
+        let want = tiles.div_ceil(threads) * threads;
+        nb = ohw
+            .div_ceil(want)
+            .div_ceil(16)
+            .saturating_mul(16)
+            .clamp(1, nb);
+        tiles = ohw.div_ceil(nb);
+    }
+    let per = p.scratch_len();
+    assert!(scratch.len() >= per * threads.max(1));
+    for b in 0..p.n {
+        let xb = &x[b * chw..(b + 1) * chw];
+        let yb = &mut y[b * p.cout * ohw..(b + 1) * p.cout * ohw];
+        if p.is_depthwise() {
+            depthwise(p, xb, yb, threads);
+            continue;
+        }
+        let out = OutPtr(yb.as_mut_ptr());
+        if threads > 1 && tiles >= threads {
+            let work = |w: usize, col: &mut [f32]| {
+                for t in (w..tiles).step_by(threads) {
+                    let j0 = t * nb;
+                    // SAFETY: tile t is processed by worker t % threads only.
+                    unsafe { conv_tile(p, xb, out, j0, nb.min(ohw - j0), col, 1) };
+                }
+            };
+            if per == 0 {
+                (0..threads).into_par_iter().for_each(|w| work(w, &mut []));
+            } else {
+                scratch[..per * threads]
+                    .par_chunks_mut(per)
+                    .enumerate()
+                    .for_each(|(w, col)| work(w, col));
+            }
+        } else {
+            for t in 0..tiles {
+                let j0 = t * nb;
+                // SAFETY: tiles run one after another on this thread.
+                unsafe {
+                    conv_tile(
+                        p,
+                        xb,
+                        out,
+                        j0,
+                        nb.min(ohw - j0),
+                        &mut scratch[..per],
+                        threads,
+                    )
+                };
+            }
+        }
+    }
+}
+
+/// Widest input [`maxpool`] handles (the planner checks it).
+pub const MAX_POOL_WIDTH: usize = 4096;
+
+/// Max pooling with `-inf` padding (NCHW, `planes` = n * c).
+pub fn maxpool(
+    p: &PoolParams,
+    x: &[f32],
+    in_hw: (usize, usize),
+    y: &mut [f32],
+    out_hw: (usize, usize),
+    threads: usize,
+) {
+    let ((h, w), (oh, ow)) = (in_hw, out_hw);
+    let work = |(c, out): (usize, &mut [f32])| {
+        let plane = &x[c * h * w..(c + 1) * h * w];
+        // Separable: the maximum over the window's rows into `colmax` (a vectorisable running
+        // max over whole rows), then over the window's columns.
+        let mut colmax = [f32::NEG_INFINITY; MAX_POOL_WIDTH];
+        let colmax = &mut colmax[..w];
+        for oy in 0..oh {
+            let y0 = (oy * p.sh) as isize - p.ph as isize;
+            let (ya, yb) = (
+                y0.max(0) as usize,
+                ((y0 + p.kh as isize).min(h as isize)).max(0) as usize,
+            );
+            colmax.fill(f32::NEG_INFINITY);
+            for iy in ya..yb {
+                for (m, &v) in colmax.iter_mut().zip(&plane[iy * w..(iy + 1) * w]) {
+                    *m = m.max(v);
+                }
+            }
+            for (ox, o) in out[oy * ow..(oy + 1) * ow].iter_mut().enumerate() {
+                let x0 = (ox * p.sw) as isize - p.pw as isize;
+                let (xa, xb) = (
+                    x0.max(0) as usize,
+                    ((x0 + p.kw as isize).min(w as isize)).max(0) as usize,
+                );
+                *o = colmax[xa..xb.max(xa)]
+                    .iter()
+                    .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            }
+        }
+    };
+    if threads > 1 {
+        y.par_chunks_mut(oh * ow).enumerate().for_each(work);
+    } else {
+        y.chunks_mut(oh * ow).enumerate().for_each(work);
+    }
+}
+
+/// Nearest resize of the last two axes with precomputed source rows and columns.
+pub fn resize_nearest(x: &[f32], in_hw: (usize, usize), y: &mut [f32], rows: &[u32], cols: &[u32]) {
+    let (h, w) = in_hw;
+    let (oh, ow) = (rows.len(), cols.len());
+    for (c, out) in y.chunks_mut(oh * ow).enumerate() {
+        let plane = &x[c * h * w..(c + 1) * h * w];
+        for (oy, &sy) in rows.iter().enumerate() {
+            let src = &plane[sy as usize * w..(sy as usize + 1) * w];
+            for (o, &sx) in out[oy * ow..(oy + 1) * ow].iter_mut().zip(cols) {
+                *o = src[sx as usize];
+            }
+        }
+    }
+}
+
+/// Copies one input of a concatenation along `axis` into `y` (of `out_shape`), starting at
+/// `offset` along the axis.
+pub fn concat_part(
+    x: &[f32],
+    shape: &[usize],
+    axis: usize,
+    out_shape: &[usize],
+    offset: usize,
+    y: &mut [f32],
+    threads: usize,
+) {
+    let outer: usize = shape[..axis].iter().product();
+    let inner: usize = shape[axis + 1..].iter().product();
+    let chunk = shape[axis] * inner;
+    let total = out_shape[axis] * inner;
+    if chunk == 0 {
+        return;
+    }
+    let work = |(g, ys): (usize, &mut [f32])| {
+        for (i, yrow) in ys.chunks_mut(total).enumerate() {
+            let o = g * ROWS + i;
+            copy_small(
+                &mut yrow[offset * inner..offset * inner + chunk],
+                &x[o * chunk..(o + 1) * chunk],
+            );
+        }
+    };
+    if threads > 1 && outer * chunk >= 2 * PAR_CHUNK && outer >= 2 * ROWS {
+        y[..outer * total]
+            .par_chunks_mut(ROWS * total)
+            .enumerate()
+            .for_each(work);
+    } else {
+        y[..outer * total]
+            .chunks_mut(ROWS * total)
+            .enumerate()
+            .for_each(work);
+    }
+}
+
+/// Outer rows per task in concat/split.
+const ROWS: usize = 256;
+
+/// `dst.copy_from_slice(src)`, as a plain loop for the few-element rows of the Detect head's
+/// concatenations (a `memcpy` call per 2 floats costs more than the copy).
+#[inline]
+fn copy_small(dst: &mut [f32], src: &[f32]) {
+    if dst.len() < 16 {
+        for (d, s) in dst.iter_mut().zip(src) {
+            *d = *s;
+        }
+    } else {
+        dst.copy_from_slice(src);
+    }
+}
+
+/// Copies `k` entries of axis `axis` starting at `offset` out of `x` (of `shape`) into `y`.
+#[allow(clippy::too_many_arguments)]
+pub fn split_part(
+    x: &[f32],
+    shape: &[usize],
+    axis: usize,
+    offset: usize,
+    k: usize,
+    y: &mut [f32],
+    threads: usize,
+) {
+    let outer: usize = shape[..axis].iter().product();
+    let inner: usize = shape[axis + 1..].iter().product();
+    let total = shape[axis] * inner;
+    let chunk = k * inner;
+    if chunk == 0 {
+        return;
+    }
+    let work = |(g, ys): (usize, &mut [f32])| {
+        for (i, yrow) in ys.chunks_mut(chunk).enumerate() {
+            let src = (g * ROWS + i) * total + offset * inner;
+            copy_small(yrow, &x[src..src + chunk]);
+        }
+    };
+    if threads > 1 && outer * chunk >= 2 * PAR_CHUNK && outer >= 2 * ROWS {
+        y[..outer * chunk]
+            .par_chunks_mut(ROWS * chunk)
+            .enumerate()
+            .for_each(work);
+    } else {
+        y[..outer * chunk]
+            .chunks_mut(ROWS * chunk)
+            .enumerate()
+            .for_each(work);
+    }
+}
+
+/// Highest rank [`transpose`] handles (the planner checks it).
+pub const MAX_RANK: usize = 8;
+
+/// General transpose: output axis `d` is input axis `perm[d]`. The innermost output axis runs
+/// in a tight strided loop.
+pub fn transpose(x: &[f32], shape: &[usize], perm: &[usize], y: &mut [f32]) {
+    let rank = shape.len();
+    if rank == 0 || rank > MAX_RANK {
+        y.copy_from_slice(x);
+        return;
+    }
+    let mut st = [0usize; MAX_RANK];
+    let mut acc = 1;
+    for d in (0..rank).rev() {
+        st[d] = acc;
+        acc *= shape[d];
+    }
+    let mut out = [0usize; MAX_RANK];
+    let mut ost = [0usize; MAX_RANK];
+    for d in 0..rank {
+        out[d] = shape[perm[d]];
+        ost[d] = st[perm[d]];
+    }
+    let inner = out[rank - 1];
+    let inner_stride = ost[rank - 1];
+    if inner == 0 {
+        return;
+    }
+    let mut coord = [0usize; MAX_RANK];
+    let mut base = 0usize;
+    for row in y.chunks_mut(inner) {
+        for (i, o) in row.iter_mut().enumerate() {
+            *o = x[base + i * inner_stride];
+        }
+        for d in (0..rank - 1).rev() {
+            coord[d] += 1;
+            base += ost[d];
+            if coord[d] < out[d] {
+                break;
+            }
+            base -= coord[d] * ost[d];
+            coord[d] = 0;
+        }
+    }
+}
+
+/// `[b, r, c] -> [b, c, r]` in stripes of 16 columns: each input cache line is read once and
+/// each stripe's output rows (contiguous, a few KiB) are written once; stripes are spread over
+/// the pool when `threads > 1`.
+pub fn transpose_2d(x: &[f32], (b, r, c): (usize, usize, usize), y: &mut [f32], threads: usize) {
+    const T: usize = 16;
+    if r == 0 || c == 0 {
+        return;
+    }
+    for n in 0..b {
+        let xs = &x[n * r * c..(n + 1) * r * c];
+        let ys = &mut y[n * r * c..(n + 1) * r * c];
+        let stripe = |(s, out): (usize, &mut [f32])| {
+            let j0 = s * T;
+            let w = out.len() / r;
+            for i in 0..r {
+                let row = &xs[i * c + j0..i * c + j0 + w];
+                for (dj, &v) in row.iter().enumerate() {
+                    out[dj * r + i] = v;
+                }
+            }
+        };
+        if threads > 1 && r * c >= 2 * PAR_CHUNK {
+            ys.par_chunks_mut(T * r).enumerate().for_each(stripe);
+        } else {
+            ys.chunks_mut(T * r).enumerate().for_each(stripe);
+        }
+    }
+}
+
+/// Elements per rayon task in the elementwise passes (large enough to amortise a task).
+const PAR_CHUNK: usize = 32_768;
+
+fn binary_serial(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f32]) {
+    match bcast {
+        Bcast::Same => match kind {
+            BinKind::Add => y
+                .iter_mut()
+                .zip(a.iter().zip(b))
+                .for_each(|(o, (x, z))| *o = x + z),
+            BinKind::Mul => y
+                .iter_mut()
+                .zip(a.iter().zip(b))
+                .for_each(|(o, (x, z))| *o = x * z),
+            _ => y
+                .iter_mut()
+                .zip(a.iter().zip(b))
+                .for_each(|(o, (x, z))| *o = kind.apply(*x, *z)),
+        },
+        Bcast::ScalarA => y
+            .iter_mut()
+            .zip(b)
+            .for_each(|(o, z)| *o = kind.apply(a[0], *z)),
+        Bcast::ScalarB => {
+            let s = b[0];
+            match kind {
+                BinKind::Mul => y.iter_mut().zip(a).for_each(|(o, x)| *o = x * s),
+                BinKind::Add => y.iter_mut().zip(a).for_each(|(o, x)| *o = x + s),
+                BinKind::Pow if s == 2.0 => y.iter_mut().zip(a).for_each(|(o, x)| *o = x * x),
+                _ => y
+                    .iter_mut()
+                    .zip(a)
+                    .for_each(|(o, x)| *o = kind.apply(*x, s)),
+            }
+        }
+        Bcast::Index(ia, ib) => {
+            for ((o, &i), &j) in y.iter_mut().zip(ia).zip(ib) {
+                *o = kind.apply(a[i as usize], b[j as usize]);
+            }
+        }
+    }
+}
+
+/// Elementwise binary op (chunks spread over the pool when large and `threads > 1`).
+pub fn binary(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f32], threads: usize) {
+    if threads <= 1 || y.len() < 2 * PAR_CHUNK || matches!(bcast, Bcast::Index(..)) {
+        return binary_serial(kind, bcast, a, b, y);
+    }
+    y.par_chunks_mut(PAR_CHUNK).enumerate().for_each(|(i, yc)| {
+        let r = i * PAR_CHUNK..i * PAR_CHUNK + yc.len();
+        let (ac, bc) = match bcast {
+            Bcast::Same => (&a[r.clone()], &b[r]),
+            Bcast::ScalarA => (a, &b[r]),
+            _ => (&a[r], b),
+        };
+        binary_serial(kind, bcast, ac, bc, yc)
+    });
+}
+
+/// Standalone activation (one not fused into a convolution).
+pub fn activation(act: Act, x: &[f32], y: &mut [f32], threads: usize) {
+    let work = |(yc, xc): (&mut [f32], &[f32])| {
+        yc.copy_from_slice(xc);
+        bias_act(yc, 0.0, act);
+    };
+    if threads > 1 && y.len() >= 2 * PAR_CHUNK {
+        y.par_chunks_mut(PAR_CHUNK)
+            .zip(x.par_chunks(PAR_CHUNK))
+            .for_each(work);
+    } else {
+        work((y, x));
+    }
+}
+
+/// `y[i] = x[index[i]]`.
+pub fn gather(x: &[f32], index: &[u32], y: &mut [f32]) {
+    for (o, &i) in y.iter_mut().zip(index) {
+        *o = x[i as usize];
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Straightforward reference convolution.
+    fn naive(p: &ConvParams, x: &[f32]) -> Vec<f32> {
+        let mut y = vec![0.0; p.n * p.cout * p.oh * p.ow];
+        let cig = p.cin / p.group;
+        let cog = p.cout / p.group;
+        for b in 0..p.n {
+            for co in 0..p.cout {
+                let g = co / cog;
+                for oy in 0..p.oh {
+                    for ox in 0..p.ow {
+                        let mut s = p.bias[co];
+                        for ci in 0..cig {
+                            for ky in 0..p.kh {
+                                for kx in 0..p.kw {
+                                    let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
+                                    let ix = (ox * p.sw + kx * p.dw) as isize - p.pw as isize;
+                                    if iy < 0 || ix < 0 || iy >= p.h as isize || ix >= p.w as isize
+                                    {
+                                        continue;
+                                    }
+                                    let c = g * cig + ci;
+                                    let xv = x
+                                        [((b * p.cin + c) * p.h + iy as usize) * p.w + ix as usize];
+                                    let wv = p.weight[((co * cig + ci) * p.kh + ky) * p.kw + kx];
+                                    s += xv * wv;
+                                }
+                            }
+                        }
+                        let v = match p.act {
+                            Act::None => s,
+                            Act::Relu => s.max(0.0),
+                            Act::Sigmoid => 1.0 / (1.0 + (-s).exp()),
+                            Act::Silu => s / (1.0 + (-s).exp()),
+                        };
+                        y[((b * p.cout + co) * p.oh + oy) * p.ow + ox] = v;
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn params(
+        cin: usize,
+        cout: usize,
+        hw: (usize, usize),
+        k: usize,
+        s: usize,
+        pad: usize,
+        d: usize,
+        group: usize,
+        act: Act,
+    ) -> ConvParams {
+        let (h, w) = hw;
+        let eff = d * (k - 1) + 1;
+        let oh = (h + 2 * pad - eff) / s + 1;
+        let ow = (w + 2 * pad - eff) / s + 1;
+        let nw = cout * cin / group * k * k;
+        ConvParams {
+            n: 2,
+            cin,
+            h,
+            w,
+            cout,
+            oh,
+            ow,
+            kh: k,
+            kw: k,
+            sh: s,
+            sw: s,
+            ph: pad,
+            pw: pad,
+            dh: d,
+            dw: d,
+            group,
+            weight: (0..nw)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 97.0)
+                .collect(),
+            bias: (0..cout).map(|i| i as f32 * 0.1 - 0.3).collect(),
+            act,
+        }
+    }
+
+    #[test]
+    fn conv_matches_naive() {
+        let cases = [
+            params(3, 8, (9, 11), 3, 1, 1, 1, 1, Act::Silu),
+            params(4, 6, (10, 7), 3, 2, 1, 1, 1, Act::None),
+            params(3, 5, (13, 13), 6, 2, 2, 1, 1, Act::Relu),
+            params(8, 16, (5, 6), 1, 1, 0, 1, 1, Act::Sigmoid),
+            params(6, 6, (8, 9), 3, 1, 1, 1, 6, Act::Silu),
+            params(6, 6, (8, 9), 5, 2, 2, 1, 6, Act::None),
+            params(8, 4, (7, 7), 3, 1, 2, 2, 2, Act::Relu),
+        ];
+        for p in cases {
+            let x: Vec<f32> = (0..p.n * p.cin * p.h * p.w)
+                .map(|i| ((i * 7919 % 256) as f32) / 255.0 - 0.4)
+                .collect();
+            let want = naive(&p, &x);
+            for threads in [1, 2] {
+                let mut y = vec![f32::NAN; want.len()];
+                let mut scratch = vec![0.0; p.scratch_len() * threads];
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| conv(&p, &x, &mut y, &mut scratch, threads));
+                let err = y
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f32::max);
+                assert!(err < 1e-4, "{p:?}: max error {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn maxpool_pads_with_neg_inf() {
+        let p = PoolParams {
+            kh: 3,
+            kw: 3,
+            sh: 1,
+            sw: 1,
+            ph: 1,
+            pw: 1,
+        };
+        let x: Vec<f32> = vec![-5.0, -1.0, -3.0, -4.0];
+        let mut y = vec![0.0; 4];
+        maxpool(&p, &x, (2, 2), &mut y, (2, 2), 1);
+        assert_eq!(y, vec![-1.0; 4]);
+    }
+
+    #[test]
+    fn maxpool_matches_naive() {
+        for (k, st, pad, h, w) in [(5, 1, 2, 9, 11), (3, 2, 1, 8, 7), (2, 2, 0, 6, 6)] {
+            let p = PoolParams {
+                kh: k,
+                kw: k,
+                sh: st,
+                sw: st,
+                ph: pad,
+                pw: pad,
+            };
+            let (oh, ow) = ((h + 2 * pad - k) / st + 1, (w + 2 * pad - k) / st + 1);
+            let x: Vec<f32> = (0..2 * h * w)
+                .map(|i| ((i * 7919 % 97) as f32) - 50.0)
+                .collect();
+            let mut y = vec![0.0; 2 * oh * ow];
+            maxpool(&p, &x, (h, w), &mut y, (oh, ow), 1);
+            for c in 0..2 {
+                for oy in 0..oh {
+                    for ox in 0..ow {
+                        let mut m = f32::NEG_INFINITY;
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let (iy, ix) = (
+                                    (oy * st + ky) as isize - pad as isize,
+                                    (ox * st + kx) as isize - pad as isize,
+                                );
+                                if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                                    m = m.max(x[c * h * w + iy as usize * w + ix as usize]);
+                                }
+                            }
+                        }
+                        assert_eq!(y[(c * oh + oy) * ow + ox], m);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn transpose_matches_index_map() {
+        let shape = [2, 3, 4, 5];
+        let perm = [0, 2, 3, 1];
+        let x: Vec<f32> = (0..120).map(|i| i as f32).collect();
+        let mut y = vec![0.0; 120];
+        transpose(&x, &shape, &perm, &mut y);
+        let (_, idx) = crate::detector::plan::transpose_index(&shape, &perm);
+        let want: Vec<f32> = idx.iter().map(|&i| x[i]).collect();
+        assert_eq!(y, want);
+        // The Detect head's permutation, as a blocked batched 2-D transpose.
+        use crate::detector::plan::as_batched_2d;
+        for (shape, perm) in [
+            (vec![1, 3, 5, 4, 7], vec![0, 1, 3, 4, 2]),
+            (vec![2, 19, 33], vec![0, 2, 1]),
+            (vec![19, 1, 33], vec![2, 1, 0]),
+        ] {
+            let n: usize = shape.iter().product();
+            let x: Vec<f32> = (0..n).map(|i| i as f32).collect();
+            let mut y = vec![0.0; n];
+            let b = as_batched_2d(&shape, &perm).expect("a batched 2-D transpose");
+            transpose_2d(&x, b, &mut y, 1);
+            let mut y2 = vec![0.0; n];
+            transpose_2d(&x, b, &mut y2, 2);
+            assert_eq!(y, y2);
+            let (_, idx) = crate::detector::plan::transpose_index(&shape, &perm);
+            let want: Vec<f32> = idx.iter().map(|&i| x[i]).collect();
+            assert_eq!(y, want, "{shape:?} {perm:?}");
+        }
+        assert_eq!(as_batched_2d(&[2, 3, 4], &[1, 0, 2]), None);
+    }
+}
