@@ -13,8 +13,8 @@ ms_median, ms_p95 for both and the ratio rpeod / onnxruntime.
 
 The shared YOLOv5n export has its grid sizes baked in (640 only), so for other sizes a variant is
 written to /tmp: input dims, Resize targets, Detect-head reshapes and grid constants rescaled (grid
-and anchor-grid constants are sliced; they do not depend on the image size). Needs numpy, onnx and
-onnxruntime (install them into a throwaway venv, e.g. /tmp/venv).
+and anchor-grid constants are sliced; they do not depend on the image size). numpy, onnx and
+onnxruntime are installed into target/bench-venv on first use.
 """
 import argparse
 import json
@@ -23,6 +23,10 @@ import subprocess
 import sys
 import time
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_env import ensure  # noqa: E402
+
+ensure(["numpy", "onnx", "onnxruntime"], ["numpy", "onnx", "onnxruntime"])
 import numpy as np
 import onnx
 import onnxruntime as ort

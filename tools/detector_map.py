@@ -18,8 +18,12 @@ import struct
 import subprocess
 import sys
 
-from pycocotools.coco import COCO
-from pycocotools.cocoeval import COCOeval
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_env import ensure  # noqa: E402
+
+ensure(["numpy", "pycocotools"], ["numpy", "pycocotools"])
+from pycocotools.coco import COCO  # noqa: E402
+from pycocotools.cocoeval import COCOeval  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)

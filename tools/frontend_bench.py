@@ -9,11 +9,15 @@ then cur left -> right LK with a reverse check. Window 21x21, maxLevel 3, 30 ite
 Image decoding is excluded on both sides.
 
 usage: frontend_bench.py ASL_DIR [--rpeod target/release/rpeod] [--threads N] [--max-frames N]
-(installs nothing itself; needs numpy and opencv-python-headless, e.g. in a venv)"""
+numpy and opencv-python-headless are installed into target/bench-venv on first use."""
 import argparse, glob, json, os, subprocess, sys, time
 
-import cv2
-import numpy as np
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_env import ensure  # noqa: E402
+
+ensure(["numpy", "opencv-python-headless"], ["numpy", "cv2"])
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 
 def read_yaml(path):

@@ -2,8 +2,13 @@
 """OpenCV reference for the KLT warp check in tests/frontend.rs: the same 20 real V1_01_micro frames,
 the same Catmull-Rom warps (shift + rotation up to 1 deg), goodFeaturesToTrack(150, 0.001, 20) and
 calcOpticalFlowPyrLK(21x21, maxLevel 3, 30 iterations, eps 0.01). Prints the median error.
-usage: klt_warp_opencv.py [SHARED_DIR] [MAX_ROT_DEG]   (pip install opencv-python-headless numpy)"""
-import cv2, numpy as np, glob, math, os, sys
+usage: klt_warp_opencv.py [SHARED_DIR] [MAX_ROT_DEG]
+(numpy and opencv-python-headless are installed into target/bench-venv on first use)"""
+import glob, math, os, sys
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_env import ensure  # noqa: E402
+ensure(["numpy", "opencv-python-headless"], ["numpy", "cv2"])
+import cv2, numpy as np  # noqa: E402
 shared = sys.argv[1] if len(sys.argv) > 1 else os.environ.get('RPEOD_SHARED', os.path.join(os.path.dirname(__file__), '..', '..', 'shared'))
 max_rot = float(sys.argv[2]) if len(sys.argv) > 2 else 1.0
 files = sorted(glob.glob(os.path.join(shared, 'data/euroc/V1_01_micro/mav0/cam0/data/*.png')))
