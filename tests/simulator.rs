@@ -358,3 +358,87 @@ fn cli_simulate_writes_a_sequence_info_can_read() {
     let o = common::rpeod(&["simulate", "--out", out.to_str().unwrap(), "--seconds", "0"]);
     common::assert_clean_failure(&o, &["--seconds"]);
 }
+
+/// The target billboard is what it is for: the shared COCO YOLOv5n finds a person where the
+/// target's ground truth projects into cam0.
+#[test]
+fn yolov5n_finds_the_simulated_target() {
+    let Some(model) = common::shared("models/yolov5n/yolov5n.onnx") else {
+        return;
+    };
+    let Some(photos) = common::shared("data/images") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let opts = SimOptions {
+        seconds: 2.0,
+        target: true,
+        rate_cam_hz: 2.0,
+        photos: Some(photos),
+        ..Default::default()
+    };
+    let seq = sim(dir.path(), opts);
+    let cam = Camera::from_calibration(&seq.cam0.as_ref().unwrap().calib);
+    let t_b_c = seq.cam0.as_ref().unwrap().calib.t_b_s;
+    let gt = seq.groundtruth.as_ref().unwrap();
+    let target: Vec<(i64, Vector3<f64>)> =
+        std::fs::read_to_string(dir.path().join("mav0/target0/data.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| {
+                let f: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+                (f[0] as i64, Vector3::new(f[1], f[2], f[3]))
+            })
+            .collect();
+    let o = common::rpeod(&[
+        "-q",
+        "detect",
+        "--model",
+        model.to_str().unwrap(),
+        "--json",
+        dir.path().join("mav0/cam0/data").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let (mut visible, mut found) = (0, 0);
+    for line in common::stdout(&o).lines() {
+        let j: serde_json::Value = serde_json::from_str(line).unwrap();
+        let name = std::path::Path::new(j["image"].as_str().unwrap())
+            .file_stem()
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .to_string();
+        let t: i64 = name.parse().unwrap();
+        let p_w = target.iter().find(|(tt, _)| *tt == t).unwrap().1;
+        let t_w_c = gt.iter().find(|s| s.t_ns == t).unwrap().pose * t_b_c;
+        let Some(uv) = cam.project(&(t_w_c.inverse() * nalgebra::Point3::from(p_w)).coords) else {
+            continue;
+        };
+        if !cam.in_image(&uv, 20.0) {
+            continue;
+        }
+        visible += 1;
+        let hit = j["detections"].as_array().unwrap().iter().any(|d| {
+            let d: Vec<f64> = d
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            d[5] == 0.0
+                && d[4] > 0.4
+                && d[0] <= uv.x
+                && uv.x <= d[2]
+                && d[1] <= uv.y
+                && uv.y <= d[3]
+        });
+        found += hit as usize;
+    }
+    println!("target visible in {visible} frames, a person detected on it in {found}");
+    assert!(visible >= 3, "the target should be in view at the start");
+    assert!(
+        found * 10 >= visible * 8,
+        "person found in {found} of {visible} frames"
+    );
+}
