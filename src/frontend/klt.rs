@@ -78,6 +78,23 @@ fn window_fits(l: &Level, x0: isize, y0: isize, win: usize) -> bool {
     x0 >= -p && y0 >= -p && x0 + read < l.w as isize + p && y0 + win as isize + 1 < l.h as isize + p
 }
 
+/// Top-left integer corner of a `win` window centred on `c` and the bilinear weights
+/// (w00, w01, w10, w11) of its sub-pixel offset, shared by every pixel of the window.
+#[inline(always)]
+fn window_corner(c: (f32, f32), win: usize) -> (isize, isize, [f32; 4]) {
+    let half = (win / 2) as f32;
+    let (px, py) = (c.0 - half, c.1 - half);
+    let (x0, y0) = (px.floor(), py.floor());
+    let (fx, fy) = (px - x0, py - y0);
+    let w = [
+        (1.0 - fx) * (1.0 - fy),
+        fx * (1.0 - fy),
+        (1.0 - fx) * fy,
+        fx * fy,
+    ];
+    (x0 as isize, y0 as isize, w)
+}
+
 /// Bilinear samples of `LANES` consecutive columns starting at `base` between rows `j0` and
 /// `j1` (weights `w` = w00, w01, w10, w11). Fixed-size views at each tap offset are plain
 /// lane-wide loads without bounds checks, so this vectorises (a shifted index into one array
@@ -112,20 +129,10 @@ fn sample_template(
     win: usize,
     t: &mut Template,
 ) -> Option<(f32, f32, f32)> {
-    let half = (win / 2) as f32;
-    let (px, py) = (c.0 - half, c.1 - half);
-    let (x0, y0) = (px.floor(), py.floor());
-    let (fx, fy) = (px - x0, py - y0);
-    let (x0, y0) = (x0 as isize, y0 as isize);
+    let (x0, y0, [w00, w01, w10, w11]) = window_corner(c, win);
     if !window_fits(l, x0 - 1, y0 - 1, win + 2) {
         return None;
     }
-    let (w00, w01, w10, w11) = (
-        (1.0 - fx) * (1.0 - fy),
-        fx * (1.0 - fy),
-        (1.0 - fx) * fy,
-        fx * fy,
-    );
     let stride = l.stride();
     // Interpolated (win + 2)^2 patch, rows of MAX_PATCH.
     let side = win + 2;
@@ -192,20 +199,10 @@ fn sample_template(
 /// One Gauss-Newton right-hand side: b = sum (J - I) grad I over the window at (x, y) of `next`.
 #[inline(always)]
 fn mismatch(l: &Level, p: (f32, f32), win: usize, t: &Template) -> Option<(f32, f32)> {
-    let half = (win / 2) as f32;
-    let (px, py) = (p.0 - half, p.1 - half);
-    let (x0, y0) = (px.floor(), py.floor());
-    let (fx, fy) = (px - x0, py - y0);
-    let (x0, y0) = (x0 as isize, y0 as isize);
+    let (x0, y0, [w00, w01, w10, w11]) = window_corner(p, win);
     if !window_fits(l, x0, y0, win) {
         return None;
     }
-    let (w00, w01, w10, w11) = (
-        (1.0 - fx) * (1.0 - fy),
-        fx * (1.0 - fy),
-        (1.0 - fx) * fy,
-        fx * fy,
-    );
     let stride = l.stride();
     let chunks = win.div_ceil(LANES);
     #[cfg(target_arch = "x86_64")]
