@@ -15,6 +15,7 @@ pub mod estimator;
 pub mod eval;
 pub mod frontend;
 pub mod geometry;
+pub mod gpu;
 pub mod imu;
 pub mod link;
 pub mod shared;

@@ -66,3 +66,24 @@ pub fn assert_clean_failure(o: &Output, needles: &[&str]) {
 pub fn rel(a: f64, b: f64) -> f64 {
     (a - b).abs() / b.abs().max(1e-300)
 }
+
+/// Set in CI: a GPU test that finds no adapter fails instead of skipping.
+pub const REQUIRE_GPU_ENV: &str = "RPEOD_REQUIRE_GPU";
+
+/// The GPU, or `None` (with a printed reason) when there is no adapter; panics instead under
+/// `RPEOD_REQUIRE_GPU`.
+pub fn gpu() -> Option<rpeod::gpu::GpuContext> {
+    match rpeod::gpu::GpuContext::new() {
+        Ok(g) => {
+            eprintln!("GPU: {} ({:?})", g.info.name, g.info.backend);
+            Some(g)
+        }
+        Err(e) => {
+            if std::env::var_os(REQUIRE_GPU_ENV).is_some_and(|v| !v.is_empty() && v != "0") {
+                panic!("{e}, and {REQUIRE_GPU_ENV} forbids skipping");
+            }
+            eprintln!("SKIPPED: {e}");
+            None
+        }
+    }
+}

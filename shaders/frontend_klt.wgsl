@@ -1,0 +1,198 @@
+// Pyramidal Lucas-Kanade, one invocation per tracking job: the GPU twin of
+// src/frontend/klt.rs (same window corner, same tpatch gradients, same stopping rules), so the
+// CPU and GPU paths agree to float rounding. Images are the CPU pyramid's padded 8-bit levels,
+// four pixels per u32.
+
+struct Level {
+    offset: u32, // byte offset of the padded buffer in `img`
+    w: u32,
+    h: u32,
+    stride: u32,
+};
+
+struct Job {
+    src: u32, // index of level 0 of the template's pyramid in `levels`
+    dst: u32, // index of level 0 of the target's pyramid
+    px: f32,
+    py: f32,
+    gx: f32,
+    gy: f32,
+};
+
+struct Params {
+    win: u32,
+    top: u32, // highest level used
+    max_iter: u32,
+    n_jobs: u32,
+    eps: f32,
+    min_eig: f32,
+    pad0: f32,
+    pad1: f32,
+};
+
+struct Out {
+    x: f32,
+    y: f32,
+    ok: u32,
+    pad: u32,
+};
+
+@group(0) @binding(0) var<storage, read> img: array<u32>;
+@group(0) @binding(1) var<storage, read> levels: array<Level>;
+@group(0) @binding(2) var<storage, read> jobs: array<Job>;
+@group(0) @binding(3) var<uniform> params: Params;
+@group(0) @binding(4) var<storage, read_write> results: array<Out>;
+
+const PAD: i32 = 16;
+const LANES: u32 = 8u;
+const MAX_WIN: u32 = 31u;
+
+var<private> tv: array<f32, 961>;
+var<private> tgx: array<f32, 961>;
+var<private> tgy: array<f32, 961>;
+var<private> tpatch: array<f32, 1089>;
+
+fn pixel(l: Level, x: i32, y: i32) -> f32 {
+    let i = l.offset + u32((y + PAD) * i32(l.stride) + x + PAD);
+    return f32((img[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu);
+}
+
+fn fits(l: Level, x0: i32, y0: i32, win: u32) -> bool {
+    let p = PAD - 1;
+    let read = i32(((win + LANES - 1u) / LANES) * LANES + 1u);
+    return x0 >= -p && y0 >= -p && x0 + read < i32(l.w) + p && y0 + i32(win) + 1 < i32(l.h) + p;
+}
+
+struct Corner {
+    x0: i32,
+    y0: i32,
+    w: vec4<f32>,
+};
+
+fn corner(c: vec2<f32>, win: u32) -> Corner {
+    let half = f32(win / 2u);
+    let p = c - vec2<f32>(half, half);
+    let f0 = floor(p);
+    let fr = p - f0;
+    let w = vec4<f32>((1.0 - fr.x) * (1.0 - fr.y), fr.x * (1.0 - fr.y), (1.0 - fr.x) * fr.y, fr.x * fr.y);
+    return Corner(i32(f0.x), i32(f0.y), w);
+}
+
+fn bilinear(l: Level, x: i32, y: i32, w: vec4<f32>) -> f32 {
+    return w.x * pixel(l, x, y) + w.y * pixel(l, x + 1, y) + w.z * pixel(l, x, y + 1) + w.w * pixel(l, x + 1, y + 1);
+}
+
+// Fills the template; returns (a11, a12, a22, ok).
+fn sample_template(l: Level, c: vec2<f32>, win: u32) -> vec4<f32> {
+    let k = corner(c, win);
+    if (!fits(l, k.x0 - 1, k.y0 - 1, win + 2u)) {
+        return vec4<f32>(0.0, 0.0, 0.0, 0.0);
+    }
+    let side = win + 2u;
+    for (var r = 0u; r < side; r++) {
+        for (var q = 0u; q < side; q++) {
+            tpatch[r * side + q] = bilinear(l, k.x0 - 1 + i32(q), k.y0 - 1 + i32(r), k.w);
+        }
+    }
+    var a = vec3<f32>(0.0, 0.0, 0.0);
+    for (var r = 0u; r < win; r++) {
+        for (var q = 0u; q < win; q++) {
+            let m0 = tpatch[r * side + q];
+            let m1 = tpatch[r * side + q + 1u];
+            let m2 = tpatch[r * side + q + 2u];
+            let c0 = tpatch[(r + 1u) * side + q];
+            let c1 = tpatch[(r + 1u) * side + q + 1u];
+            let c2 = tpatch[(r + 1u) * side + q + 2u];
+            let q0 = tpatch[(r + 2u) * side + q];
+            let q1 = tpatch[(r + 2u) * side + q + 1u];
+            let q2 = tpatch[(r + 2u) * side + q + 2u];
+            let gx = (1.0 / 32.0) * (3.0 * (m2 - m0) + 10.0 * (c2 - c0) + 3.0 * (q2 - q0));
+            let gy = (1.0 / 32.0) * (3.0 * (q0 - m0) + 10.0 * (q1 - m1) + 3.0 * (q2 - m2));
+            tv[r * win + q] = c1;
+            tgx[r * win + q] = gx;
+            tgy[r * win + q] = gy;
+            a += vec3<f32>(gx * gx, gx * gy, gy * gy);
+        }
+    }
+    return vec4<f32>(a, 1.0);
+}
+
+// Gauss-Newton right-hand side at p; (b1, b2, ok).
+fn mismatch(l: Level, p: vec2<f32>, win: u32) -> vec3<f32> {
+    let k = corner(p, win);
+    if (!fits(l, k.x0, k.y0, win)) {
+        return vec3<f32>(0.0, 0.0, 0.0);
+    }
+    var b = vec2<f32>(0.0, 0.0);
+    for (var r = 0u; r < win; r++) {
+        for (var q = 0u; q < win; q++) {
+            let d = bilinear(l, k.x0 + i32(q), k.y0 + i32(r), k.w) - tv[r * win + q];
+            b += d * vec2<f32>(tgx[r * win + q], tgy[r * win + q]);
+        }
+    }
+    return vec3<f32>(b, 1.0);
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let j = gid.x;
+    if (j >= params.n_jobs) {
+        return;
+    }
+    let job = jobs[j];
+    let win = params.win;
+    let top = params.top;
+    let area = f32(win * win);
+    let p = vec2<f32>(job.px, job.py);
+    var q = vec2<f32>(job.gx, job.gy) * (1.0 / f32(1u << top));
+    results[j] = Out(0.0, 0.0, 0u, 0u);
+    for (var li = i32(top); li >= 0; li--) {
+        let level = u32(li);
+        let s = 1.0 / f32(1u << level);
+        let lp = levels[job.src + level];
+        let ln = levels[job.dst + level];
+        let a = sample_template(lp, p * s, win);
+        var skip = a.w == 0.0;
+        let det = a.x * a.z - a.y * a.y;
+        let min_eig = (a.x + a.z - sqrt((a.x - a.z) * (a.x - a.z) + 4.0 * a.y * a.y)) / (2.0 * area);
+        if (!skip && (min_eig < params.min_eig || det < 1.1920929e-7)) {
+            skip = true;
+        }
+        if (skip) {
+            if (level == 0u) {
+                return;
+            }
+            q = q * 2.0;
+            continue;
+        }
+        let inv_det = 1.0 / det;
+        var prev_step = vec2<f32>(0.0, 0.0);
+        for (var it = 0u; it < params.max_iter; it++) {
+            let b = mismatch(ln, q, win);
+            if (b.z == 0.0) {
+                if (level == 0u) {
+                    return;
+                }
+                break;
+            }
+            let step = vec2<f32>(-(a.z * b.x - a.y * b.y) * inv_det, -(a.x * b.y - a.y * b.x) * inv_det);
+            q = q + step;
+            if (dot(step, step) <= params.eps * params.eps) {
+                break;
+            }
+            if (it > 0u && abs(step.x + prev_step.x) < 0.01 && abs(step.y + prev_step.y) < 0.01) {
+                q = q - 0.5 * step;
+                break;
+            }
+            prev_step = step;
+        }
+        if (level > 0u) {
+            q = q * 2.0;
+        }
+    }
+    let l0 = levels[job.dst];
+    let inside = q.x >= 0.0 && q.y >= 0.0 && q.x <= f32(l0.w - 1u) && q.y <= f32(l0.h - 1u);
+    if (inside) {
+        results[j] = Out(q.x, q.y, 1u, 0u);
+    }
+}
