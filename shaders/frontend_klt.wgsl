@@ -17,6 +17,8 @@ struct Job {
     py: f32,
     gx: f32,
     gy: f32,
+    back: u32, // 1: also track the result back from dst to src, starting at p
+    pad: u32,
 };
 
 struct Params {
@@ -33,8 +35,12 @@ struct Params {
 struct Out {
     x: f32,
     y: f32,
-    ok: u32,
-    pad: u32,
+    bx: f32,
+    by: f32,
+    ok: u32, // bit 0: forward tracked, bit 1: back-tracked
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
 };
 
 @group(0) @binding(0) var<storage, read> img: array<u32>;
@@ -133,6 +139,64 @@ fn mismatch(l: Level, p: vec2<f32>, win: u32) -> vec3<f32> {
     return vec3<f32>(b, 1.0);
 }
 
+// Tracks p from pyramid `src` into `dst` starting at `guess`: (x, y, ok).
+fn track(src: u32, dst: u32, p: vec2<f32>, guess: vec2<f32>) -> vec3<f32> {
+    let win = params.win;
+    let top = params.top;
+    let area = f32(win * win);
+    var q = guess * (1.0 / f32(1u << top));
+    var failed = false;
+    var li = i32(top);
+    loop {
+        if (li < 0 || failed) {
+            break;
+        }
+        let level = u32(li);
+        let s = 1.0 / f32(1u << level);
+        let lp = levels[src + level];
+        let ln = levels[dst + level];
+        let a = sample_template(lp, p * s, win);
+        let det = a.x * a.z - a.y * a.y;
+        let min_eig = (a.x + a.z - sqrt((a.x - a.z) * (a.x - a.z) + 4.0 * a.y * a.y)) / (2.0 * area);
+        let skip = a.w == 0.0 || min_eig < params.min_eig || det < 1.1920929e-7;
+        if (skip) {
+            if (level == 0u) {
+                failed = true;
+            }
+        } else {
+            let inv_det = 1.0 / det;
+            var prev_step = vec2<f32>(0.0, 0.0);
+            for (var it = 0u; it < params.max_iter; it++) {
+                let b = mismatch(ln, q, win);
+                if (b.z == 0.0) {
+                    if (level == 0u) {
+                        failed = true;
+                    }
+                    break;
+                }
+                let step = vec2<f32>(-(a.z * b.x - a.y * b.y) * inv_det, -(a.x * b.y - a.y * b.x) * inv_det);
+                q = q + step;
+                if (dot(step, step) <= params.eps * params.eps) {
+                    break;
+                }
+                if (it > 0u && abs(step.x + prev_step.x) < 0.01 && abs(step.y + prev_step.y) < 0.01) {
+                    q = q - 0.5 * step;
+                    break;
+                }
+                prev_step = step;
+            }
+        }
+        if (level > 0u) {
+            q = q * 2.0;
+        }
+        li = li - 1;
+    }
+    let l0 = levels[dst];
+    let inside = q.x >= 0.0 && q.y >= 0.0 && q.x <= f32(l0.w - 1u) && q.y <= f32(l0.h - 1u);
+    return vec3<f32>(q, select(0.0, 1.0, inside && !failed));
+}
+
+// Pass 1: every job forward.
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let j = gid.x;
@@ -140,59 +204,36 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     let job = jobs[j];
-    let win = params.win;
-    let top = params.top;
-    let area = f32(win * win);
+    var out = Out(0.0, 0.0, 0.0, 0.0, 0u, 0u, 0u, 0u);
+    let r = track(job.src, job.dst, vec2<f32>(job.px, job.py), vec2<f32>(job.gx, job.gy));
+    if (r.z != 0.0) {
+        out.x = r.x;
+        out.y = r.y;
+        out.ok = 1u;
+    }
+    results[j] = out;
+}
+
+// Pass 2 (a second dispatch in the same submit): the forward results tracked back, for the
+// jobs that ask for a forward-backward check. One track per invocation: llvmpipe miscompiled a
+// shader that ran both passes in one invocation (the second track stopped after one level).
+@compute @workgroup_size(64)
+fn main_back(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let j = gid.x;
+    if (j >= params.n_jobs) {
+        return;
+    }
+    let job = jobs[j];
+    var out = results[j];
+    if (job.back == 0u || out.ok == 0u) {
+        return;
+    }
     let p = vec2<f32>(job.px, job.py);
-    var q = vec2<f32>(job.gx, job.gy) * (1.0 / f32(1u << top));
-    results[j] = Out(0.0, 0.0, 0u, 0u);
-    for (var li = i32(top); li >= 0; li--) {
-        let level = u32(li);
-        let s = 1.0 / f32(1u << level);
-        let lp = levels[job.src + level];
-        let ln = levels[job.dst + level];
-        let a = sample_template(lp, p * s, win);
-        var skip = a.w == 0.0;
-        let det = a.x * a.z - a.y * a.y;
-        let min_eig = (a.x + a.z - sqrt((a.x - a.z) * (a.x - a.z) + 4.0 * a.y * a.y)) / (2.0 * area);
-        if (!skip && (min_eig < params.min_eig || det < 1.1920929e-7)) {
-            skip = true;
-        }
-        if (skip) {
-            if (level == 0u) {
-                return;
-            }
-            q = q * 2.0;
-            continue;
-        }
-        let inv_det = 1.0 / det;
-        var prev_step = vec2<f32>(0.0, 0.0);
-        for (var it = 0u; it < params.max_iter; it++) {
-            let b = mismatch(ln, q, win);
-            if (b.z == 0.0) {
-                if (level == 0u) {
-                    return;
-                }
-                break;
-            }
-            let step = vec2<f32>(-(a.z * b.x - a.y * b.y) * inv_det, -(a.x * b.y - a.y * b.x) * inv_det);
-            q = q + step;
-            if (dot(step, step) <= params.eps * params.eps) {
-                break;
-            }
-            if (it > 0u && abs(step.x + prev_step.x) < 0.01 && abs(step.y + prev_step.y) < 0.01) {
-                q = q - 0.5 * step;
-                break;
-            }
-            prev_step = step;
-        }
-        if (level > 0u) {
-            q = q * 2.0;
-        }
+    let r = track(job.dst, job.src, vec2<f32>(out.x, out.y), p);
+    if (r.z != 0.0) {
+        out.bx = r.x;
+        out.by = r.y;
+        out.ok = 3u;
     }
-    let l0 = levels[job.dst];
-    let inside = q.x >= 0.0 && q.y >= 0.0 && q.x <= f32(l0.w - 1u) && q.y <= f32(l0.h - 1u);
-    if (inside) {
-        results[j] = Out(q.x, q.y, 1u, 0u);
-    }
+    results[j] = out;
 }

@@ -1,5 +1,5 @@
 //! Lucas-Kanade on the GPU (wgpu), the twin of [`super::klt`]: every tracking job of a frame
-//! (both cameras, forward and backward) in one dispatch, one submit and one readback. The
+//! (both cameras) in one dispatch, the back-checks in a second, one submit and one readback. The
 //! pyramids are uploaded as the CPU builds them (padded 8-bit levels); buffers grow once and are
 //! then reused.
 
@@ -11,13 +11,22 @@ use super::pyramid::Pyramid;
 use crate::gpu::{GpuContext, GpuError};
 
 /// One tracking request: track `p` from pyramid `src` (index into the slice given to
-/// [`GpuKlt::track`]) into pyramid `dst`, starting from `guess`.
+/// [`GpuKlt::track`]) into pyramid `dst`, starting from `guess`; with `back`, also track the
+/// result back into `src` (starting at `p`) for a forward-backward check, in the same dispatch.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct KltJob {
     pub src: usize,
     pub dst: usize,
     pub p: (f32, f32),
     pub guess: (f32, f32),
+    pub back: bool,
+}
+
+/// What a job gave: the forward result and, when asked, the back-tracked position.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct KltResult {
+    pub fwd: Option<(f32, f32)>,
+    pub back: Option<(f32, f32)>,
 }
 
 #[repr(C)]
@@ -38,6 +47,8 @@ struct GpuJob {
     py: f32,
     gx: f32,
     gy: f32,
+    back: u32,
+    pad: u32,
 }
 
 #[repr(C)]
@@ -57,8 +68,10 @@ struct GpuParams {
 struct GpuOut {
     x: f32,
     y: f32,
+    bx: f32,
+    by: f32,
     ok: u32,
-    pad: u32,
+    pad: [u32; 3],
 }
 
 /// A growable GPU buffer.
@@ -70,6 +83,8 @@ struct Slot {
 /// The GPU tracker: pipeline and reusable buffers.
 pub struct GpuKlt {
     pipeline: wgpu::ComputePipeline,
+    pipeline_back: wgpu::ComputePipeline,
+    bind_back: Option<wgpu::BindGroup>,
     img: Option<Slot>,
     levels: Option<Slot>,
     jobs: Option<Slot>,
@@ -114,16 +129,18 @@ impl GpuKlt {
                     include_str!("../../shaders/frontend_klt.wgsl").into(),
                 ),
             });
-        let pipeline = ctx
-            .device
-            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some("frontend_klt"),
-                layout: None,
-                module: &module,
-                entry_point: Some("main"),
-                compilation_options: Default::default(),
-                cache: None,
-            });
+        let make = |entry: &str| {
+            ctx.device
+                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(entry),
+                    layout: None,
+                    module: &module,
+                    entry_point: Some(entry),
+                    compilation_options: Default::default(),
+                    cache: None,
+                })
+        };
+        let (pipeline, pipeline_back) = (make("main"), make("main_back"));
         let params = ctx
             .device
             .create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -133,6 +150,8 @@ impl GpuKlt {
             });
         GpuKlt {
             pipeline,
+            pipeline_back,
+            bind_back: None,
             img: None,
             levels: None,
             jobs: None,
@@ -146,14 +165,14 @@ impl GpuKlt {
         }
     }
 
-    /// Runs every job; `out[i]` is the tracked position of `jobs[i]` or None, as [`super::klt::track`].
+    /// Runs every job; `out[i]` is what `jobs[i]` gave, as [`super::klt::track`] would.
     pub fn track(
         &mut self,
         ctx: &GpuContext,
         pyramids: &[&Pyramid],
         jobs: &[KltJob],
         params: &KltParams,
-        out: &mut Vec<Option<(f32, f32)>>,
+        out: &mut Vec<KltResult>,
     ) -> Result<(), GpuError> {
         out.clear();
         if jobs.is_empty() {
@@ -190,6 +209,8 @@ impl GpuKlt {
             py: j.p.1,
             gx: j.guess.0,
             gy: j.guess.1,
+            back: j.back as u32,
+            pad: 0,
         }));
         let storage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST;
         let out_bytes = (jobs.len() * std::mem::size_of::<GpuOut>()) as u64;
@@ -211,7 +232,7 @@ impl GpuKlt {
         grown |= ensure(
             ctx,
             &mut self.jobs,
-            (self.job_data.len() * 24) as u64,
+            std::mem::size_of_val(self.job_data.as_slice()) as u64,
             storage,
             "klt jobs",
         );
@@ -236,32 +257,38 @@ impl GpuKlt {
             &self.out.as_ref().expect("ensured").buf,
         );
         if grown || self.bind.is_none() {
-            self.bind = Some(ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("klt"),
-                layout: &self.pipeline.get_bind_group_layout(0),
-                entries: &[
-                    wgpu::BindGroupEntry {
-                        binding: 0,
-                        resource: img.as_entire_binding(),
-                    },
-                    wgpu::BindGroupEntry {
-                        binding: 1,
-                        resource: levels.as_entire_binding(),
-                    },
-                    wgpu::BindGroupEntry {
-                        binding: 2,
-                        resource: job_buf.as_entire_binding(),
-                    },
-                    wgpu::BindGroupEntry {
-                        binding: 3,
-                        resource: self.params.as_entire_binding(),
-                    },
-                    wgpu::BindGroupEntry {
-                        binding: 4,
-                        resource: out_buf.as_entire_binding(),
-                    },
-                ],
-            }));
+            let entries = [
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: img.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: levels.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: job_buf.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 3,
+                    resource: self.params.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 4,
+                    resource: out_buf.as_entire_binding(),
+                },
+            ];
+            // Pipelines with derived layouts need a bind group each.
+            let group = |p: &wgpu::ComputePipeline| {
+                ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some("klt"),
+                    layout: &p.get_bind_group_layout(0),
+                    entries: &entries,
+                })
+            };
+            self.bind = Some(group(&self.pipeline));
+            self.bind_back = Some(group(&self.pipeline_back));
         }
         ctx.queue.write_buffer(img, 0, &self.bytes);
         ctx.queue
@@ -287,9 +314,16 @@ impl GpuKlt {
                 label: Some("klt"),
                 timestamp_writes: None,
             });
+            let groups = (jobs.len() as u32).div_ceil(64);
             pass.set_pipeline(&self.pipeline);
             pass.set_bind_group(0, self.bind.as_ref(), &[]);
-            pass.dispatch_workgroups((jobs.len() as u32).div_ceil(64), 1, 1);
+            pass.dispatch_workgroups(groups, 1, 1);
+            if jobs.iter().any(|j| j.back) {
+                // Storage writes of one dispatch are visible to the next in the same pass.
+                pass.set_pipeline(&self.pipeline_back);
+                pass.set_bind_group(0, self.bind_back.as_ref(), &[]);
+                pass.dispatch_workgroups(groups, 1, 1);
+            }
         }
         let staging = &self.staging.as_ref().expect("ensured").buf;
         enc.copy_buffer_to_buffer(out_buf, 0, staging, 0, out_bytes);
@@ -310,7 +344,10 @@ impl GpuKlt {
                 .get_mapped_range()
                 .map_err(|e| GpuError::Readback(e.to_string()))?;
             let res: &[GpuOut] = bytemuck::cast_slice(&data);
-            out.extend(res.iter().map(|r| (r.ok != 0).then_some((r.x, r.y))));
+            out.extend(res.iter().map(|r| KltResult {
+                fwd: (r.ok & 1 != 0).then_some((r.x, r.y)),
+                back: (r.ok & 2 != 0).then_some((r.bx, r.by)),
+            }));
         }
         staging.unmap();
         Ok(())
