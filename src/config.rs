@@ -47,7 +47,7 @@ pub enum Backend {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FrontendConfig {
-    /// `cpu`, `gpu` or `auto`.
+    /// Where KLT runs: `cpu`, `gpu` (wgpu) or `auto` (GPU when an adapter opens).
     pub backend: Backend,
     /// Features kept per camera.
     pub max_features: usize,

@@ -279,8 +279,6 @@ fn cli_track_reports_and_writes_tracks() {
         "{near} of {total} observations follow the common motion"
     );
 
-    let o = common::rpeod(&["track", dir.to_str().unwrap(), "--backend", "gpu"]);
-    common::assert_clean_failure(&o, &["GPU front end is not implemented yet"]);
     let o = common::rpeod(&["track", out_dir.path().to_str().unwrap()]);
     common::assert_clean_failure(&o, &["no `mav0` folder"]);
 }

@@ -107,3 +107,62 @@ fn gpu_klt_matches_cpu_klt_on_real_frames() {
     // coarse level (CPU: explicit FMA; GPU: whatever the driver emits): allow 2% of such.
     assert!(close as f64 >= 0.98 * diffs.len() as f64);
 }
+
+/// The whole tracker with its KLT on the GPU gives the CPU tracker's features.
+#[test]
+fn gpu_tracker_matches_cpu_tracker() {
+    use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+    let Some(dir) = common::shared("data/euroc/V1_01_micro") else {
+        return;
+    };
+    let Some(ctx) = common::gpu() else { return };
+    let seq = EurocSequence::open(&dir, &ReadOptions::default()).unwrap();
+    let (c0, c1) = (seq.cam0.as_ref().unwrap(), seq.cam1.as_ref().unwrap());
+    let mut cpu = Tracker::new(TrackerParams::default(), &c0.calib, Some(&c1.calib));
+    let mut gpu = Tracker::new(TrackerParams::default(), &c0.calib, Some(&c1.calib)).with_gpu(ctx);
+    assert!(gpu.uses_gpu() && !cpu.uses_gpu());
+    let (mut fc, mut fg) = (FrameFeatures::default(), FrameFeatures::default());
+    let (mut same, mut total, mut close) = (0usize, 0usize, 0usize);
+    for p in seq.stereo_pairs.iter().take(6) {
+        let l = load_image(&c0.frames[p.left].path, Some(&c0.calib)).unwrap();
+        let r = load_image(&c1.frames[p.right].path, Some(&c1.calib)).unwrap();
+        cpu.process(
+            c0.frames[p.left].t_ns,
+            l.as_raw(),
+            Some(r.as_raw()),
+            &mut fc,
+        )
+        .unwrap();
+        gpu.process(
+            c0.frames[p.left].t_ns,
+            l.as_raw(),
+            Some(r.as_raw()),
+            &mut fg,
+        )
+        .unwrap();
+        for o in &fc.obs {
+            total += 1;
+            if let Some(g) = fg.obs.iter().find(|g| g.id == o.id && g.cam == o.cam) {
+                same += 1;
+                close += (((o.u - g.u).powi(2) + (o.v - g.v).powi(2)).sqrt() <= 0.02) as usize;
+            }
+        }
+    }
+    println!("GPU vs CPU tracker: {same} of {total} observations shared, {close} within 0.02 px");
+    assert!(total > 500);
+    assert!(same as f64 >= 0.98 * total as f64);
+    assert!(close as f64 >= 0.98 * same as f64);
+
+    // The CLI's `--backend gpu` runs the same tracker.
+    let o = common::rpeod(&[
+        "-q",
+        "track",
+        dir.to_str().unwrap(),
+        "--backend",
+        "gpu",
+        "--max-frames",
+        "3",
+        "--json",
+    ]);
+    assert_eq!(common::json(&o)["backend"], "gpu");
+}

@@ -9,6 +9,7 @@ use rpeod::config::Backend;
 use rpeod::dataset::EurocSequence;
 use rpeod::dataset::euroc::load_image;
 use rpeod::frontend::{FrameFeatures, Tracker};
+use rpeod::gpu::GpuContext;
 
 use super::{Context, print_json};
 
@@ -31,7 +32,7 @@ pub struct Args {
 }
 
 /// What `--json` prints. Timings cover the front end's work on both cameras (pyramids,
-/// tracking, detection, RANSAC, stereo), not PNG decoding.
+/// tracking, detection, RANSAC, stereo), not PNG decoding. `backend` is where the KLT ran.
 #[derive(serde::Serialize)]
 struct TrackReport {
     sequence: String,
@@ -48,15 +49,23 @@ struct TrackReport {
 pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
     let cfg = &ctx.config.frontend;
     let backend = match a.backend.unwrap_or(cfg.backend) {
-        Backend::Gpu => anyhow::bail!(
-            "the GPU front end is not implemented yet (use --backend cpu; `auto` falls back to the CPU)"
-        ),
-        Backend::Auto => {
-            tracing::info!("backend auto: the GPU front end has not landed, running on the CPU");
-            "cpu"
-        }
-        Backend::Cpu => "cpu",
+        Backend::Gpu => Some(GpuContext::new().context("--backend gpu")?),
+        Backend::Auto => match GpuContext::new() {
+            Ok(g) => Some(g),
+            Err(e) => {
+                tracing::info!("backend auto: {e}; running on the CPU");
+                None
+            }
+        },
+        Backend::Cpu => None,
     };
+    if let Some(g) = &backend {
+        tracing::info!(
+            "front end KLT on the GPU: {} ({:?})",
+            g.info.name,
+            g.info.backend
+        );
+    }
     let seq = EurocSequence::open(&a.dir, &ctx.config.read_options())
         .with_context(|| format!("cannot read sequence {}", a.dir.display()))?;
     let cam0 = seq.cam0.as_ref().context("the sequence has no cam0")?;
@@ -64,6 +73,13 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
     let mut params = cfg.tracker_params();
     params.stereo &= cam1.is_some() && !seq.stereo_pairs.is_empty();
     let mut tracker = Tracker::new(params, &cam0.calib, cam1.map(|c| &c.calib));
+    let backend = match backend {
+        Some(g) => {
+            tracker = tracker.with_gpu(g);
+            "gpu"
+        }
+        None => "cpu",
+    };
     let frames: Vec<(usize, Option<usize>)> = if params.stereo {
         seq.stereo_pairs
             .iter()

@@ -9,17 +9,21 @@
 use nalgebra::{Matrix3, Vector2};
 use rayon::prelude::*;
 
+use super::gpu_klt::{GpuKlt, KltJob, KltResult};
 use super::klt::{self, KltParams};
 use super::pyramid::Pyramid;
 use super::ransac::{fundamental_inliers, sampson_sq};
 use super::shi_tomasi::{DetectParams, Detector};
 use crate::calib::CameraCalibration;
 use crate::geometry::Camera;
+use crate::gpu::{GpuContext, GpuError};
 use crate::types::TimestampNs;
 
 /// Why a frame was refused.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum FrontendError {
+    #[error("GPU front end: {0}")]
+    Gpu(#[from] GpuError),
     #[error("cam{cam} image has {got} pixels, the calibration says {want}")]
     ImageSize { cam: u8, got: usize, want: usize },
     #[error("frame at {t_ns} ns does not follow the previous frame at {prev_ns} ns")]
@@ -115,6 +119,68 @@ pub struct Tracker {
     new_pts: Vec<(f32, f32)>,
     inliers: Vec<bool>,
     right_pts: Vec<Option<(f32, f32)>>,
+    /// The GPU's KLT when the tracker runs with the GPU backend.
+    gpu: Option<Box<GpuTracking>>,
+}
+
+/// KLT on the GPU: the device, the kernel and reused job lists.
+pub struct GpuTracking {
+    ctx: GpuContext,
+    klt: GpuKlt,
+    jobs: Vec<KltJob>,
+    results: Vec<KltResult>,
+}
+
+/// Tracks `pts` from `a` into `b` with a forward-backward check (on the GPU when given, in one
+/// submit; else on all CPU cores); `out[i]` is the tracked point or None.
+fn track_with_back_check(
+    a: &Pyramid,
+    b: &Pyramid,
+    pts: &[(f32, f32)],
+    params: &TrackerParams,
+    gpu: Option<&mut GpuTracking>,
+    out: &mut Vec<Option<(f32, f32)>>,
+) -> Result<(), FrontendError> {
+    let max_d2 = params.fb_threshold_px * params.fb_threshold_px;
+    let close =
+        |p: (f32, f32), back: (f32, f32)| (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2) <= max_d2;
+    out.clear();
+    if let Some(g) = gpu {
+        g.jobs.clear();
+        g.jobs.extend(pts.iter().map(|&p| KltJob {
+            src: 0,
+            dst: 1,
+            p,
+            guess: p,
+            back: true,
+        }));
+        g.klt
+            .track(&g.ctx, &[a, b], &g.jobs, &params.klt, &mut g.results)?;
+        out.extend(
+            pts.iter()
+                .zip(&g.results)
+                .map(|(&p, r)| match (r.fwd, r.back) {
+                    (Some(q), Some(back)) if close(p, back) => Some(q),
+                    _ => None,
+                }),
+        );
+        return Ok(());
+    }
+    out.resize(pts.len(), None);
+    pts.par_iter()
+        .zip(out.par_iter_mut())
+        .for_each(|(&p, slot)| {
+            let Some(q) = klt::track(a, b, p, p, &params.klt) else {
+                return;
+            };
+            let Some(back) = klt::track(b, a, q, p, &params.klt) else {
+                return;
+            };
+            if close(p, back) {
+                *slot = Some(q);
+            }
+        });
+    Ok(())
 }
 
 /// Features of one frame, column-wise.
@@ -187,7 +253,26 @@ impl Tracker {
             new_pts: Vec::new(),
             inliers: Vec::new(),
             right_pts: Vec::new(),
+            gpu: None,
         }
+    }
+
+    /// The same tracker with its Lucas-Kanade on the GPU (pyramids, corners, RANSAC and
+    /// bookkeeping stay on the CPU).
+    pub fn with_gpu(mut self, ctx: GpuContext) -> Self {
+        let klt = GpuKlt::new(&ctx);
+        self.gpu = Some(Box::new(GpuTracking {
+            ctx,
+            klt,
+            jobs: Vec::new(),
+            results: Vec::new(),
+        }));
+        self
+    }
+
+    /// Whether tracking runs on the GPU.
+    pub fn uses_gpu(&self) -> bool {
+        self.gpu.is_some()
     }
 
     fn focal(&self) -> f64 {
@@ -250,25 +335,14 @@ impl Tracker {
 
         // 1. Temporal tracking with forward-backward check.
         let params = self.params;
-        let (prev, cur) = (&self.prev, &self.cur);
-        self.tracked.clear();
-        self.tracked.resize(previous, None);
-        self.feats
-            .pts
-            .par_iter()
-            .zip(self.tracked.par_iter_mut())
-            .for_each(|(&p, slot)| {
-                let Some(q) = klt::track(prev, cur, p, p, &params.klt) else {
-                    return;
-                };
-                let Some(back) = klt::track(cur, prev, q, p, &params.klt) else {
-                    return;
-                };
-                let d2 = (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2);
-                if d2 <= params.fb_threshold_px * params.fb_threshold_px {
-                    *slot = Some(q);
-                }
-            });
+        track_with_back_check(
+            &self.prev,
+            &self.cur,
+            &self.feats.pts,
+            &params,
+            self.gpu.as_deref_mut(),
+            &mut self.tracked,
+        )?;
         // 2. RANSAC on the survivors (previous and current undistorted coordinates).
         self.keep.clear();
         self.kept_prev.clear();
@@ -350,25 +424,14 @@ impl Tracker {
 
         // 4. Stereo: cam0 -> cam1 with back-check and epipolar gating.
         if stereo {
-            let (cur, right) = (&self.cur, &self.right);
-            self.right_pts.clear();
-            self.right_pts.resize(next.pts.len(), None);
-            next.pts
-                .par_iter()
-                .zip(self.right_pts.par_iter_mut())
-                .for_each(|(&p, slot)| {
-                    let Some(q) = klt::track(cur, right, p, p, &params.klt) else {
-                        return;
-                    };
-                    let Some(back) = klt::track(right, cur, q, p, &params.klt) else {
-                        return;
-                    };
-                    if (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2)
-                        <= params.fb_threshold_px * params.fb_threshold_px
-                    {
-                        *slot = Some(q);
-                    }
-                });
+            track_with_back_check(
+                &self.cur,
+                &self.right,
+                &next.pts,
+                &params,
+                self.gpu.as_deref_mut(),
+                &mut self.right_pts,
+            )?;
             let e = self.essential_01.expect("stereo has an epipolar matrix");
             let thr = (params.epipolar_threshold_px / focal0).powi(2);
             for i in 0..next.pts.len() {
