@@ -1,3 +1,6 @@
-//! The estimator. So far: static initialisation (the sliding-window optimiser is the next step).
+//! The estimator: static initialisation, and the sliding-window optimiser (in progress).
 
+pub mod output;
 pub mod static_init;
+
+pub use output::EstimatorOutput;
