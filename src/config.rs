@@ -30,6 +30,7 @@ pub struct Config {
     pub dataset: DatasetConfig,
     pub player: PlayerConfig,
     pub frontend: FrontendConfig,
+    pub estimator: crate::estimator::EstimatorParams,
     pub eval: EvalConfig,
 }
 
@@ -286,6 +287,9 @@ impl Config {
                 "frontend.ransac_threshold_px",
                 "must be >= 0 and epipolar_threshold_px > 0",
             );
+        }
+        if let Some((key, msg)) = self.estimator.invalid() {
+            return bad(key, msg);
         }
         if tracing_subscriber::EnvFilter::try_new(&self.log.level).is_err() {
             return bad("log.level", "is not a valid filter (try `info` or `debug`)");

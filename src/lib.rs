@@ -21,3 +21,4 @@ pub mod link;
 pub mod shared;
 pub mod sim;
 pub mod types;
+pub mod vio;

@@ -40,6 +40,8 @@ enum Command {
     Eval(cli::eval::Args),
     /// Write a synthetic EuRoC sequence: rendered stereo images, IMU and ground truth.
     Simulate(cli::simulate::Args),
+    /// Visual-inertial odometry on an EuRoC sequence (or a folder of them): trajectory, ATE, timing.
+    Euroc(cli::euroc::Args),
     /// Run the visual front end alone on a sequence (features, tracks, timing).
     Track(cli::track::Args),
     /// Detect objects in images with a YOLOv5 ONNX model (CPU engine).
@@ -70,6 +72,7 @@ fn main() -> ExitCode {
                 Command::Eval(a) => cli::eval::run(&ctx, a),
                 Command::Simulate(a) => cli::simulate::run(&ctx, a),
                 Command::Track(a) => cli::track::run(&ctx, a),
+                Command::Euroc(a) => cli::euroc::run(&ctx, a),
                 Command::Detect(a) => cli::detect::run(&ctx, a),
                 Command::DetectBench(a) => cli::detect::bench(&ctx, a),
                 Command::ModelInfo(a) => cli::detect::info(&ctx, a),

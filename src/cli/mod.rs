@@ -2,6 +2,7 @@
 
 pub mod demo;
 pub mod detect;
+pub mod euroc;
 pub mod eval;
 pub mod info;
 pub mod simulate;

@@ -1,6 +1,17 @@
-//! The estimator: static initialisation, and the sliding-window optimiser (in progress).
+//! The estimator: initialisation and the tightly coupled sliding-window optimiser.
+//!
+//! Split as Basalt splits it: the factors (`reprojection`, and `imu::factor` for inertial
+//! terms) know residuals and Jacobians; `sliding_window` owns the state, linearises, solves
+//! (`cholesky`) and marginalises (`prior`); `static_init` gives gravity and the gyro bias.
 
+pub mod cholesky;
 pub mod output;
+pub mod params;
+pub mod prior;
+pub mod reprojection;
+pub mod sliding_window;
 pub mod static_init;
 
 pub use output::EstimatorOutput;
+pub use params::EstimatorParams;
+pub use sliding_window::{EstimatorError, FrameTiming, ResetReason, Rig, SlidingWindow};

@@ -1,0 +1,116 @@
+//! The estimator's tuning, with the defaults `config.toml` documents.
+
+/// Every knob of the sliding-window estimator: `[estimator]` in `config.toml`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorParams {
+    /// Frames kept after marginalisation (the optimiser sees one more: the newest).
+    pub window_size: usize,
+    /// Levenberg-Marquardt iterations per frame at most.
+    pub max_iterations: usize,
+    /// Time budget of one frame's optimisation, ms (checked between iterations).
+    pub max_solve_ms: f64,
+    /// Pixel noise of a feature position, px (standard deviation).
+    pub pixel_sigma: f64,
+    /// Huber threshold on the whitened reprojection residual, in standard deviations.
+    pub huber_delta: f64,
+    /// Observations farther than this from their projection after a solve are dropped, px.
+    pub outlier_px: f64,
+    /// The second-newest frame becomes a keyframe (and the oldest is marginalised) when its
+    /// mean parallax to the frame before exceeds this, px...
+    pub keyframe_parallax_px: f64,
+    /// ... or when fewer than this many landmarks are common to both...
+    pub keyframe_min_common: usize,
+    /// ... or when they are this far apart in time, s.
+    pub keyframe_max_interval_s: f64,
+    /// Landmark depths accepted at triangulation, m.
+    pub min_depth_m: f64,
+    pub max_depth_m: f64,
+    /// Smallest ray angle of a two-frame (mono) triangulation, degrees.
+    pub min_triangulation_deg: f64,
+    /// IMU history used to initialise (gravity, and the gyro bias at rest), s.
+    pub init_window_s: f64,
+    /// Monocular: no stereo triangulation, depth only from motion.
+    pub mono: bool,
+    /// Compute the newest frame's marginal covariance after each solve (for PX4's ODOMETRY).
+    pub covariance: bool,
+    /// Failure detection: a reset when a bias norm exceeds these (rad/s, m/s^2)...
+    pub max_gyro_bias: f64,
+    pub max_accel_bias: f64,
+    /// ... or the speed exceeds this, m/s...
+    pub max_speed: f64,
+    /// ... or fewer landmarks than this are seen in the newest frame for `lost_frames` frames.
+    pub min_tracked_landmarks: usize,
+    pub lost_frames: usize,
+}
+
+impl Default for EstimatorParams {
+    fn default() -> Self {
+        EstimatorParams {
+            window_size: 10,
+            max_iterations: 6,
+            max_solve_ms: 25.0,
+            pixel_sigma: 1.0,
+            huber_delta: 2.0,
+            outlier_px: 3.0,
+            keyframe_parallax_px: 10.0,
+            keyframe_min_common: 20,
+            keyframe_max_interval_s: 0.5,
+            min_depth_m: 0.1,
+            max_depth_m: 40.0,
+            min_triangulation_deg: 1.5,
+            init_window_s: 0.5,
+            mono: false,
+            covariance: true,
+            max_gyro_bias: 1.0,
+            max_accel_bias: 2.5,
+            max_speed: 20.0,
+            min_tracked_landmarks: 8,
+            lost_frames: 10,
+        }
+    }
+}
+
+impl EstimatorParams {
+    /// The first invalid key (`estimator.<key>`) and why.
+    pub fn invalid(&self) -> Option<(&'static str, &'static str)> {
+        let pos = |x: f64| x.is_finite() && x > 0.0;
+        if self.window_size < 3 || self.window_size > 50 {
+            return Some(("estimator.window_size", "must be between 3 and 50"));
+        }
+        if self.max_iterations == 0 {
+            return Some(("estimator.max_iterations", "must be positive"));
+        }
+        for (k, v) in [
+            ("estimator.max_solve_ms", self.max_solve_ms),
+            ("estimator.pixel_sigma", self.pixel_sigma),
+            ("estimator.huber_delta", self.huber_delta),
+            ("estimator.outlier_px", self.outlier_px),
+            ("estimator.keyframe_parallax_px", self.keyframe_parallax_px),
+            (
+                "estimator.keyframe_max_interval_s",
+                self.keyframe_max_interval_s,
+            ),
+            ("estimator.min_depth_m", self.min_depth_m),
+            (
+                "estimator.min_triangulation_deg",
+                self.min_triangulation_deg,
+            ),
+            ("estimator.init_window_s", self.init_window_s),
+            ("estimator.max_gyro_bias", self.max_gyro_bias),
+            ("estimator.max_accel_bias", self.max_accel_bias),
+            ("estimator.max_speed", self.max_speed),
+        ] {
+            if !pos(v) {
+                return Some((k, "must be a positive number"));
+            }
+        }
+        if !(self.max_depth_m.is_finite() && self.max_depth_m > self.min_depth_m) {
+            return Some(("estimator.max_depth_m", "must be larger than min_depth_m"));
+        }
+        if self.lost_frames == 0 {
+            return Some(("estimator.lost_frames", "must be positive"));
+        }
+        None
+    }
+}

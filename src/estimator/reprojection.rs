@@ -1,0 +1,280 @@
+//! The visual factor: a landmark in inverse depth, anchored in the cam0 frame of its first
+//! observation, seen by camera `k` of frame `j`.
+//!
+//! ```text
+//! P_ca = f_a / rho                      (f_a = (x_a, y_a, 1): the anchor's normalised bearing)
+//! P_w  = R_a (R_bc0 P_ca + t_bc0) + p_a
+//! P_ck = R_bck^T (R_j^T (P_w - p_j) - t_bck)
+//! r    = s * (P_ck.xy / P_ck.z - (x, y))
+//! ```
+//!
+//! The residual lives on the normalised image plane, scaled by `s = focal / sigma_px` so that a
+//! unit residual is one standard deviation of the pixel noise: the front end hands undistorted
+//! normalised coordinates, so the estimator never touches the distortion model.
+//!
+//! Perturbations as everywhere in the estimator: `R <- R Exp(dtheta)` (body frame, right),
+//! `p <- p + dp` (world), `rho <- rho + drho`. The pose blocks are 2x6 `[dtheta, dp]`.
+//! When the observing frame is the anchor (`j == a`, a stereo observation by cam1), the poses
+//! cancel and only `rho` moves the residual.
+
+use nalgebra::{Isometry3, Matrix2x3, SMatrix, UnitQuaternion, Vector2, Vector3};
+
+use crate::geometry::so3::skew;
+
+pub type Matrix2x6 = SMatrix<f64, 2, 6>;
+
+/// The residual and its Jacobians.
+#[derive(Debug, Clone, Copy)]
+pub struct ReprojectionLinearisation {
+    pub residual: Vector2<f64>,
+    /// w.r.t. the anchor frame's `[dtheta, dp]` (zero when the anchor observes itself).
+    pub d_anchor: Matrix2x6,
+    /// w.r.t. the observing frame's `[dtheta, dp]`.
+    pub d_target: Matrix2x6,
+    /// w.r.t. the inverse depth.
+    pub d_rho: Vector2<f64>,
+    /// Depth of the point in the observing camera, m (the residual is meaningless if <= 0).
+    pub depth: f64,
+}
+
+/// The body poses, as rotation + position (the window's representation).
+#[derive(Debug, Clone, Copy)]
+pub struct BodyPose<'a> {
+    pub rotation: &'a UnitQuaternion<f64>,
+    pub position: &'a Vector3<f64>,
+}
+
+/// Where a landmark's point is in the observing camera, or `None` when the geometry is
+/// degenerate (behind the anchor, non-finite).
+pub fn point_in_camera(
+    bearing: &Vector3<f64>,
+    rho: f64,
+    anchor: BodyPose<'_>,
+    target: Option<BodyPose<'_>>,
+    t_b_c0: &Isometry3<f64>,
+    t_b_ck: &Isometry3<f64>,
+) -> Vector3<f64> {
+    let p_ba = t_b_c0 * nalgebra::Point3::from(bearing / rho);
+    let p_bj = match target {
+        Some(t) => {
+            let p_w = anchor.rotation * p_ba.coords + anchor.position;
+            t.rotation.inverse() * (p_w - t.position)
+        }
+        None => p_ba.coords,
+    };
+    t_b_ck
+        .inverse_transform_point(&nalgebra::Point3::from(p_bj))
+        .coords
+}
+
+/// Linearises one observation `(x, y)` (normalised, camera `k`). `target = None` means the
+/// observing frame is the anchor. `scale` is `focal / sigma_px`.
+#[allow(clippy::too_many_arguments)]
+pub fn linearise(
+    obs: &Vector2<f64>,
+    bearing: &Vector3<f64>,
+    rho: f64,
+    anchor: BodyPose<'_>,
+    target: Option<BodyPose<'_>>,
+    t_b_c0: &Isometry3<f64>,
+    t_b_ck: &Isometry3<f64>,
+    scale: f64,
+) -> ReprojectionLinearisation {
+    let r_bc0 = t_b_c0.rotation.to_rotation_matrix().into_inner();
+    let r_bck = t_b_ck.rotation.to_rotation_matrix().into_inner();
+    let p_ba = r_bc0 * (bearing / rho) + t_b_c0.translation.vector;
+    // d P_ba / d rho
+    let dpba_drho = r_bc0 * (-bearing / (rho * rho));
+    let (p_bj, d_anchor_b, d_target_b, dpbj_drho) = match target {
+        Some(t) => {
+            let ra = anchor.rotation.to_rotation_matrix().into_inner();
+            let rj_t = t.rotation.to_rotation_matrix().into_inner().transpose();
+            let p_w = ra * p_ba + anchor.position;
+            let p_bj = rj_t * (p_w - t.position);
+            // d P_bj / d[theta_a, p_a] = R_j^T [-R_a [P_ba]x, I]
+            let mut da = SMatrix::<f64, 3, 6>::zeros();
+            da.fixed_view_mut::<3, 3>(0, 0)
+                .copy_from(&(-rj_t * ra * skew(&p_ba)));
+            da.fixed_view_mut::<3, 3>(0, 3).copy_from(&rj_t);
+            // d P_bj / d[theta_j, p_j] = [[P_bj]x, -R_j^T]
+            let mut dj = SMatrix::<f64, 3, 6>::zeros();
+            dj.fixed_view_mut::<3, 3>(0, 0).copy_from(&skew(&p_bj));
+            dj.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-rj_t));
+            (p_bj, da, dj, rj_t * ra * dpba_drho)
+        }
+        None => (
+            p_ba,
+            SMatrix::<f64, 3, 6>::zeros(),
+            SMatrix::<f64, 3, 6>::zeros(),
+            dpba_drho,
+        ),
+    };
+    let r_ckb = r_bck.transpose();
+    let p_c = r_ckb * (p_bj - t_b_ck.translation.vector);
+    let z = p_c.z;
+    let iz = 1.0 / z;
+    let residual = scale * Vector2::new(p_c.x * iz - obs.x, p_c.y * iz - obs.y);
+    let d_proj =
+        scale * Matrix2x3::new(iz, 0.0, -p_c.x * iz * iz, 0.0, iz, -p_c.y * iz * iz) * r_ckb;
+    ReprojectionLinearisation {
+        residual,
+        d_anchor: d_proj * d_anchor_b,
+        d_target: d_proj * d_target_b,
+        d_rho: d_proj * dpbj_drho,
+        depth: z,
+    }
+}
+
+/// Huber weight for a whitened residual of norm `norm` (`delta` in the same units): the
+/// weight that turns least squares into Huber's loss by iterative reweighting.
+pub fn huber_weight(norm: f64, delta: f64) -> f64 {
+    if norm <= delta { 1.0 } else { delta / norm }
+}
+
+/// Huber's loss of a squared norm (`2 rho(s)`, so that it equals `s` inside `delta`).
+pub fn huber_cost(squared: f64, delta: f64) -> f64 {
+    if squared <= delta * delta {
+        squared
+    } else {
+        2.0 * delta * squared.sqrt() - delta * delta
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::so3;
+    use nalgebra::{Translation3, Vector6};
+
+    fn extrinsics() -> (Isometry3<f64>, Isometry3<f64>) {
+        let c0 = Isometry3::from_parts(
+            Translation3::new(0.02, -0.06, 0.01),
+            UnitQuaternion::from_euler_angles(-1.55, 0.02, -1.58),
+        );
+        let c1 = Isometry3::from_parts(
+            Translation3::new(0.01, 0.05, 0.0),
+            UnitQuaternion::from_euler_angles(-1.56, 0.01, -1.57),
+        );
+        (c0, c1)
+    }
+
+    fn perturb(
+        q: &UnitQuaternion<f64>,
+        p: &Vector3<f64>,
+        d: &Vector6<f64>,
+    ) -> (UnitQuaternion<f64>, Vector3<f64>) {
+        (
+            q * so3::exp(&Vector3::new(d[0], d[1], d[2])),
+            p + Vector3::new(d[3], d[4], d[5]),
+        )
+    }
+
+    #[test]
+    fn jacobians_match_central_differences() {
+        let (c0, c1) = extrinsics();
+        let qa = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7);
+        let pa = Vector3::new(1.0, 2.0, 1.5);
+        let qj = UnitQuaternion::from_euler_angles(0.05, -0.1, 0.9);
+        let pj = Vector3::new(1.3, 2.2, 1.4);
+        let bearing = Vector3::new(0.1, -0.05, 1.0);
+        let rho = 0.25;
+        let obs = Vector2::new(0.02, 0.03);
+        let s = 300.0;
+        for (target, tk) in [(true, c0), (true, c1), (false, c1)] {
+            let f = |qa: &UnitQuaternion<f64>,
+                     pa: &Vector3<f64>,
+                     qj: &UnitQuaternion<f64>,
+                     pj: &Vector3<f64>,
+                     rho: f64| {
+                let a = BodyPose {
+                    rotation: qa,
+                    position: pa,
+                };
+                let t = BodyPose {
+                    rotation: qj,
+                    position: pj,
+                };
+                linearise(&obs, &bearing, rho, a, target.then_some(t), &c0, &tk, s)
+            };
+            let lin = f(&qa, &pa, &qj, &pj, rho);
+            assert!(lin.depth > 0.0);
+            let h = 1e-6;
+            let mut num_a = Matrix2x6::zeros();
+            let mut num_j = Matrix2x6::zeros();
+            for k in 0..6 {
+                let mut d = Vector6::zeros();
+                d[k] = h;
+                let (qp, pp) = perturb(&qa, &pa, &d);
+                let (qm, pm) = perturb(&qa, &pa, &(-d));
+                num_a.set_column(
+                    k,
+                    &((f(&qp, &pp, &qj, &pj, rho).residual - f(&qm, &pm, &qj, &pj, rho).residual)
+                        / (2.0 * h)),
+                );
+                let (qp, pp) = perturb(&qj, &pj, &d);
+                let (qm, pm) = perturb(&qj, &pj, &(-d));
+                num_j.set_column(
+                    k,
+                    &((f(&qa, &pa, &qp, &pp, rho).residual - f(&qa, &pa, &qm, &pm, rho).residual)
+                        / (2.0 * h)),
+                );
+            }
+            let num_rho = (f(&qa, &pa, &qj, &pj, rho + h).residual
+                - f(&qa, &pa, &qj, &pj, rho - h).residual)
+                / (2.0 * h);
+            let tol = 1e-5 * s;
+            assert!(
+                (num_a - lin.d_anchor).abs().max() < tol,
+                "anchor {num_a} vs {}",
+                lin.d_anchor
+            );
+            assert!(
+                (num_j - lin.d_target).abs().max() < tol,
+                "target {num_j} vs {}",
+                lin.d_target
+            );
+            assert!(
+                (num_rho - lin.d_rho).abs().max() < tol,
+                "rho {num_rho} vs {}",
+                lin.d_rho
+            );
+            if !target {
+                assert_eq!(lin.d_anchor, Matrix2x6::zeros());
+            }
+        }
+    }
+
+    #[test]
+    fn exact_observation_has_zero_residual() {
+        let (c0, c1) = extrinsics();
+        let qa = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7);
+        let pa = Vector3::new(1.0, 2.0, 1.5);
+        let qj = UnitQuaternion::from_euler_angles(0.05, -0.1, 0.9);
+        let pj = Vector3::new(1.3, 2.2, 1.4);
+        let bearing = Vector3::new(0.1, -0.05, 1.0);
+        let a = BodyPose {
+            rotation: &qa,
+            position: &pa,
+        };
+        let t = BodyPose {
+            rotation: &qj,
+            position: &pj,
+        };
+        let pc = point_in_camera(&bearing, 0.25, a, Some(t), &c0, &c1);
+        let obs = Vector2::new(pc.x / pc.z, pc.y / pc.z);
+        let lin = linearise(&obs, &bearing, 0.25, a, Some(t), &c0, &c1, 100.0);
+        assert!(lin.residual.norm() < 1e-9);
+        // The anchor seen by its own cam0 reprojects onto its bearing.
+        let own = point_in_camera(&bearing, 0.25, a, None, &c0, &c0);
+        assert!((own / own.z - bearing).norm() < 1e-12);
+    }
+
+    #[test]
+    fn huber_is_continuous_and_quadratic_inside() {
+        assert_eq!(huber_cost(0.25, 1.0), 0.25);
+        assert!((huber_cost(1.0 + 1e-9, 1.0) - 1.0).abs() < 1e-8);
+        assert!(huber_cost(100.0, 1.0) < 100.0);
+        assert_eq!(huber_weight(0.5, 1.0), 1.0);
+        assert_eq!(huber_weight(4.0, 1.0), 0.25);
+    }
+}

@@ -1,0 +1,1172 @@
+//! The tightly coupled sliding-window estimator.
+//!
+//! Each camera frame enters the window as a 15-dof state `[R_w_b, p, v, b_g, b_a]` (world
+//! z-up, body = IMU frame) joined to the previous frame by an IMU factor. Landmarks live in
+//! inverse depth anchored in the cam0 frame of their first observation in the window; every
+//! other observation (cam0 or cam1, any frame) is a reprojection factor with a Huber loss. One
+//! Levenberg-Marquardt step linearises everything, eliminates the landmarks by Schur complement
+//! (their blocks are 1x1), solves the reduced `15 n` system with faer's dense Cholesky and
+//! back-substitutes the depths.
+//!
+//! Marginalisation keeps the window at `window_size` frames, VINS-style: if the second-newest
+//! frame is a keyframe (parallax, few common landmarks, or time), the oldest frame and the
+//! landmarks anchored in it are marginalised into the prior (then those landmarks still
+//! tracked are re-anchored in their next observing frame); otherwise the second-newest frame's
+//! visual terms are dropped and its IMU factor merged into the next (re-integrated from the
+//! raw samples), and the frame is eliminated from the prior if the prior holds it.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, UnitQuaternion, Vector2, Vector3, Vector6};
+
+use super::cholesky::DenseCholesky;
+use super::output::EstimatorOutput;
+use super::params::EstimatorParams;
+use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_blocks};
+use super::reprojection::{BodyPose, huber_cost, huber_weight, linearise};
+use super::static_init::{StillnessParams, static_init};
+use crate::frontend::FrameFeatures;
+use crate::geometry::so3;
+use crate::imu::{ImuBias, ImuError, NavState, Preintegration, PreintegrationParams};
+use crate::types::{ImuSample, TimestampNs};
+
+/// What can stop the estimator (everything else is a logged skip or a reset).
+#[derive(Debug, thiserror::Error)]
+pub enum EstimatorError {
+    #[error("frame at {t_ns} ns is not after the previous frame ({prev_ns} ns)")]
+    FrameOrder {
+        t_ns: TimestampNs,
+        prev_ns: TimestampNs,
+    },
+    #[error("IMU preintegration between frames failed: {0}")]
+    Imu(#[from] ImuError),
+}
+
+/// Camera rig as the estimator sees it: extrinsics and the focal length that scales residuals.
+#[derive(Debug, Clone, Copy)]
+pub struct Rig {
+    pub t_b_c0: Isometry3<f64>,
+    /// `None` for a monocular rig.
+    pub t_b_c1: Option<Isometry3<f64>>,
+    /// Mean focal length of cam0, px (residuals are whitened with `focal / pixel_sigma`).
+    pub focal_px: f64,
+}
+
+/// Why the estimator last reset (for logs and counters).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ResetReason {
+    GyroBias,
+    AccelBias,
+    Speed,
+    Lost,
+    NonFinite,
+    Requested,
+}
+
+/// Per-frame timings, ms.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FrameTiming {
+    pub solve_ms: f64,
+    pub marginalise_ms: f64,
+    pub iterations: usize,
+}
+
+#[derive(Debug, Clone)]
+struct Frame {
+    seq: u64,
+    t_ns: TimestampNs,
+    state: NavState,
+    bias: ImuBias,
+    /// From the previous frame in the window to this one (`None` for the first frame).
+    preint: Option<Preintegration>,
+    /// Inverse of `preint`'s covariance, cached.
+    info: Matrix15,
+}
+
+impl Frame {
+    fn lin_point(&self) -> LinPoint {
+        LinPoint {
+            state: self.state,
+            bias: self.bias,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Obs {
+    frame: u64,
+    cam: u8,
+    xy: Vector2<f64>,
+}
+
+#[derive(Debug, Clone)]
+struct Landmark {
+    id: u64,
+    anchor: u64,
+    bearing: Vector3<f64>,
+    /// Inverse depth, 1/m; NaN until triangulated.
+    rho: f64,
+    /// Observations other than the anchor's own cam0 one.
+    obs: Vec<Obs>,
+}
+
+impl Landmark {
+    fn ready(&self) -> bool {
+        self.rho.is_finite() && !self.obs.is_empty()
+    }
+}
+
+/// Per-landmark Schur data of one linearisation.
+#[derive(Debug, Clone, Copy, Default)]
+struct LandmarkBlock {
+    landmark: usize,
+    hll: f64,
+    gl: f64,
+    start: usize,
+    len: usize,
+}
+
+/// Reused buffers of the linear algebra.
+#[derive(Default)]
+struct Scratch {
+    h: DMatrix<f64>,
+    g: DVector<f64>,
+    hs: DMatrix<f64>,
+    gs: DVector<f64>,
+    blocks: Vec<LandmarkBlock>,
+    hpl: Vec<(usize, Vector6<f64>)>,
+    per_slot: Vec<Option<Vector6<f64>>>,
+    delta: Vec<f64>,
+    chol: DenseCholesky,
+    dx: DVector<f64>,
+    backup_frames: Vec<(NavState, ImuBias)>,
+    backup_rho: Vec<f64>,
+    merged: Vec<ImuSample>,
+}
+
+enum Selection {
+    All,
+    /// The factors that touch the oldest frame: the prior, its IMU factor, and the landmarks
+    /// anchored in it.
+    Oldest,
+}
+
+/// The estimator. Feed it IMU samples and front-end frames in time order.
+pub struct SlidingWindow {
+    params: EstimatorParams,
+    rig: Rig,
+    imu_params: PreintegrationParams,
+    imu: Vec<ImuSample>,
+    frames: Vec<Frame>,
+    landmarks: Vec<Landmark>,
+    index: HashMap<u64, usize>,
+    prior: Option<Prior>,
+    next_seq: u64,
+    resets: u32,
+    last_reset: Option<ResetReason>,
+    reset_requested: bool,
+    lost_count: usize,
+    first_frame_ns: Option<TimestampNs>,
+    initialised_at_ns: Option<TimestampNs>,
+    timing: FrameTiming,
+    newest_cov: [f64; 9],
+    scratch: Scratch,
+}
+
+fn residual_scale(p: &EstimatorParams, rig: &Rig) -> f64 {
+    rig.focal_px / p.pixel_sigma
+}
+
+impl SlidingWindow {
+    pub fn new(params: EstimatorParams, rig: Rig, imu_params: PreintegrationParams) -> Self {
+        let mut rig = rig;
+        if params.mono {
+            rig.t_b_c1 = None;
+        }
+        SlidingWindow {
+            params,
+            rig,
+            imu_params,
+            imu: Vec::with_capacity(4096),
+            frames: Vec::with_capacity(params.window_size + 2),
+            landmarks: Vec::with_capacity(1024),
+            index: HashMap::with_capacity(1024),
+            prior: None,
+            next_seq: 0,
+            resets: 0,
+            last_reset: None,
+            reset_requested: false,
+            lost_count: 0,
+            first_frame_ns: None,
+            initialised_at_ns: None,
+            timing: FrameTiming::default(),
+            newest_cov: [f64::NAN; 9],
+            scratch: Scratch::default(),
+        }
+    }
+
+    pub fn params(&self) -> &EstimatorParams {
+        &self.params
+    }
+
+    /// Resets so far.
+    pub fn resets(&self) -> u32 {
+        self.resets
+    }
+
+    pub fn last_reset(&self) -> Option<ResetReason> {
+        self.last_reset
+    }
+
+    pub fn is_initialised(&self) -> bool {
+        !self.frames.is_empty()
+    }
+
+    /// Seconds from the first frame offered to the first initialisation.
+    pub fn initialised_after_s(&self) -> Option<f64> {
+        Some((self.initialised_at_ns? - self.first_frame_ns?) as f64 * 1e-9)
+    }
+
+    pub fn timing(&self) -> FrameTiming {
+        self.timing
+    }
+
+    /// Landmarks currently estimated (triangulated).
+    pub fn landmark_count(&self) -> usize {
+        self.landmarks.iter().filter(|l| l.ready()).count()
+    }
+
+    /// Asks for a reset at the next frame (the service's hook; counted like any other).
+    pub fn request_reset(&mut self) {
+        self.reset_requested = true;
+    }
+
+    /// Buffers one IMU sample. Non-finite or out-of-order samples are skipped with a warning:
+    /// a flight computer must go on.
+    pub fn push_imu(&mut self, s: &ImuSample) {
+        if !(s.gyro.iter().chain(s.accel.iter()).all(|x| x.is_finite())) {
+            tracing::warn!(
+                "estimator: skipping a non-finite IMU sample at {} ns",
+                s.t_ns
+            );
+            return;
+        }
+        if let Some(last) = self.imu.last()
+            && s.t_ns <= last.t_ns
+        {
+            tracing::warn!(
+                "estimator: skipping an IMU sample at {} ns (not after {} ns)",
+                s.t_ns,
+                last.t_ns
+            );
+            return;
+        }
+        self.imu.push(*s);
+    }
+
+    /// Whether the IMU buffer reaches `t_ns` (a frame can only be processed once it does).
+    pub fn imu_covers(&self, t_ns: TimestampNs) -> bool {
+        self.imu.last().is_some_and(|s| s.t_ns >= t_ns)
+    }
+
+    /// Processes one frame of the front end. Returns the newest state once initialised.
+    /// The IMU must already cover the frame's time (see [`SlidingWindow::imu_covers`]).
+    pub fn push_frame(
+        &mut self,
+        ff: &FrameFeatures,
+    ) -> Result<Option<EstimatorOutput>, EstimatorError> {
+        if let Some(last) = self.frames.last()
+            && ff.t_ns <= last.t_ns
+        {
+            return Err(EstimatorError::FrameOrder {
+                t_ns: ff.t_ns,
+                prev_ns: last.t_ns,
+            });
+        }
+        self.first_frame_ns.get_or_insert(ff.t_ns);
+        if self.reset_requested {
+            self.reset_requested = false;
+            self.reset(ResetReason::Requested);
+        }
+        if self.frames.is_empty() {
+            if !self.initialise(ff) {
+                return Ok(None);
+            }
+            self.add_observations(ff);
+            self.triangulate_new();
+            return Ok(Some(self.output()));
+        }
+        let prev = self.frames.last().expect("non-empty window");
+        let pre = Preintegration::new(&self.imu, prev.t_ns, ff.t_ns, prev.bias, self.imu_params)?;
+        let state = pre.predict(&prev.state, &prev.bias);
+        let frame = Frame {
+            seq: self.next_seq,
+            t_ns: ff.t_ns,
+            state,
+            bias: prev.bias,
+            info: information(&pre),
+            preint: Some(pre),
+        };
+        self.next_seq += 1;
+        self.frames.push(frame);
+        self.add_observations(ff);
+        self.triangulate_new();
+
+        let start = Instant::now();
+        self.timing.iterations = self.optimise();
+        self.remove_outliers();
+        if self.params.covariance {
+            self.newest_covariance();
+        }
+        self.timing.solve_ms = start.elapsed().as_secs_f64() * 1e3;
+
+        if let Some(reason) = self.failure() {
+            tracing::warn!("estimator: reset ({reason:?}) at {} ns", ff.t_ns);
+            self.reset(reason);
+            return Ok(None);
+        }
+        let out = self.output();
+        let start = Instant::now();
+        if self.frames.len() > self.params.window_size {
+            if self.second_newest_is_keyframe() {
+                self.marginalise_oldest();
+            } else {
+                self.drop_second_newest()?;
+            }
+        }
+        self.trim_imu();
+        self.timing.marginalise_ms = start.elapsed().as_secs_f64() * 1e3;
+        Ok(Some(out))
+    }
+
+    /// The newest frame's estimate.
+    fn output(&self) -> EstimatorOutput {
+        let f = self.frames.last().expect("initialised");
+        let gyro = self
+            .imu
+            .iter()
+            .rev()
+            .find(|s| s.t_ns <= f.t_ns)
+            .map_or(Vector3::zeros(), |s| s.gyro);
+        let tracked = self.tracked_in_newest();
+        let c = &self.newest_cov;
+        EstimatorOutput {
+            t_ns: f.t_ns,
+            state: f.state,
+            bias: f.bias,
+            angular_velocity: gyro - f.bias.gyro,
+            rotation_var: Vector3::new(c[0], c[1], c[2]),
+            position_var: Vector3::new(c[3], c[4], c[5]),
+            velocity_var: Vector3::new(c[6], c[7], c[8]),
+            resets: self.resets,
+            quality: ((tracked * 100) / 60).min(100) as u8,
+            optimised: true,
+        }
+    }
+
+    fn tracked_in_newest(&self) -> usize {
+        let Some(f) = self.frames.last() else {
+            return 0;
+        };
+        self.landmarks
+            .iter()
+            .filter(|l| l.ready() && (l.anchor == f.seq || l.obs.iter().any(|o| o.frame == f.seq)))
+            .count()
+    }
+
+    fn reset(&mut self, reason: ResetReason) {
+        self.frames.clear();
+        self.landmarks.clear();
+        self.index.clear();
+        self.prior = None;
+        self.lost_count = 0;
+        self.resets += 1;
+        self.last_reset = Some(reason);
+        self.newest_cov = [f64::NAN; 9];
+    }
+
+    /// Gravity (and, at rest, the gyro bias) from the IMU before the first frame. Returns
+    /// false while there is not enough IMU history.
+    fn initialise(&mut self, ff: &FrameFeatures) -> bool {
+        let t0 = ff.t_ns - (self.params.init_window_s * 1e9) as i64;
+        let Some(first) = self.imu.first() else {
+            return false;
+        };
+        if first.t_ns > t0 || !self.imu_covers(ff.t_ns) {
+            return false;
+        }
+        let samples: Vec<ImuSample> = self
+            .imu
+            .iter()
+            .filter(|s| s.t_ns >= t0 && s.t_ns <= ff.t_ns)
+            .copied()
+            .collect();
+        let still = StillnessParams {
+            min_duration_s: self.params.init_window_s * 0.9,
+            ..StillnessParams::default()
+        };
+        let (rotation, gyro_bias, at_rest) = match static_init(&samples, &still) {
+            Ok(init) => (init.rotation, init.gyro_bias, true),
+            Err(_) => {
+                let mean = samples.iter().map(|s| s.accel).sum::<Vector3<f64>>()
+                    / samples.len().max(1) as f64;
+                let q = UnitQuaternion::rotation_between(&mean, &Vector3::z())
+                    .unwrap_or_else(UnitQuaternion::identity);
+                (q, Vector3::zeros(), false)
+            }
+        };
+        let state = NavState {
+            rotation,
+            position: Vector3::zeros(),
+            velocity: Vector3::zeros(),
+        };
+        let bias = ImuBias::new(gyro_bias, Vector3::zeros());
+        // The prior fixes the gauge (position, yaw) and states what rest tells.
+        let (sigma_rp, sigma_v, sigma_bg) = if at_rest {
+            (0.02, 0.02, 0.003)
+        } else {
+            (0.05, 1.0, 0.02)
+        };
+        let mut info = Matrix15::zeros();
+        let r = rotation.to_rotation_matrix().into_inner();
+        let world_rot_info = Matrix3::from_diagonal(&Vector3::new(
+            1.0 / (sigma_rp * sigma_rp),
+            1.0 / (sigma_rp * sigma_rp),
+            1e8,
+        ));
+        info.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(r.transpose() * world_rot_info * r));
+        for i in 3..6 {
+            info[(i, i)] = 1e8;
+        }
+        for i in 6..9 {
+            info[(i, i)] = 1.0 / (sigma_v * sigma_v);
+        }
+        for i in 9..12 {
+            info[(i, i)] = 1.0 / (sigma_bg * sigma_bg);
+        }
+        for i in 12..15 {
+            info[(i, i)] = 1.0 / (0.2 * 0.2);
+        }
+        let seq = self.next_seq;
+        self.next_seq += 1;
+        let frame = Frame {
+            seq,
+            t_ns: ff.t_ns,
+            state,
+            bias,
+            preint: None,
+            info: Matrix15::zeros(),
+        };
+        self.prior = Some(Prior::on_frame(seq, frame.lin_point(), info));
+        self.frames.push(frame);
+        self.initialised_at_ns.get_or_insert(ff.t_ns);
+        tracing::info!(
+            "estimator: initialised at {} ns ({})",
+            ff.t_ns,
+            if at_rest { "at rest" } else { "moving" }
+        );
+        true
+    }
+
+    fn add_observations(&mut self, ff: &FrameFeatures) {
+        let seq = self.frames.last().expect("frame added").seq;
+        for o in ff.obs.iter().filter(|o| o.cam == 0) {
+            let xy = Vector2::new(o.x, o.y);
+            match self.index.get(&o.id) {
+                Some(&k) => self.landmarks[k].obs.push(Obs {
+                    frame: seq,
+                    cam: 0,
+                    xy,
+                }),
+                None => {
+                    self.index.insert(o.id, self.landmarks.len());
+                    self.landmarks.push(Landmark {
+                        id: o.id,
+                        anchor: seq,
+                        bearing: Vector3::new(o.x, o.y, 1.0),
+                        rho: f64::NAN,
+                        obs: Vec::new(),
+                    });
+                }
+            }
+        }
+        if self.rig.t_b_c1.is_none() {
+            return;
+        }
+        for o in ff.obs.iter().filter(|o| o.cam == 1) {
+            if let Some(&k) = self.index.get(&o.id) {
+                self.landmarks[k].obs.push(Obs {
+                    frame: seq,
+                    cam: 1,
+                    xy: Vector2::new(o.x, o.y),
+                });
+            }
+        }
+    }
+
+    fn slot(&self, seq: u64) -> Option<usize> {
+        self.frames.binary_search_by_key(&seq, |f| f.seq).ok()
+    }
+
+    fn t_b_c(&self, cam: u8) -> Isometry3<f64> {
+        if cam == 0 {
+            self.rig.t_b_c0
+        } else {
+            self.rig.t_b_c1.unwrap_or(self.rig.t_b_c0)
+        }
+    }
+
+    /// Camera centre and bearing (world frame) of an observation.
+    fn ray(&self, slot: usize, cam: u8, xy: &Vector2<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let f = &self.frames[slot];
+        let t_w_c = f.state.pose() * self.t_b_c(cam);
+        let d = t_w_c.rotation * Vector3::new(xy.x, xy.y, 1.0);
+        (t_w_c.translation.vector, d)
+    }
+
+    /// Triangulates landmarks without a depth: stereo in the anchor frame, else the widest
+    /// baseline among the window's observations (the current pose estimates give the scale).
+    fn triangulate_new(&mut self) {
+        let min_cos = self.params.min_triangulation_deg.to_radians().cos();
+        for k in 0..self.landmarks.len() {
+            let l = &self.landmarks[k];
+            if l.rho.is_finite() || l.obs.is_empty() {
+                continue;
+            }
+            let Some(a) = self.slot(l.anchor) else {
+                continue;
+            };
+            let (ca, da) = self.ray(a, 0, &l.bearing.xy());
+            let mut best: Option<(f64, f64)> = None; // (cos, depth)
+            for o in &l.obs {
+                let Some(s) = self.slot(o.frame) else {
+                    continue;
+                };
+                let (cb, db) = self.ray(s, o.cam, &o.xy);
+                let cos = da.normalize().dot(&db.normalize());
+                let stereo_pair = o.frame == l.anchor;
+                if !stereo_pair && cos > min_cos {
+                    continue;
+                }
+                if let Some(depth) = triangulate_depth(&ca, &da, &cb, &db)
+                    && best.is_none_or(|(c, _)| cos < c)
+                {
+                    best = Some((cos, depth));
+                }
+            }
+            if let Some((_, depth)) = best
+                && depth >= self.params.min_depth_m
+                && depth <= self.params.max_depth_m
+            {
+                self.landmarks[k].rho = 1.0 / depth;
+            }
+        }
+    }
+
+    /// Linearises the selected factors at the current estimate into `scratch` (pose system and
+    /// landmark blocks) and returns the cost.
+    fn linearise(&mut self, sel: Selection) -> f64 {
+        let n = self.frames.len();
+        let dim = n * FRAME_DOF;
+        let scale = residual_scale(&self.params, &self.rig);
+        let delta = self.params.huber_delta;
+        let sc = &mut self.scratch;
+        sc.h.resize_mut(dim, dim, 0.0);
+        sc.h.fill(0.0);
+        sc.g.resize_vertically_mut(dim, 0.0);
+        sc.g.fill(0.0);
+        sc.blocks.clear();
+        sc.hpl.clear();
+        sc.per_slot.clear();
+        sc.per_slot.resize(n, None);
+        let mut cost = 0.0;
+
+        // Prior.
+        if let Some(prior) = &self.prior {
+            let frames = &self.frames;
+            let lookup = |seq: u64| {
+                let s = frames
+                    .binary_search_by_key(&seq, |f| f.seq)
+                    .expect("the prior only holds window frames");
+                frames[s].lin_point()
+            };
+            prior.difference(lookup, &mut sc.dx);
+            cost += 2.0 * prior.energy(&sc.dx);
+            let grad = &prior.g0 + &prior.h * &sc.dx;
+            for (bi, &fi) in prior.frames.iter().enumerate() {
+                let si = frames
+                    .binary_search_by_key(&fi, |f| f.seq)
+                    .expect("window frame");
+                for (bj, &fj) in prior.frames.iter().enumerate() {
+                    let sj = frames
+                        .binary_search_by_key(&fj, |f| f.seq)
+                        .expect("window frame");
+                    let mut dst =
+                        sc.h.view_mut((si * FRAME_DOF, sj * FRAME_DOF), (FRAME_DOF, FRAME_DOF));
+                    dst += prior
+                        .h
+                        .view((bi * FRAME_DOF, bj * FRAME_DOF), (FRAME_DOF, FRAME_DOF));
+                }
+                let mut gdst = sc.g.rows_mut(si * FRAME_DOF, FRAME_DOF);
+                gdst += grad.rows(bi * FRAME_DOF, FRAME_DOF);
+            }
+        }
+
+        // IMU factors.
+        let imu_range = match sel {
+            Selection::All => 1..n,
+            Selection::Oldest => 1..n.min(2),
+        };
+        for j in imu_range {
+            let (fi, fj) = (&self.frames[j - 1], &self.frames[j]);
+            let pre = fj
+                .preint
+                .as_ref()
+                .expect("every frame but the first has one");
+            let (r9, jac) = pre.residual_with_jacobians(&fi.state, &fj.state, &fi.bias);
+            let mut r = Vector15::zeros();
+            r.fixed_rows_mut::<9>(0).copy_from(&r9);
+            r.fixed_rows_mut::<3>(9)
+                .copy_from(&(fj.bias.gyro - fi.bias.gyro));
+            r.fixed_rows_mut::<3>(12)
+                .copy_from(&(fj.bias.accel - fi.bias.accel));
+            let mut ji = Matrix15::zeros();
+            let mut jj = Matrix15::zeros();
+            ji.fixed_view_mut::<9, 3>(0, 0).copy_from(&jac.rot_i);
+            ji.fixed_view_mut::<9, 3>(0, 3).copy_from(&jac.pos_i);
+            ji.fixed_view_mut::<9, 3>(0, 6).copy_from(&jac.vel_i);
+            ji.fixed_view_mut::<9, 3>(0, 9).copy_from(&jac.bias_gyro);
+            ji.fixed_view_mut::<9, 3>(0, 12).copy_from(&jac.bias_accel);
+            jj.fixed_view_mut::<9, 3>(0, 0).copy_from(&jac.rot_j);
+            jj.fixed_view_mut::<9, 3>(0, 3).copy_from(&jac.pos_j);
+            jj.fixed_view_mut::<9, 3>(0, 6).copy_from(&jac.vel_j);
+            for d in 9..15 {
+                ji[(d, d)] = -1.0;
+                jj[(d, d)] = 1.0;
+            }
+            let w = &fj.info;
+            cost += r.dot(&(w * r));
+            let wji = w * ji;
+            let wjj = w * jj;
+            let (oi, oj) = ((j - 1) * FRAME_DOF, j * FRAME_DOF);
+            let mut b = sc.h.fixed_view_mut::<15, 15>(oi, oi);
+            b += ji.transpose() * wji;
+            let mut b = sc.h.fixed_view_mut::<15, 15>(oi, oj);
+            b += ji.transpose() * wjj;
+            let mut b = sc.h.fixed_view_mut::<15, 15>(oj, oi);
+            b += jj.transpose() * wji;
+            let mut b = sc.h.fixed_view_mut::<15, 15>(oj, oj);
+            b += jj.transpose() * wjj;
+            let mut gb = sc.g.fixed_rows_mut::<15>(oi);
+            gb += wji.transpose() * r;
+            let mut gb = sc.g.fixed_rows_mut::<15>(oj);
+            gb += wjj.transpose() * r;
+        }
+
+        // Visual factors.
+        let oldest = self.frames[0].seq;
+        for (k, l) in self.landmarks.iter().enumerate() {
+            if !l.ready() {
+                continue;
+            }
+            if matches!(sel, Selection::Oldest) && l.anchor != oldest {
+                continue;
+            }
+            let Ok(a) = self.frames.binary_search_by_key(&l.anchor, |f| f.seq) else {
+                continue;
+            };
+            let fa = &self.frames[a];
+            let anchor = BodyPose {
+                rotation: &fa.state.rotation,
+                position: &fa.state.position,
+            };
+            let mut hll = 0.0;
+            let mut gl = 0.0;
+            let mut touched = false;
+            for o in &l.obs {
+                let Ok(j) = self.frames.binary_search_by_key(&o.frame, |f| f.seq) else {
+                    continue;
+                };
+                let fj = &self.frames[j];
+                let target = (j != a).then_some(BodyPose {
+                    rotation: &fj.state.rotation,
+                    position: &fj.state.position,
+                });
+                let t_b_ck = if o.cam == 0 {
+                    self.rig.t_b_c0
+                } else {
+                    self.rig.t_b_c1.unwrap_or(self.rig.t_b_c0)
+                };
+                let lin = linearise(
+                    &o.xy,
+                    &l.bearing,
+                    l.rho,
+                    anchor,
+                    target,
+                    &self.rig.t_b_c0,
+                    &t_b_ck,
+                    scale,
+                );
+                if lin.depth <= 1e-3 || !lin.residual.iter().all(|x| x.is_finite()) {
+                    continue;
+                }
+                let sq = lin.residual.norm_squared();
+                cost += huber_cost(sq, delta);
+                let w = huber_weight(sq.sqrt(), delta);
+                let r = lin.residual;
+                hll += w * lin.d_rho.norm_squared();
+                gl += w * lin.d_rho.dot(&r);
+                touched = true;
+                let mut add_hpl = |slot: usize, v: Vector6<f64>| {
+                    let e = sc.per_slot[slot].get_or_insert_with(Vector6::zeros);
+                    *e += v;
+                };
+                add_hpl(j, w * lin.d_target.transpose() * lin.d_rho);
+                if target.is_some() {
+                    add_hpl(a, w * lin.d_anchor.transpose() * lin.d_rho);
+                    let (ja, jt) = (lin.d_anchor, lin.d_target);
+                    let (oa, ot) = (a * FRAME_DOF, j * FRAME_DOF);
+                    let mut b = sc.h.fixed_view_mut::<6, 6>(oa, oa);
+                    b += w * ja.transpose() * ja;
+                    let mut b = sc.h.fixed_view_mut::<6, 6>(oa, ot);
+                    b += w * ja.transpose() * jt;
+                    let mut b = sc.h.fixed_view_mut::<6, 6>(ot, oa);
+                    b += w * jt.transpose() * ja;
+                    let mut b = sc.h.fixed_view_mut::<6, 6>(ot, ot);
+                    b += w * jt.transpose() * jt;
+                    let mut gb = sc.g.fixed_rows_mut::<6>(oa);
+                    gb += w * ja.transpose() * r;
+                    let mut gb = sc.g.fixed_rows_mut::<6>(ot);
+                    gb += w * jt.transpose() * r;
+                }
+            }
+            if !touched {
+                continue;
+            }
+            let start = sc.hpl.len();
+            for (slot, v) in sc.per_slot.iter_mut().enumerate() {
+                if let Some(v) = v.take() {
+                    // Stereo observations in the anchor frame carry no pose information.
+                    if v.iter().any(|x| *x != 0.0) {
+                        sc.hpl.push((slot, v));
+                    }
+                }
+            }
+            sc.blocks.push(LandmarkBlock {
+                landmark: k,
+                hll,
+                gl,
+                start,
+                len: sc.hpl.len() - start,
+            });
+        }
+        cost
+    }
+
+    /// Eliminates the landmarks (damped by `lambda`) into `scratch.hs`, `scratch.gs`.
+    fn schur(&mut self, lambda: f64) {
+        let sc = &mut self.scratch;
+        sc.hs.clone_from(&sc.h);
+        sc.gs.clone_from(&sc.g);
+        let dim = sc.hs.nrows();
+        if lambda > 0.0 {
+            for i in 0..dim {
+                let d = sc.hs[(i, i)];
+                sc.hs[(i, i)] = d + lambda * d.max(1e-6);
+            }
+        }
+        for b in &sc.blocks {
+            let hll = b.hll * (1.0 + lambda) + 1e-9;
+            let inv = 1.0 / hll;
+            let entries = &sc.hpl[b.start..b.start + b.len];
+            for &(s1, v1) in entries {
+                let mut gb = sc.gs.fixed_rows_mut::<6>(s1 * FRAME_DOF);
+                gb -= v1 * (b.gl * inv);
+                for &(s2, v2) in entries {
+                    let mut hb = sc.hs.fixed_view_mut::<6, 6>(s1 * FRAME_DOF, s2 * FRAME_DOF);
+                    hb -= v1 * v2.transpose() * inv;
+                }
+            }
+        }
+    }
+
+    fn backup(&mut self) {
+        let sc = &mut self.scratch;
+        sc.backup_frames.clear();
+        sc.backup_frames
+            .extend(self.frames.iter().map(|f| (f.state, f.bias)));
+        sc.backup_rho.clear();
+        sc.backup_rho.extend(self.landmarks.iter().map(|l| l.rho));
+    }
+
+    fn restore(&mut self) {
+        for (f, (s, b)) in self.frames.iter_mut().zip(&self.scratch.backup_frames) {
+            f.state = *s;
+            f.bias = *b;
+        }
+        for (l, r) in self.landmarks.iter_mut().zip(&self.scratch.backup_rho) {
+            l.rho = *r;
+        }
+    }
+
+    /// Solves the damped system and applies the step; false if the system is singular.
+    fn step(&mut self, lambda: f64) -> Option<f64> {
+        self.schur(lambda);
+        let sc = &mut self.scratch;
+        let dim = sc.hs.nrows();
+        if sc.chol.factor(&sc.hs, dim).is_err() {
+            return None;
+        }
+        sc.delta.clear();
+        sc.delta.extend(sc.gs.iter().map(|g| -g));
+        sc.chol.solve_in_place(&mut sc.delta);
+        let mut norm = 0.0;
+        for (k, f) in self.frames.iter_mut().enumerate() {
+            let d = &sc.delta[k * FRAME_DOF..(k + 1) * FRAME_DOF];
+            norm += d.iter().map(|x| x * x).sum::<f64>();
+            f.state.rotation *= so3::exp(&Vector3::new(d[0], d[1], d[2]));
+            f.state.position += Vector3::new(d[3], d[4], d[5]);
+            f.state.velocity += Vector3::new(d[6], d[7], d[8]);
+            f.bias.gyro += Vector3::new(d[9], d[10], d[11]);
+            f.bias.accel += Vector3::new(d[12], d[13], d[14]);
+        }
+        for b in &sc.blocks {
+            let hll = b.hll * (1.0 + lambda) + 1e-9;
+            let mut rhs = b.gl;
+            for &(s, v) in &sc.hpl[b.start..b.start + b.len] {
+                let d = &sc.delta[s * FRAME_DOF..s * FRAME_DOF + 6];
+                rhs += v.iter().zip(d).map(|(a, b)| a * b).sum::<f64>();
+            }
+            let l = &mut self.landmarks[b.landmark];
+            let new = l.rho - rhs / hll;
+            // Keep depths positive: a point pushed behind the camera is re-triangulated.
+            l.rho = if new > 1e-4 { new } else { f64::NAN };
+        }
+        Some(norm.sqrt())
+    }
+
+    /// Levenberg-Marquardt within the iteration and time budget; returns iterations run.
+    fn optimise(&mut self) -> usize {
+        for k in 1..self.frames.len() {
+            let bias = self.frames[k - 1].bias;
+            let f = &mut self.frames[k];
+            if let Some(pre) = f.preint.as_mut()
+                && pre.update_bias(&bias).unwrap_or(false)
+            {
+                f.info = information(pre);
+            }
+        }
+        let start = Instant::now();
+        let mut lambda = 1e-4;
+        let mut cost = self.linearise(Selection::All);
+        let mut iterations = 0;
+        while iterations < self.params.max_iterations {
+            iterations += 1;
+            self.backup();
+            let Some(norm) = self.step(lambda) else {
+                self.restore();
+                lambda *= 10.0;
+                continue;
+            };
+            let new_cost = self.linearise(Selection::All);
+            if new_cost.is_finite() && new_cost <= cost {
+                let gain = (cost - new_cost) / cost.max(1e-12);
+                cost = new_cost;
+                lambda = (lambda / 3.0).max(1e-8);
+                if norm < 1e-6 || gain < 1e-6 {
+                    break;
+                }
+            } else {
+                self.restore();
+                lambda *= 10.0;
+                if lambda > 1e6 {
+                    break;
+                }
+                cost = self.linearise(Selection::All);
+            }
+            if start.elapsed().as_secs_f64() * 1e3 > self.params.max_solve_ms {
+                break;
+            }
+        }
+        iterations
+    }
+
+    /// Marginal variances of the newest frame's rotation, position and velocity.
+    fn newest_covariance(&mut self) {
+        self.linearise(Selection::All);
+        self.schur(0.0);
+        let sc = &mut self.scratch;
+        let dim = sc.hs.nrows();
+        self.newest_cov = [f64::NAN; 9];
+        if sc.chol.factor(&sc.hs, dim).is_err() {
+            return;
+        }
+        let base = dim - FRAME_DOF;
+        for (i, c) in self.newest_cov.iter_mut().enumerate() {
+            sc.delta.clear();
+            sc.delta.resize(dim, 0.0);
+            sc.delta[base + i] = 1.0;
+            sc.chol.solve_in_place(&mut sc.delta);
+            *c = sc.delta[base + i];
+        }
+    }
+
+    /// Drops observations that reproject far from where they were seen, and landmarks that
+    /// lost their depth.
+    fn remove_outliers(&mut self) {
+        let max = self.params.outlier_px / self.rig.focal_px;
+        let frames = &self.frames;
+        let rig = self.rig;
+        for l in &mut self.landmarks {
+            if !l.rho.is_finite() {
+                continue;
+            }
+            let Ok(a) = frames.binary_search_by_key(&l.anchor, |f| f.seq) else {
+                continue;
+            };
+            let fa = &frames[a];
+            let (bearing, rho) = (l.bearing, l.rho);
+            l.obs.retain(|o| {
+                let Ok(j) = frames.binary_search_by_key(&o.frame, |f| f.seq) else {
+                    return true;
+                };
+                let fj = &frames[j];
+                let t_b_ck = if o.cam == 0 {
+                    rig.t_b_c0
+                } else {
+                    rig.t_b_c1.unwrap_or(rig.t_b_c0)
+                };
+                let target = (j != a).then_some(BodyPose {
+                    rotation: &fj.state.rotation,
+                    position: &fj.state.position,
+                });
+                let anchor = BodyPose {
+                    rotation: &fa.state.rotation,
+                    position: &fa.state.position,
+                };
+                let p = super::reprojection::point_in_camera(
+                    &bearing,
+                    rho,
+                    anchor,
+                    target,
+                    &rig.t_b_c0,
+                    &t_b_ck,
+                );
+                p.z > 1e-3 && (p.xy() / p.z - o.xy).norm() <= max
+            });
+            let depth = 1.0 / l.rho;
+            if depth < self.params.min_depth_m * 0.5 || depth > self.params.max_depth_m * 2.0 {
+                l.rho = f64::NAN;
+            }
+        }
+    }
+
+    fn failure(&mut self) -> Option<ResetReason> {
+        let f = self.frames.last()?;
+        let finite = f.state.position.iter().all(|x| x.is_finite())
+            && f.state.velocity.iter().all(|x| x.is_finite())
+            && f.bias.is_finite();
+        if !finite {
+            return Some(ResetReason::NonFinite);
+        }
+        if f.bias.gyro.norm() > self.params.max_gyro_bias {
+            return Some(ResetReason::GyroBias);
+        }
+        if f.bias.accel.norm() > self.params.max_accel_bias {
+            return Some(ResetReason::AccelBias);
+        }
+        if f.state.velocity.norm() > self.params.max_speed {
+            return Some(ResetReason::Speed);
+        }
+        if self.tracked_in_newest() < self.params.min_tracked_landmarks {
+            self.lost_count += 1;
+            if self.lost_count >= self.params.lost_frames {
+                return Some(ResetReason::Lost);
+            }
+        } else {
+            self.lost_count = 0;
+        }
+        None
+    }
+
+    /// VINS's keyframe test on the second-newest frame against the one before it.
+    fn second_newest_is_keyframe(&self) -> bool {
+        let n = self.frames.len();
+        let (f2, f3) = (&self.frames[n - 2], &self.frames[n - 3]);
+        if (f2.t_ns - f3.t_ns) as f64 * 1e-9 >= self.params.keyframe_max_interval_s {
+            return true;
+        }
+        let position = |l: &Landmark, seq: u64| -> Option<Vector2<f64>> {
+            if l.anchor == seq {
+                Some(l.bearing.xy())
+            } else {
+                l.obs
+                    .iter()
+                    .find(|o| o.frame == seq && o.cam == 0)
+                    .map(|o| o.xy)
+            }
+        };
+        let (mut sum, mut count) = (0.0, 0usize);
+        for l in &self.landmarks {
+            if let (Some(a), Some(b)) = (position(l, f2.seq), position(l, f3.seq)) {
+                sum += (a - b).norm();
+                count += 1;
+            }
+        }
+        if count < self.params.keyframe_min_common {
+            return true;
+        }
+        sum / count as f64 * self.rig.focal_px >= self.params.keyframe_parallax_px
+    }
+
+    fn marginalise_oldest(&mut self) {
+        let n = self.frames.len();
+        self.linearise(Selection::Oldest);
+        // Landmarks anchored in the oldest frame go with it: eliminate them, then the frame.
+        self.schur(0.0);
+        let keep: Vec<usize> = (1..n).collect();
+        let (h, g) = schur_blocks(&self.scratch.hs, &self.scratch.gs, &[0], &keep);
+        let x0 = self.frames[1..].iter().map(Frame::lin_point).collect();
+        self.prior = Some(Prior {
+            frames: self.frames[1..].iter().map(|f| f.seq).collect(),
+            x0,
+            h,
+            g0: g,
+        });
+        let old = self.frames[0].seq;
+        self.reanchor(old);
+        self.frames.remove(0);
+        self.frames[0].preint = None;
+        self.frames[0].info = Matrix15::zeros();
+    }
+
+    fn drop_second_newest(&mut self) -> Result<(), EstimatorError> {
+        let n = self.frames.len();
+        let gone = self.frames[n - 2].seq;
+        let (a, b) = (
+            self.frames[n - 2].preint.as_ref(),
+            self.frames[n - 1].preint.as_ref(),
+        );
+        let merged = &mut self.scratch.merged;
+        merged.clear();
+        if let (Some(a), Some(b)) = (a, b) {
+            merged.extend_from_slice(a.samples());
+            merged.extend_from_slice(&b.samples()[1..]);
+        }
+        let (t_i, bias) = (self.frames[n - 3].t_ns, self.frames[n - 3].bias);
+        let t_j = self.frames[n - 1].t_ns;
+        let pre = Preintegration::new(merged, t_i, t_j, bias, self.imu_params)?;
+        self.frames[n - 1].info = information(&pre);
+        self.frames[n - 1].preint = Some(pre);
+        if let Some(p) = &mut self.prior {
+            p.marginalise_frame(gone);
+        }
+        self.reanchor(gone);
+        self.frames.remove(n - 2);
+        Ok(())
+    }
+
+    /// After frame `gone` left the window: its observations go, and landmarks anchored in it
+    /// move to their next cam0 observation (depth carried over) or are removed.
+    fn reanchor(&mut self, gone: u64) {
+        let mut k = 0;
+        while k < self.landmarks.len() {
+            let l = &self.landmarks[k];
+            let keep = if l.anchor == gone {
+                self.move_anchor(k)
+            } else {
+                self.landmarks[k].obs.retain(|o| o.frame != gone);
+                true
+            };
+            if keep {
+                k += 1;
+            } else {
+                let id = self.landmarks[k].id;
+                self.index.remove(&id);
+                self.landmarks.swap_remove(k);
+                if let Some(moved) = self.landmarks.get(k) {
+                    self.index.insert(moved.id, k);
+                }
+            }
+        }
+    }
+
+    fn move_anchor(&mut self, k: usize) -> bool {
+        let l = &self.landmarks[k];
+        let gone = l.anchor;
+        let Some(next) = l
+            .obs
+            .iter()
+            .filter(|o| o.cam == 0 && o.frame != gone)
+            .min_by_key(|o| o.frame)
+            .copied()
+        else {
+            return false;
+        };
+        let Some(slot) = self.slot(next.frame) else {
+            return false;
+        };
+        // Carry the depth over through the world point (the old anchor is still in the window).
+        let rho = match self.slot(gone) {
+            Some(a) if l.rho.is_finite() => {
+                let t_w_ca = self.frames[a].state.pose() * self.rig.t_b_c0;
+                let p_w = t_w_ca * nalgebra::Point3::from(l.bearing / l.rho);
+                let t_w_c = self.frames[slot].state.pose() * self.rig.t_b_c0;
+                let p_c = t_w_c.inverse_transform_point(&p_w);
+                (p_c.z > self.params.min_depth_m).then(|| 1.0 / p_c.z)
+            }
+            _ => None,
+        };
+        let l = &mut self.landmarks[k];
+        l.anchor = next.frame;
+        l.bearing = Vector3::new(next.xy.x, next.xy.y, 1.0);
+        l.rho = rho.unwrap_or(f64::NAN);
+        l.obs
+            .retain(|o| o.frame != gone && !(o.frame == next.frame && o.cam == 0));
+        true
+    }
+
+    /// Keeps the IMU history the window can still need (from the oldest frame).
+    fn trim_imu(&mut self) {
+        let keep_from = self.frames.first().map_or(i64::MIN, |f| {
+            f.t_ns - (self.params.init_window_s * 2e9) as i64
+        });
+        let cut = self.imu.partition_point(|s| s.t_ns < keep_from);
+        if cut > 1024 {
+            self.imu.drain(..cut - 1);
+        }
+    }
+}
+
+/// Inverse of a preintegration's 15x15 covariance (symmetrised; a tiny ridge keeps it
+/// invertible when a bias random walk is configured as 0).
+fn information(pre: &Preintegration) -> Matrix15 {
+    let c = pre.covariance();
+    let sym = (c + c.transpose()) * 0.5 + Matrix15::identity() * 1e-15;
+    match sym.cholesky() {
+        Some(ch) => ch.inverse(),
+        None => Matrix15::identity(),
+    }
+}
+
+/// Depth along `da` (which has z = 1 in its camera, so "depth" is its scale) of the point
+/// closest to both rays `ca + s da` and `cb + t db`; `None` when parallel or behind.
+fn triangulate_depth(
+    ca: &Vector3<f64>,
+    da: &Vector3<f64>,
+    cb: &Vector3<f64>,
+    db: &Vector3<f64>,
+) -> Option<f64> {
+    let w = ca - cb;
+    let (a, b, c) = (da.dot(da), da.dot(db), db.dot(db));
+    let (d, e) = (da.dot(&w), db.dot(&w));
+    let den = a * c - b * b;
+    if den.abs() < 1e-12 * a * c {
+        return None;
+    }
+    let s = (b * e - c * d) / den;
+    let t = (a * e - b * d) / den;
+    (s > 0.0 && t > 0.0).then_some(s)
+}

@@ -1,0 +1,298 @@
+//! Visual-inertial odometry as one synchronous stage: front end + sliding-window estimator +
+//! IMU-rate propagation, and a runner that replays an EuRoC folder through it.
+//!
+//! Frames can arrive before the IMU sample that closes their interval (the player delivers
+//! events in time order, and the sample at or after a frame's time may come next): the frame's
+//! features wait in `pending` until the IMU covers it, so the estimator never extrapolates.
+
+use std::path::Path;
+use std::time::Instant;
+
+use crate::calib::CameraCalibration;
+use crate::dataset::player::{Event, Player, PlayerOptions};
+use crate::dataset::{DatasetError, EurocSequence, Trajectory};
+use crate::estimator::{EstimatorError, EstimatorOutput, EstimatorParams, Rig, SlidingWindow};
+use crate::frontend::{FrameFeatures, FrontendError, Tracker, TrackerParams};
+use crate::imu::{ImuPropagator, PreintegrationParams, PropagatedState};
+use crate::types::{ImuSample, TimestampNs};
+
+#[derive(Debug, thiserror::Error)]
+pub enum VioError {
+    #[error(transparent)]
+    Frontend(#[from] FrontendError),
+    #[error(transparent)]
+    Estimator(#[from] EstimatorError),
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error("{0}: {1}")]
+    Sequence(String, &'static str),
+}
+
+/// Per-frame timings, ms.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct FrameTimes {
+    pub t_ns: TimestampNs,
+    pub frontend_ms: f64,
+    pub solve_ms: f64,
+    pub marginalise_ms: f64,
+    pub total_ms: f64,
+}
+
+/// The odometry stage.
+pub struct Vio {
+    tracker: Tracker,
+    estimator: SlidingWindow,
+    features: FrameFeatures,
+    pending: Option<(FrameFeatures, f64)>,
+    propagator: Option<ImuPropagator>,
+    gravity: nalgebra::Vector3<f64>,
+    last_times: FrameTimes,
+}
+
+impl Vio {
+    pub fn new(
+        tracker_params: TrackerParams,
+        estimator_params: EstimatorParams,
+        cam0: &CameraCalibration,
+        cam1: Option<&CameraCalibration>,
+        imu: PreintegrationParams,
+    ) -> Self {
+        let mut tp = tracker_params;
+        tp.stereo &= cam1.is_some();
+        let tracker = Tracker::new(tp, cam0, cam1.filter(|_| tp.stereo));
+        let rig = Rig {
+            t_b_c0: cam0.t_b_s,
+            t_b_c1: cam1.filter(|_| tp.stereo).map(|c| c.t_b_s),
+            focal_px: 0.5 * (cam0.intrinsics.fx + cam0.intrinsics.fy),
+        };
+        Vio {
+            tracker,
+            estimator: SlidingWindow::new(estimator_params, rig, imu),
+            features: FrameFeatures::default(),
+            pending: None,
+            propagator: None,
+            gravity: imu.gravity,
+            last_times: FrameTimes::default(),
+        }
+    }
+
+    pub fn with_gpu(mut self, ctx: crate::gpu::GpuContext) -> Self {
+        self.tracker = self.tracker.with_gpu(ctx);
+        self
+    }
+
+    pub fn estimator(&self) -> &SlidingWindow {
+        &self.estimator
+    }
+
+    pub fn estimator_mut(&mut self) -> &mut SlidingWindow {
+        &mut self.estimator
+    }
+
+    /// Timings of the last frame the estimator processed.
+    pub fn last_times(&self) -> FrameTimes {
+        self.last_times
+    }
+
+    /// Feeds one IMU sample: returns the estimate of a pending frame this sample completes, and
+    /// the IMU-rate propagated state.
+    pub fn push_imu(
+        &mut self,
+        s: &ImuSample,
+    ) -> Result<(Option<EstimatorOutput>, Option<PropagatedState>), VioError> {
+        self.estimator.push_imu(s);
+        let mut out = None;
+        if let Some((_, _)) = &self.pending
+            && self
+                .estimator
+                .imu_covers(self.pending.as_ref().expect("some").0.t_ns)
+        {
+            let (ff, frontend_ms) = self.pending.take().expect("checked");
+            out = self.estimate(&ff, frontend_ms)?;
+            // Keep the buffer for reuse.
+            self.features = ff;
+        }
+        let prop = match &mut self.propagator {
+            Some(p) => p.push(s).ok().flatten(),
+            None => None,
+        };
+        Ok((out, prop))
+    }
+
+    /// Feeds one camera frame (8-bit images, cam1 for stereo). Returns the estimate now when
+    /// the IMU already covers the frame, otherwise after the IMU sample that does.
+    pub fn push_frame(
+        &mut self,
+        t_ns: TimestampNs,
+        left: &[u8],
+        right: Option<&[u8]>,
+    ) -> Result<Option<EstimatorOutput>, VioError> {
+        let start = Instant::now();
+        let mut ff = std::mem::take(&mut self.features);
+        self.tracker.process(t_ns, left, right, &mut ff)?;
+        let frontend_ms = start.elapsed().as_secs_f64() * 1e3;
+        if self.estimator.imu_covers(t_ns) {
+            let out = self.estimate(&ff, frontend_ms)?;
+            self.features = ff;
+            Ok(out)
+        } else {
+            if self.pending.is_some() {
+                tracing::warn!("vio: a frame waited for IMU and was replaced by a newer one");
+            }
+            self.pending = Some((ff, frontend_ms));
+            Ok(None)
+        }
+    }
+
+    fn estimate(
+        &mut self,
+        ff: &FrameFeatures,
+        frontend_ms: f64,
+    ) -> Result<Option<EstimatorOutput>, VioError> {
+        let out = self.estimator.push_frame(ff)?;
+        let t = self.estimator.timing();
+        self.last_times = FrameTimes {
+            t_ns: ff.t_ns,
+            frontend_ms,
+            solve_ms: t.solve_ms,
+            marginalise_ms: t.marginalise_ms,
+            total_ms: frontend_ms + t.solve_ms + t.marginalise_ms,
+        };
+        if let Some(o) = &out {
+            match &mut self.propagator {
+                Some(p) => {
+                    let _ = p.reset(o.t_ns, o.state, o.bias);
+                }
+                None => {
+                    self.propagator =
+                        ImuPropagator::new(o.t_ns, o.state, o.bias, self.gravity).ok();
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// What a replay of one sequence produced.
+#[derive(Debug, Clone, Default)]
+pub struct RunResult {
+    pub frames: usize,
+    pub trajectory: Trajectory,
+    pub imu_rate: Trajectory,
+    pub times: Vec<FrameTimes>,
+    pub outputs: Vec<EstimatorOutput>,
+    pub resets: u32,
+    pub initialised_after_s: Option<f64>,
+}
+
+/// How to replay.
+#[derive(Debug, Clone, Copy)]
+pub struct RunOptions {
+    pub tracker: TrackerParams,
+    pub estimator: EstimatorParams,
+    pub max_frames: Option<usize>,
+}
+
+/// Replays `seq` through the odometry as fast as possible (deterministic: one thread of
+/// control, the front end's own parallelism aside). `progress` is called after every frame
+/// with (frames done, frames total).
+pub fn run_sequence(
+    seq: &EurocSequence,
+    opts: &RunOptions,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<RunResult, VioError> {
+    let cam0 = seq
+        .cam0
+        .as_ref()
+        .ok_or_else(|| VioError::Sequence(seq.name.clone(), "no cam0"))?;
+    let imu = seq
+        .imu
+        .as_ref()
+        .ok_or_else(|| VioError::Sequence(seq.name.clone(), "no imu0 (the estimator needs it)"))?;
+    let imu_calib = imu.calib.clone().unwrap_or_else(|| {
+        tracing::warn!(
+            "{}: no imu0/sensor.yaml; using EuRoC's ADIS16448 noise figures",
+            seq.name
+        );
+        crate::calib::ImuCalibration::euroc_default()
+    });
+    let stereo = opts.tracker.stereo && !opts.estimator.mono && !seq.stereo_pairs.is_empty();
+    let mut tp = opts.tracker;
+    tp.stereo = stereo;
+    let cam1 = seq.cam1.as_ref().map(|c| &c.calib).filter(|_| stereo);
+    let mut vio = Vio::new(
+        tp,
+        opts.estimator,
+        &cam0.calib,
+        cam1,
+        PreintegrationParams::from_calibration(&imu_calib),
+    );
+    let player = Player::new(
+        seq,
+        PlayerOptions {
+            speed: 0.0,
+            stereo,
+            load_images: true,
+        },
+    );
+    let total = opts
+        .max_frames
+        .map_or(player.frame_count(), |m| m.min(player.frame_count()));
+    let mut res = RunResult::default();
+    let record = |res: &mut RunResult, o: EstimatorOutput, times: FrameTimes| {
+        res.trajectory.push(o.t_ns, o.state.pose());
+        res.outputs.push(o);
+        res.times.push(times);
+    };
+    for ev in player {
+        match ev? {
+            Event::Imu(s) => {
+                let (out, prop) = vio.push_imu(&s)?;
+                if let Some(o) = out {
+                    record(&mut res, o, vio.last_times());
+                }
+                if let Some(p) = prop {
+                    res.imu_rate.push(p.t_ns, p.state.pose());
+                }
+            }
+            Event::Frame(f) => {
+                if res.frames >= total {
+                    break;
+                }
+                res.frames += 1;
+                let right = f.cam1.as_ref().map(|i| i.as_raw().as_slice());
+                if let Some(o) = vio.push_frame(f.t_ns, f.cam0.as_raw(), right)? {
+                    record(&mut res, o, vio.last_times());
+                }
+                progress(res.frames, total);
+            }
+        }
+    }
+    res.resets = vio.estimator().resets();
+    res.initialised_after_s = vio.estimator().initialised_after_s();
+    Ok(res)
+}
+
+/// Writes `timing.csv` (one row per estimated frame).
+pub fn write_timing(path: &Path, times: &[FrameTimes]) -> Result<(), DatasetError> {
+    let io = |err: std::io::Error| DatasetError::Io {
+        path: path.to_path_buf(),
+        err,
+    };
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+    use std::io::Write as _;
+    writeln!(
+        w,
+        "timestamp_ns,frontend_ms,solve_ms,marginalise_ms,total_ms"
+    )
+    .map_err(io)?;
+    for t in times {
+        writeln!(
+            w,
+            "{},{:.4},{:.4},{:.4},{:.4}",
+            t.t_ns, t.frontend_ms, t.solve_ms, t.marginalise_ms, t.total_ms
+        )
+        .map_err(io)?;
+    }
+    w.flush().map_err(io)
+}
