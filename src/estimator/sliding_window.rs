@@ -167,6 +167,7 @@ pub struct SlidingWindow {
     last_reset: Option<ResetReason>,
     reset_requested: bool,
     lost_count: usize,
+    observed_in_newest: usize,
     first_frame_ns: Option<TimestampNs>,
     initialised_at_ns: Option<TimestampNs>,
     timing: FrameTiming,
@@ -198,6 +199,7 @@ impl SlidingWindow {
             last_reset: None,
             reset_requested: false,
             lost_count: 0,
+            observed_in_newest: 0,
             first_frame_ns: None,
             initialised_at_ns: None,
             timing: FrameTiming::default(),
@@ -285,6 +287,7 @@ impl SlidingWindow {
             });
         }
         self.first_frame_ns.get_or_insert(ff.t_ns);
+        self.observed_in_newest = ff.obs.iter().filter(|o| o.cam == 0).count();
         if self.reset_requested {
             self.reset_requested = false;
             self.reset(ResetReason::Requested);
@@ -402,13 +405,17 @@ impl SlidingWindow {
             .filter(|s| s.t_ns >= t0 && s.t_ns <= ff.t_ns)
             .copied()
             .collect();
+        // Motors idling on the ground shake the gyro more in short windows than the default
+        // allows (V1_01: 0.06 rad/s over 0.5 s); flight is 0.1-0.2 rad/s.
         let still = StillnessParams {
             min_duration_s: self.params.init_window_s * 0.9,
+            gyro_std_max: 0.08,
             ..StillnessParams::default()
         };
         let (rotation, gyro_bias, at_rest) = match static_init(&samples, &still) {
             Ok(init) => (init.rotation, init.gyro_bias, true),
-            Err(_) => {
+            Err(why) => {
+                tracing::debug!("estimator: not a static start: {why}");
                 let mean = samples.iter().map(|s| s.accel).sum::<Vector3<f64>>()
                     / samples.len().max(1) as f64;
                 let q = UnitQuaternion::rotation_between(&mean, &Vector3::z())
@@ -980,7 +987,9 @@ impl SlidingWindow {
         if f.state.velocity.norm() > self.params.max_speed {
             return Some(ResetReason::Speed);
         }
-        if self.tracked_in_newest() < self.params.min_tracked_landmarks {
+        // Tracking, not triangulation, decides "lost": a monocular window at rest has no depths
+        // yet but is not lost.
+        if self.observed_in_newest < self.params.min_tracked_landmarks {
             self.lost_count += 1;
             if self.lost_count >= self.params.lost_frames {
                 return Some(ResetReason::Lost);
