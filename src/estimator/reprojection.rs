@@ -125,6 +125,98 @@ pub fn linearise(
     }
 }
 
+/// The observation-independent part of a landmark's linearisation, computed once per landmark
+/// per iteration: the window's hot loop then costs a handful of 2x3 products per observation.
+#[derive(Debug, Clone, Copy)]
+pub struct AnchoredPoint {
+    /// The point in the anchor body frame and in the world.
+    p_ba: Vector3<f64>,
+    p_w: Vector3<f64>,
+    dpba_drho: Vector3<f64>,
+    dpw_drho: Vector3<f64>,
+    /// `R_a [P_ba]x` (minus the world point's derivative by the anchor rotation).
+    ra_skew: nalgebra::Matrix3<f64>,
+}
+
+/// A camera of the rig as the hot loop wants it: `R_ck_b` and `t_b_ck`.
+#[derive(Debug, Clone, Copy)]
+pub struct CameraExtrinsics {
+    pub r_c_b: nalgebra::Matrix3<f64>,
+    pub t_b_c: Vector3<f64>,
+}
+
+impl CameraExtrinsics {
+    pub fn new(t_b_c: &Isometry3<f64>) -> Self {
+        CameraExtrinsics {
+            r_c_b: t_b_c.rotation.to_rotation_matrix().into_inner().transpose(),
+            t_b_c: t_b_c.translation.vector,
+        }
+    }
+}
+
+impl AnchoredPoint {
+    /// `r_wa` is the anchor's `R_w_b` as a matrix, `cam0` the anchor camera.
+    pub fn new(
+        bearing: &Vector3<f64>,
+        rho: f64,
+        r_wa: &nalgebra::Matrix3<f64>,
+        p_a: &Vector3<f64>,
+        cam0: &CameraExtrinsics,
+    ) -> Self {
+        let r_bc0 = cam0.r_c_b.transpose();
+        let p_ba = r_bc0 * (bearing / rho) + cam0.t_b_c;
+        let dpba_drho = r_bc0 * (-bearing / (rho * rho));
+        AnchoredPoint {
+            p_ba,
+            p_w: r_wa * p_ba + p_a,
+            dpba_drho,
+            dpw_drho: r_wa * dpba_drho,
+            ra_skew: r_wa * skew(&p_ba),
+        }
+    }
+
+    /// [`linearise`] for one observation: `target = Some((R_j^T, p_j))`, or `None` for the
+    /// anchor frame itself.
+    pub fn observe(
+        &self,
+        obs: &Vector2<f64>,
+        target: Option<(&nalgebra::Matrix3<f64>, &Vector3<f64>)>,
+        cam: &CameraExtrinsics,
+        scale: f64,
+    ) -> ReprojectionLinearisation {
+        let (p_bj, dpbj_drho) = match target {
+            Some((rjt, pj)) => (rjt * (self.p_w - pj), rjt * self.dpw_drho),
+            None => (self.p_ba, self.dpba_drho),
+        };
+        let p_c = cam.r_c_b * (p_bj - cam.t_b_c);
+        let iz = 1.0 / p_c.z;
+        let (x, y) = (p_c.x * iz, p_c.y * iz);
+        let residual = scale * Vector2::new(x - obs.x, y - obs.y);
+        let d_proj = Matrix2x3::new(iz, 0.0, -x * iz, 0.0, iz, -y * iz) * scale;
+        let dc = d_proj * cam.r_c_b;
+        let mut d_anchor = Matrix2x6::zeros();
+        let mut d_target = Matrix2x6::zeros();
+        if let Some((rjt, _)) = target {
+            let m = dc * rjt;
+            d_target
+                .fixed_view_mut::<2, 3>(0, 0)
+                .copy_from(&(dc * skew(&p_bj)));
+            d_target.fixed_view_mut::<2, 3>(0, 3).copy_from(&(-m));
+            d_anchor
+                .fixed_view_mut::<2, 3>(0, 0)
+                .copy_from(&(-m * self.ra_skew));
+            d_anchor.fixed_view_mut::<2, 3>(0, 3).copy_from(&m);
+        }
+        ReprojectionLinearisation {
+            residual,
+            d_anchor,
+            d_target,
+            d_rho: dc * dpbj_drho,
+            depth: p_c.z,
+        }
+    }
+}
+
 /// Huber weight for a whitened residual of norm `norm` (`delta` in the same units): the
 /// weight that turns least squares into Huber's loss by iterative reweighting.
 pub fn huber_weight(norm: f64, delta: f64) -> f64 {
@@ -241,6 +333,37 @@ mod tests {
             if !target {
                 assert_eq!(lin.d_anchor, Matrix2x6::zeros());
             }
+        }
+    }
+
+    #[test]
+    fn precomputed_path_equals_the_reference() {
+        let (c0, c1) = extrinsics();
+        let qa = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7);
+        let pa = Vector3::new(1.0, 2.0, 1.5);
+        let qj = UnitQuaternion::from_euler_angles(0.05, -0.1, 0.9);
+        let pj = Vector3::new(1.3, 2.2, 1.4);
+        let bearing = Vector3::new(0.1, -0.05, 1.0);
+        let obs = Vector2::new(0.02, 0.03);
+        let e0 = CameraExtrinsics::new(&c0);
+        let ra = qa.to_rotation_matrix().into_inner();
+        let rjt = qj.to_rotation_matrix().into_inner().transpose();
+        let ap = AnchoredPoint::new(&bearing, 0.3, &ra, &pa, &e0);
+        for (target, tk) in [(true, c0), (true, c1), (false, c1)] {
+            let a = BodyPose { rotation: &qa, position: &pa };
+            let t = BodyPose { rotation: &qj, position: &pj };
+            let reference = linearise(&obs, &bearing, 0.3, a, target.then_some(t), &c0, &tk, 250.0);
+            let fast = ap.observe(
+                &obs,
+                target.then_some((&rjt, &pj)),
+                &CameraExtrinsics::new(&tk),
+                250.0,
+            );
+            assert!((reference.residual - fast.residual).abs().max() < 1e-9);
+            assert!((reference.d_anchor - fast.d_anchor).abs().max() < 1e-9);
+            assert!((reference.d_target - fast.d_target).abs().max() < 1e-9);
+            assert!((reference.d_rho - fast.d_rho).abs().max() < 1e-9);
+            assert!((reference.depth - fast.depth).abs() < 1e-12);
         }
     }
 

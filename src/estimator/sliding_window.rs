@@ -24,7 +24,7 @@ use super::cholesky::DenseCholesky;
 use super::output::EstimatorOutput;
 use super::params::EstimatorParams;
 use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_blocks};
-use super::reprojection::{BodyPose, huber_cost, huber_weight, linearise};
+use super::reprojection::{AnchoredPoint, BodyPose, CameraExtrinsics, huber_cost, huber_weight};
 use super::static_init::{StillnessParams, static_init};
 use crate::frontend::FrameFeatures;
 use crate::geometry::so3;
@@ -137,6 +137,7 @@ struct Scratch {
     blocks: Vec<LandmarkBlock>,
     hpl: Vec<(usize, Vector6<f64>)>,
     per_slot: Vec<Option<Vector6<f64>>>,
+    rot_t: Vec<Matrix3<f64>>,
     delta: Vec<f64>,
     chol: DenseCholesky,
     dx: DVector<f64>,
@@ -672,7 +673,16 @@ impl SlidingWindow {
             gb += wjj.transpose() * r;
         }
 
-        // Visual factors.
+        // Visual factors. Only the lower triangle of the pose-pose blocks is accumulated here;
+        // `mirror_lower` completes the matrix.
+        sc.rot_t.clear();
+        sc.rot_t.extend(
+            self.frames
+                .iter()
+                .map(|f| f.state.rotation.to_rotation_matrix().into_inner().transpose()),
+        );
+        let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
+        let cam1 = CameraExtrinsics::new(&self.rig.t_b_c1.unwrap_or(self.rig.t_b_c0));
         let oldest = self.frames[0].seq;
         for (k, l) in self.landmarks.iter().enumerate() {
             if !l.ready() {
@@ -685,10 +695,8 @@ impl SlidingWindow {
                 continue;
             };
             let fa = &self.frames[a];
-            let anchor = BodyPose {
-                rotation: &fa.state.rotation,
-                position: &fa.state.position,
-            };
+            let ra = sc.rot_t[a].transpose();
+            let point = AnchoredPoint::new(&l.bearing, l.rho, &ra, &fa.state.position, &cam0);
             let mut hll = 0.0;
             let mut gl = 0.0;
             let mut touched = false;
@@ -696,26 +704,9 @@ impl SlidingWindow {
                 let Ok(j) = self.frames.binary_search_by_key(&o.frame, |f| f.seq) else {
                     continue;
                 };
-                let fj = &self.frames[j];
-                let target = (j != a).then_some(BodyPose {
-                    rotation: &fj.state.rotation,
-                    position: &fj.state.position,
-                });
-                let t_b_ck = if o.cam == 0 {
-                    self.rig.t_b_c0
-                } else {
-                    self.rig.t_b_c1.unwrap_or(self.rig.t_b_c0)
-                };
-                let lin = linearise(
-                    &o.xy,
-                    &l.bearing,
-                    l.rho,
-                    anchor,
-                    target,
-                    &self.rig.t_b_c0,
-                    &t_b_ck,
-                    scale,
-                );
+                let target = (j != a).then(|| (&sc.rot_t[j], &self.frames[j].state.position));
+                let cam = if o.cam == 0 { &cam0 } else { &cam1 };
+                let lin = point.observe(&o.xy, target, cam, scale);
                 if lin.depth <= 1e-3 || !lin.residual.iter().all(|x| x.is_finite()) {
                     continue;
                 }
@@ -726,27 +717,28 @@ impl SlidingWindow {
                 hll += w * lin.d_rho.norm_squared();
                 gl += w * lin.d_rho.dot(&r);
                 touched = true;
-                let mut add_hpl = |slot: usize, v: Vector6<f64>| {
-                    let e = sc.per_slot[slot].get_or_insert_with(Vector6::zeros);
-                    *e += v;
-                };
-                add_hpl(j, w * lin.d_target.transpose() * lin.d_rho);
                 if target.is_some() {
-                    add_hpl(a, w * lin.d_anchor.transpose() * lin.d_rho);
-                    let (ja, jt) = (lin.d_anchor, lin.d_target);
+                    let jt_rho = w * lin.d_target.transpose() * lin.d_rho;
+                    *sc.per_slot[j].get_or_insert_with(Vector6::zeros) += jt_rho;
+                    let ja_rho = w * lin.d_anchor.transpose() * lin.d_rho;
+                    *sc.per_slot[a].get_or_insert_with(Vector6::zeros) += ja_rho;
+                    let (ja, jt) = (lin.d_anchor * w.sqrt(), lin.d_target * w.sqrt());
                     let (oa, ot) = (a * FRAME_DOF, j * FRAME_DOF);
                     let mut b = sc.h.fixed_view_mut::<6, 6>(oa, oa);
-                    b += w * ja.transpose() * ja;
-                    let mut b = sc.h.fixed_view_mut::<6, 6>(oa, ot);
-                    b += w * ja.transpose() * jt;
-                    let mut b = sc.h.fixed_view_mut::<6, 6>(ot, oa);
-                    b += w * jt.transpose() * ja;
+                    b += ja.transpose() * ja;
                     let mut b = sc.h.fixed_view_mut::<6, 6>(ot, ot);
-                    b += w * jt.transpose() * jt;
+                    b += jt.transpose() * jt;
+                    if oa > ot {
+                        let mut b = sc.h.fixed_view_mut::<6, 6>(oa, ot);
+                        b += ja.transpose() * jt;
+                    } else {
+                        let mut b = sc.h.fixed_view_mut::<6, 6>(ot, oa);
+                        b += jt.transpose() * ja;
+                    }
                     let mut gb = sc.g.fixed_rows_mut::<6>(oa);
-                    gb += w * ja.transpose() * r;
+                    gb += w * lin.d_anchor.transpose() * r;
                     let mut gb = sc.g.fixed_rows_mut::<6>(ot);
-                    gb += w * jt.transpose() * r;
+                    gb += w * lin.d_target.transpose() * r;
                 }
             }
             if !touched {
@@ -755,10 +747,7 @@ impl SlidingWindow {
             let start = sc.hpl.len();
             for (slot, v) in sc.per_slot.iter_mut().enumerate() {
                 if let Some(v) = v.take() {
-                    // Stereo observations in the anchor frame carry no pose information.
-                    if v.iter().any(|x| *x != 0.0) {
-                        sc.hpl.push((slot, v));
-                    }
+                    sc.hpl.push((slot, v));
                 }
             }
             sc.blocks.push(LandmarkBlock {
@@ -769,6 +758,7 @@ impl SlidingWindow {
                 len: sc.hpl.len() - start,
             });
         }
+        mirror_lower(&mut sc.h);
         cost
     }
 
@@ -788,15 +778,18 @@ impl SlidingWindow {
             let hll = b.hll * (1.0 + lambda) + 1e-9;
             let inv = 1.0 / hll;
             let entries = &sc.hpl[b.start..b.start + b.len];
-            for &(s1, v1) in entries {
+            // Entries are in slot order: (s1, s2) with s2 <= s1 is the lower triangle.
+            for (i1, &(s1, v1)) in entries.iter().enumerate() {
                 let mut gb = sc.gs.fixed_rows_mut::<6>(s1 * FRAME_DOF);
                 gb -= v1 * (b.gl * inv);
-                for &(s2, v2) in entries {
+                let v1s = v1 * inv;
+                for &(s2, v2) in &entries[..=i1] {
                     let mut hb = sc.hs.fixed_view_mut::<6, 6>(s1 * FRAME_DOF, s2 * FRAME_DOF);
-                    hb -= v1 * v2.transpose() * inv;
+                    hb -= v1s * v2.transpose();
                 }
             }
         }
+        mirror_lower(&mut sc.hs);
     }
 
     fn backup(&mut self) {
@@ -902,7 +895,7 @@ impl SlidingWindow {
 
     /// Marginal variances of the newest frame's rotation, position and velocity.
     fn newest_covariance(&mut self) {
-        self.linearise(Selection::All);
+        // `optimise` always ends with the system linearised at the current estimate.
         self.schur(0.0);
         let sc = &mut self.scratch;
         let dim = sc.hs.nrows();
@@ -1145,6 +1138,16 @@ impl SlidingWindow {
         let cut = self.imu.partition_point(|s| s.t_ns < keep_from);
         if cut > 1024 {
             self.imu.drain(..cut - 1);
+        }
+    }
+}
+
+/// Copies the lower triangle onto the upper one.
+fn mirror_lower(m: &mut DMatrix<f64>) {
+    let n = m.nrows();
+    for j in 0..n {
+        for i in (j + 1)..n {
+            m[(j, i)] = m[(i, j)];
         }
     }
 }
