@@ -213,9 +213,6 @@ fn demo_runs() {
     let o = rpeod(&[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let out = common::stdout(&o);
-    assert!(
-        out.contains("not built yet"),
-        "the demo must say what it does not do:\n{out}"
-    );
     assert!(out.contains("time-ordered: true"), "{out}");
+    assert!(out.contains("stereo VIO: initialised"), "{out}");
 }

@@ -1,9 +1,10 @@
 //! The built-in demo: what `rpeod` runs with no arguments.
 //!
-//! Until the estimator lands, the demo shows what works and checks itself, and says so: the
-//! simulator renders a short sequence, which goes through the reader and the player, the
-//! evaluation recovers a known transform, and, when the shared data is present, the real EuRoC
-//! frames are summarised and the reference evaluation case is compared with the values evo and
+//! The main job on a built-in default, checking itself: the simulator renders a short stereo
+//! flight, which goes through the reader and the player into the visual-inertial odometry, and
+//! the estimate is scored against the simulator's ground truth; the evaluation recovers a known
+//! transform; when the shared data is present, the odometry runs on the real V1_01_micro frames
+//! and the reference evaluation case is compared with the values evo and
 //! rpg_trajectory_evaluation print.
 
 use anyhow::Context as _;
@@ -13,6 +14,7 @@ use rpeod::dataset::{EurocSequence, Event, Player, PlayerOptions, Trajectory};
 use rpeod::eval::{AlignMode, EvalOptions, evaluate};
 use rpeod::shared::shared_path;
 use rpeod::sim::{SimOptions, simulate};
+use rpeod::vio::{RunOptions, RunResult, run_sequence};
 
 use super::Context;
 
@@ -28,8 +30,12 @@ const REFERENCE: [(AlignMode, f64); 3] = [
 const REFERENCE_ROT_DEG: f64 = 3.02124508013928;
 
 pub fn run(ctx: &Context, _args: Args) -> anyhow::Result<()> {
-    println!("rpeod demo. The VIO estimator is not built yet, so this demo exercises what is:");
-    println!("the simulator, EuRoC dataset I/O, the replay player and trajectory evaluation.\n");
+    println!(
+        "rpeod demo: stereo visual-inertial odometry on a simulated flight, checked against its"
+    );
+    println!(
+        "ground truth, then (with ../shared) on real EuRoC frames and the evaluation reference.\n"
+    );
     self_check(ctx)?;
     match (
         shared_path("data/euroc/V1_01_micro"),
@@ -46,7 +52,7 @@ pub fn run(ctx: &Context, _args: Args) -> anyhow::Result<()> {
 fn self_check(ctx: &Context) -> anyhow::Result<()> {
     let dir = tempfile::tempdir().context("cannot create a temporary folder")?;
     let opts = SimOptions {
-        seconds: 3.0,
+        seconds: 8.0,
         ..SimOptions::default()
     };
     let sim = simulate(dir.path(), &opts, &|_, _| {})?;
@@ -80,6 +86,27 @@ fn self_check(ctx: &Context) -> anyhow::Result<()> {
         "player delivered a wrong stream"
     );
 
+    let vio = run_vio(&seq, ctx)?;
+    let ev = evaluate(
+        &seq.groundtruth_trajectory(),
+        &vio.trajectory,
+        &EvalOptions::default(),
+    )?;
+    let ms: Vec<f64> = vio.times.iter().map(|t| t.total_ms).collect();
+    println!(
+        "[2] stereo VIO: initialised after {:.2} s, {} poses, ATE RMSE {:.4} m (se3), rotation RMSE {:.3} deg, {} resets, {:.1} ms/frame median",
+        vio.initialised_after_s.unwrap_or(f64::NAN),
+        vio.trajectory.len(),
+        ev.report.ate_rmse_m,
+        ev.report.rot_rmse_deg,
+        vio.resets,
+        median(&ms)
+    );
+    anyhow::ensure!(
+        ev.report.ate_rmse_m < 0.05 && vio.resets == 0,
+        "the odometry drifted on the built-in flight"
+    );
+
     // Move the ground truth by a known similarity; the alignment must undo it exactly.
     let gt = seq.groundtruth_trajectory();
     let moved = Isometry3::new(Vector3::new(3.0, -1.0, 0.5), Vector3::new(0.0, 0.0, 1.1));
@@ -98,7 +125,7 @@ fn self_check(ctx: &Context) -> anyhow::Result<()> {
         },
     )?;
     println!(
-        "[2] ground truth moved by a known yaw + translation and scaled by 0.5: sim3 alignment finds scale {:.12} (the inverse), ATE RMSE {:.2e} m",
+        "[3] ground truth moved by a known yaw + translation and scaled by 0.5: sim3 alignment finds scale {:.12} (the inverse), ATE RMSE {:.2e} m",
         ev.report.scale, ev.report.ate_rmse_m
     );
     anyhow::ensure!(
@@ -108,6 +135,21 @@ fn self_check(ctx: &Context) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn run_vio(seq: &EurocSequence, ctx: &Context) -> anyhow::Result<RunResult> {
+    let opts = RunOptions {
+        tracker: ctx.config.frontend.tracker_params(),
+        estimator: ctx.config.estimator,
+        max_frames: None,
+    };
+    run_sequence(seq, &opts, |_, _| {}).with_context(|| format!("odometry on {}", seq.name))
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s.get(s.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
 fn shared_checks(
     ctx: &Context,
     seq: &std::path::Path,
@@ -115,12 +157,27 @@ fn shared_checks(
 ) -> anyhow::Result<()> {
     let s = EurocSequence::open(seq, &ctx.config.read_options())?.summary();
     println!(
-        "\n[3] real EuRoC frames {}: {} stereo pairs over {:.2} s, IMU {} samples at {:.1} Hz, ground truth: {}",
+        "\n[4] real EuRoC frames {}: {} stereo pairs over {:.2} s, IMU {} samples at {:.1} Hz, ground truth: {}",
         s.sequence, s.stereo_pairs, s.duration_s, s.imu_samples, s.imu_rate_hz, s.has_groundtruth
     );
     let gt = read_tum(&eval.join("stamped_groundtruth.txt"))?;
     let est = read_tum(&eval.join("stamped_traj_estimate.txt"))?;
-    println!("[4] reference evaluation case V1_02_rpg (a real VI-SLAM estimate):");
+    let vio = run_vio(&EurocSequence::open(seq, &ctx.config.read_options())?, ctx)?;
+    let first = vio.trajectory.poses.first().map(|p| p.translation.vector);
+    let spread = first.map_or(f64::NAN, |f| {
+        vio.trajectory
+            .poses
+            .iter()
+            .map(|p| (p.translation.vector - f).norm())
+            .fold(0.0, f64::max)
+    });
+    println!(
+        "    stereo VIO on the still vehicle: initialised after {:.2} s, position spread {:.4} m over {} poses",
+        vio.initialised_after_s.unwrap_or(f64::NAN),
+        spread,
+        vio.trajectory.len()
+    );
+    println!("[5] reference evaluation case V1_02_rpg (a real VI-SLAM estimate):");
     println!("    alignment  pairs  ATE RMSE [m] ours       reference            rel. diff");
     for (align, reference) in REFERENCE {
         let r = evaluate(

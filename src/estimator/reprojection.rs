@@ -350,8 +350,14 @@ mod tests {
         let rjt = qj.to_rotation_matrix().into_inner().transpose();
         let ap = AnchoredPoint::new(&bearing, 0.3, &ra, &pa, &e0);
         for (target, tk) in [(true, c0), (true, c1), (false, c1)] {
-            let a = BodyPose { rotation: &qa, position: &pa };
-            let t = BodyPose { rotation: &qj, position: &pj };
+            let a = BodyPose {
+                rotation: &qa,
+                position: &pa,
+            };
+            let t = BodyPose {
+                rotation: &qj,
+                position: &pj,
+            };
             let reference = linearise(&obs, &bearing, 0.3, a, target.then_some(t), &c0, &tk, 250.0);
             let fast = ap.observe(
                 &obs,

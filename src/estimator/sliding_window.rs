@@ -676,11 +676,13 @@ impl SlidingWindow {
         // Visual factors. Only the lower triangle of the pose-pose blocks is accumulated here;
         // `mirror_lower` completes the matrix.
         sc.rot_t.clear();
-        sc.rot_t.extend(
-            self.frames
-                .iter()
-                .map(|f| f.state.rotation.to_rotation_matrix().into_inner().transpose()),
-        );
+        sc.rot_t.extend(self.frames.iter().map(|f| {
+            f.state
+                .rotation
+                .to_rotation_matrix()
+                .into_inner()
+                .transpose()
+        }));
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c1.unwrap_or(self.rig.t_b_c0));
         let oldest = self.frames[0].seq;
