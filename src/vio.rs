@@ -36,6 +36,8 @@ pub struct FrameTimes {
     pub solve_ms: f64,
     pub marginalise_ms: f64,
     pub total_ms: f64,
+    /// Levenberg-Marquardt iterations run.
+    pub iterations: usize,
 }
 
 /// The odometry stage.
@@ -157,6 +159,7 @@ impl Vio {
             solve_ms: t.solve_ms,
             marginalise_ms: t.marginalise_ms,
             total_ms: frontend_ms + t.solve_ms + t.marginalise_ms,
+            iterations: t.iterations,
         };
         if let Some(o) = &out {
             match &mut self.propagator {
@@ -289,8 +292,8 @@ pub fn write_timing(path: &Path, times: &[FrameTimes]) -> Result<(), DatasetErro
     for t in times {
         writeln!(
             w,
-            "{},{:.4},{:.4},{:.4},{:.4}",
-            t.t_ns, t.frontend_ms, t.solve_ms, t.marginalise_ms, t.total_ms
+            "{},{:.4},{:.4},{:.4},{:.4},{}",
+            t.t_ns, t.frontend_ms, t.solve_ms, t.marginalise_ms, t.total_ms, t.iterations
         )
         .map_err(io)?;
     }

@@ -55,6 +55,7 @@ pub struct SequenceReport {
     pub frontend_ms_median: f64,
     pub estimator_ms_median: f64,
     pub estimator_ms_p95: f64,
+    pub iterations_mean: f64,
 }
 
 fn percentile(v: &[f64], q: f64) -> f64 {
@@ -134,6 +135,8 @@ fn report(seq: &EurocSequence, r: &RunResult, mono: bool) -> SequenceReport {
         frontend_ms_median: percentile(&fe, 0.5),
         estimator_ms_median: percentile(&est, 0.5),
         estimator_ms_p95: percentile(&est, 0.95),
+        iterations_mean: r.times.iter().map(|t| t.iterations as f64).sum::<f64>()
+            / r.times.len().max(1) as f64,
     }
 }
 

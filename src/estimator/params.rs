@@ -48,7 +48,7 @@ impl Default for EstimatorParams {
     fn default() -> Self {
         EstimatorParams {
             window_size: 10,
-            max_iterations: 6,
+            max_iterations: 4,
             max_solve_ms: 25.0,
             pixel_sigma: 1.0,
             huber_delta: 2.0,

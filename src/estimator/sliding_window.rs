@@ -877,7 +877,7 @@ impl SlidingWindow {
                 let gain = (cost - new_cost) / cost.max(1e-12);
                 cost = new_cost;
                 lambda = (lambda / 3.0).max(1e-8);
-                if norm < 1e-6 || gain < 1e-6 {
+                if norm < 1e-6 || gain < 1e-4 {
                     break;
                 }
             } else {
