@@ -161,7 +161,40 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
         max_frames: a.max_frames,
     };
     let mut reports = Vec::new();
+    let mut failed = Vec::new();
     for dir in &seqs {
+        // A folder run reports a broken sequence and goes on with the others.
+        match run_one(ctx, &a, dir, &opts, seqs.len() > 1) {
+            Ok(r) => reports.push(r),
+            Err(e) if seqs.len() > 1 => {
+                eprintln!("error: {e:#}");
+                failed.push(dir.display().to_string());
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    if !a.json {
+        print_table(&reports);
+    }
+    anyhow::ensure!(
+        failed.is_empty(),
+        "{} of {} sequences failed: {}",
+        failed.len(),
+        seqs.len(),
+        failed.join(", ")
+    );
+    Ok(())
+}
+
+fn run_one(
+    ctx: &Context,
+    a: &Args,
+    dir: &Path,
+    opts: &RunOptions,
+    several: bool,
+) -> anyhow::Result<SequenceReport> {
+    let estimator = opts.estimator;
+    {
         let seq = EurocSequence::open(dir, &ctx.config.read_options())
             .with_context(|| format!("cannot read sequence {}", dir.display()))?;
         let bar = indicatif::ProgressBar::new(0);
@@ -172,14 +205,14 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
             .expect("static template"),
         );
         bar.set_message(seq.name.clone());
-        let result = run_sequence(&seq, &opts, |done, total| {
+        let result = run_sequence(&seq, opts, |done, total| {
             bar.set_length(total as u64);
             bar.set_position(done as u64);
         })
         .with_context(|| format!("odometry on {}", dir.display()))?;
         bar.finish_and_clear();
         if let Some(out) = &a.out {
-            let dir = if seqs.len() > 1 {
+            let dir = if several {
                 out.join(&seq.name)
             } else {
                 out.clone()
@@ -202,12 +235,8 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
                 r.ms_per_frame_median
             );
         }
-        reports.push(r);
+        Ok(r)
     }
-    if !a.json {
-        print_table(&reports);
-    }
-    Ok(())
 }
 
 fn fmt(v: Option<f64>, digits: usize) -> String {
