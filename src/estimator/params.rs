@@ -58,7 +58,7 @@ impl Default for EstimatorParams {
             keyframe_max_interval_s: 0.5,
             min_depth_m: 0.1,
             max_depth_m: 40.0,
-            min_triangulation_deg: 1.5,
+            min_triangulation_deg: 1.0,
             init_window_s: 0.5,
             mono: false,
             covariance: true,

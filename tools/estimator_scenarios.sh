@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The estimator's accuracy table: renders the four 60 s scenarios and the real-IMU V1_02 flight
+# (once; reused when the folder exists), then runs `rpeod euroc` on the folder, stereo and mono.
+# Usage: tools/estimator_scenarios.sh [OUT_DIR] (default target/scenarios60); SHARED defaults to ../shared.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:-target/scenarios60}
+shared=${RPEOD_SHARED:-../shared}
+cargo build --release --quiet
+bin=target/release/rpeod
+mkdir -p "$out"
+for s in vicon-easy vicon-fast hall-easy hall-hard; do
+  [ -d "$out/$s/mav0" ] || "$bin" -q simulate --scenario "$s" --seconds 60 --out "$out/$s"
+done
+imu="$shared/data/imu/V1_02_40s"
+[ -d "$out/v1_02_real_imu/mav0" ] || "$bin" -q simulate --imu-from "$imu" \
+  --trajectory "$imu/mav0/state_groundtruth_estimate0/data.csv" --seconds 40 --out "$out/v1_02_real_imu"
+"$bin" -q euroc "$out" --out "$out/results-stereo" | tee "$out/stereo.txt"
+"$bin" -q euroc "$out" --mono --out "$out/results-mono" | tee "$out/mono.txt"
