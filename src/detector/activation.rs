@@ -14,6 +14,14 @@ pub enum Act {
     Sigmoid,
     /// `x * sigmoid(x)` (YOLOv5's Conv + Sigmoid + Mul).
     Silu,
+    /// `x * relu6(x + 3) / 6` (MobileNetV3's h-swish, ONNX `HardSwish`).
+    HardSwish,
+    /// `clamp(alpha * x + beta, 0, 1)` (ONNX `HardSigmoid`; MobileNetV3's h-sigmoid is
+    /// `alpha = 1/6, beta = 0.5`).
+    HardSigmoid {
+        alpha: f32,
+        beta: f32,
+    },
 }
 
 impl Act {
@@ -23,6 +31,21 @@ impl Act {
             Act::Relu => "relu",
             Act::Sigmoid => "sigmoid",
             Act::Silu => "silu",
+            Act::HardSwish => "hardswish",
+            Act::HardSigmoid { .. } => "hardsigmoid",
+        }
+    }
+
+    /// The activation of one value (the reference the vector passes must match).
+    #[inline(always)]
+    pub fn apply(self, y: f32) -> f32 {
+        match self {
+            Act::None => y,
+            Act::Relu => y.max(0.0),
+            Act::Sigmoid => sigmoid_fast(y),
+            Act::Silu => y * sigmoid_fast(y),
+            Act::HardSwish => y * (y + 3.0).clamp(0.0, 6.0) * (1.0 / 6.0),
+            Act::HardSigmoid { alpha, beta } => (alpha * y + beta).clamp(0.0, 1.0),
         }
     }
 }
@@ -68,6 +91,10 @@ fn bias_act_generic(v: &mut [f32], bias: f32, act: Act) {
             let y = *x + bias;
             *x = y * sigmoid_fast(y)
         }),
+        Act::HardSwish => v
+            .iter_mut()
+            .for_each(|x| *x = Act::HardSwish.apply(*x + bias)),
+        Act::HardSigmoid { .. } => v.iter_mut().for_each(|x| *x = act.apply(*x + bias)),
     }
 }
 
@@ -125,6 +152,20 @@ fn bias_act_avx512(v: &mut [f32], bias: f32, act: Act) {
             Act::Relu => _mm512_max_ps(y, zero),
             Act::Sigmoid => recip(_mm512_add_ps(one, exp(_mm512_sub_ps(zero, y)))),
             Act::Silu => _mm512_mul_ps(y, recip(_mm512_add_ps(one, exp(_mm512_sub_ps(zero, y))))),
+            Act::HardSwish => {
+                let r6 = _mm512_min_ps(
+                    _mm512_max_ps(_mm512_add_ps(y, _mm512_set1_ps(3.0)), zero),
+                    _mm512_set1_ps(6.0),
+                );
+                _mm512_mul_ps(y, _mm512_mul_ps(r6, _mm512_set1_ps(1.0 / 6.0)))
+            }
+            Act::HardSigmoid { alpha, beta } => _mm512_min_ps(
+                _mm512_max_ps(
+                    _mm512_fmadd_ps(y, _mm512_set1_ps(alpha), _mm512_set1_ps(beta)),
+                    zero,
+                ),
+                one,
+            ),
         }
     };
     let mut chunks = v.chunks_exact_mut(16);
@@ -189,7 +230,17 @@ mod tests {
     #[test]
     fn vector_path_matches_scalar_formula() {
         // 37 values: two full vectors and a masked tail on AVX-512 machines.
-        for act in [Act::None, Act::Relu, Act::Sigmoid, Act::Silu] {
+        for act in [
+            Act::None,
+            Act::Relu,
+            Act::Sigmoid,
+            Act::Silu,
+            Act::HardSwish,
+            Act::HardSigmoid {
+                alpha: 0.2,
+                beta: 0.5,
+            },
+        ] {
             let x: Vec<f32> = (0..37).map(|i| (i as f32 - 18.0) * 2.7).collect();
             let mut v = x.clone();
             bias_act(&mut v, 0.25, act);
@@ -201,6 +252,10 @@ mod tests {
                     Act::Relu => y.max(0.0),
                     Act::Sigmoid => s,
                     Act::Silu => y * s,
+                    Act::HardSwish => y * (y + 3.0).clamp(0.0, 6.0) / 6.0,
+                    Act::HardSigmoid { alpha, beta } => {
+                        (alpha as f64 * y + beta as f64).clamp(0.0, 1.0)
+                    }
                 };
                 assert!(
                     (*a as f64 - want).abs() <= 1e-6 * want.abs().max(1.0),

@@ -192,6 +192,10 @@ fn run_step(
                 let o = &plan.values[out0].shape;
                 kernels::maxpool(p, input(0), (s[2], s[3]), y, (o[2], o[3]), threads)
             }
+            Op::GlobalAvgPool => {
+                let s = shape(0);
+                kernels::global_avg_pool(input(0), s[2..].iter().product(), y)
+            }
             Op::ResizeNearest { rows, cols } => {
                 let s = shape(0);
                 let r = s.len();

@@ -625,6 +625,25 @@ fn binary_serial(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f3
                     .for_each(|(o, x)| *o = kind.apply(*x, s)),
             }
         }
+        Bcast::RepeatB(inner) => {
+            for ((yc, ac), &z) in y.chunks_mut(*inner).zip(a.chunks(*inner)).zip(b) {
+                match kind {
+                    BinKind::Mul => yc.iter_mut().zip(ac).for_each(|(o, x)| *o = x * z),
+                    BinKind::Add => yc.iter_mut().zip(ac).for_each(|(o, x)| *o = x + z),
+                    _ => yc
+                        .iter_mut()
+                        .zip(ac)
+                        .for_each(|(o, x)| *o = kind.apply(*x, z)),
+                }
+            }
+        }
+        Bcast::RepeatA(inner) => {
+            for ((yc, bc), &x) in y.chunks_mut(*inner).zip(b.chunks(*inner)).zip(a) {
+                yc.iter_mut()
+                    .zip(bc)
+                    .for_each(|(o, z)| *o = kind.apply(x, *z));
+            }
+        }
         Bcast::Index(ia, ib) => {
             for ((o, &i), &j) in y.iter_mut().zip(ia).zip(ib) {
                 *o = kind.apply(a[i as usize], b[j as usize]);
@@ -637,6 +656,23 @@ fn binary_serial(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f3
 pub fn binary(kind: BinKind, bcast: &Bcast, a: &[f32], b: &[f32], y: &mut [f32], threads: usize) {
     if threads <= 1 || y.len() < 2 * PAR_CHUNK || matches!(bcast, Bcast::Index(..)) {
         return binary_serial(kind, bcast, a, b, y);
+    }
+    if let Bcast::RepeatA(inner) | Bcast::RepeatB(inner) = *bcast {
+        // Whole runs per task, so each task sees its own slice of the small input.
+        let runs = (PAR_CHUNK / inner).max(1);
+        let (big, small) = if matches!(bcast, Bcast::RepeatB(_)) {
+            (a, b)
+        } else {
+            (b, a)
+        };
+        y.par_chunks_mut(runs * inner)
+            .zip(big.par_chunks(runs * inner))
+            .zip(small.par_chunks(runs))
+            .for_each(|((yc, gc), sc)| match bcast {
+                Bcast::RepeatB(_) => binary_serial(kind, bcast, gc, sc, yc),
+                _ => binary_serial(kind, bcast, sc, gc, yc),
+            });
+        return;
     }
     y.par_chunks_mut(PAR_CHUNK).enumerate().for_each(|(i, yc)| {
         let r = i * PAR_CHUNK..i * PAR_CHUNK + yc.len();
@@ -661,6 +697,15 @@ pub fn activation(act: Act, x: &[f32], y: &mut [f32], threads: usize) {
             .for_each(work);
     } else {
         work((y, x));
+    }
+}
+
+/// Mean of each plane of `hw` values (`y[i]` = mean of `x[i * hw..(i + 1) * hw]`), summed in
+/// `f64` so a large plane loses nothing to rounding.
+pub fn global_avg_pool(x: &[f32], hw: usize, y: &mut [f32]) {
+    let scale = 1.0 / hw.max(1) as f64;
+    for (o, plane) in y.iter_mut().zip(x.chunks(hw.max(1))) {
+        *o = (plane.iter().map(|&v| v as f64).sum::<f64>() * scale) as f32;
     }
 }
 
@@ -708,6 +753,8 @@ mod tests {
                             Act::Relu => s.max(0.0),
                             Act::Sigmoid => 1.0 / (1.0 + (-s).exp()),
                             Act::Silu => s / (1.0 + (-s).exp()),
+                            Act::HardSwish => s * (s + 3.0).clamp(0.0, 6.0) / 6.0,
+                            Act::HardSigmoid { alpha, beta } => (alpha * s + beta).clamp(0.0, 1.0),
                         };
                         y[((b * p.cout + co) * p.oh + oy) * p.ow + ox] = v;
                     }
@@ -769,6 +816,23 @@ mod tests {
             params(6, 6, (8, 9), 3, 1, 1, 1, 6, Act::Silu),
             params(6, 6, (8, 9), 5, 2, 2, 1, 6, Act::None),
             params(8, 4, (7, 7), 3, 1, 2, 2, 2, Act::Relu),
+            params(6, 6, (8, 9), 5, 2, 2, 1, 6, Act::HardSwish),
+            params(24, 40, (7, 7), 1, 1, 0, 1, 1, Act::HardSwish),
+            // A fully connected layer seen as a 1x1 convolution of a 1x1 map (SE, Gemm).
+            params(
+                40,
+                10,
+                (1, 1),
+                1,
+                1,
+                0,
+                1,
+                1,
+                Act::HardSigmoid {
+                    alpha: 1.0 / 6.0,
+                    beta: 0.5,
+                },
+            ),
         ];
         for p in cases {
             let x: Vec<f32> = (0..p.n * p.cin * p.h * p.w)
@@ -790,6 +854,55 @@ mod tests {
                     .fold(0.0, f32::max);
                 assert!(err < 1e-4, "{p:?}: max error {err}");
             }
+        }
+    }
+
+    #[test]
+    fn repeat_broadcast_and_global_pool_match_naive() {
+        use crate::detector::tensor::broadcast_index;
+        // [2, 3, 5, 7] * [2, 3, 1, 1] (the SE gate) and [1, 3, 1, 1] - [1, 3, 4, 4].
+        for (big, small, kind) in [
+            (vec![2, 3, 5, 7], vec![2, 3, 1, 1], BinKind::Mul),
+            (vec![2, 3, 5, 7], vec![2, 3, 1, 1], BinKind::Add),
+            (vec![1, 3, 4, 4], vec![1, 3, 1, 1], BinKind::Sub),
+            (vec![1, 64, 40, 40], vec![64, 1, 1], BinKind::Mul),
+        ] {
+            let (nb, ns): (usize, usize) = (big.iter().product(), small.iter().product());
+            let xb: Vec<f32> = (0..nb).map(|i| (i as f32 * 0.37).sin()).collect();
+            let xs: Vec<f32> = (0..ns).map(|i| 0.5 + i as f32 * 0.25).collect();
+            let (ib, is) = (broadcast_index(&big, &big), broadcast_index(&small, &big));
+            let inner = nb / ns;
+            for threads in [1, 2] {
+                for small_first in [false, true] {
+                    let (a, b, bc) = if small_first {
+                        (&xs, &xb, Bcast::RepeatA(inner))
+                    } else {
+                        (&xb, &xs, Bcast::RepeatB(inner))
+                    };
+                    let mut y = vec![f32::NAN; nb];
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .unwrap();
+                    pool.install(|| binary(kind, &bc, a, b, &mut y, threads));
+                    for i in 0..nb {
+                        let (u, v) = (xb[ib[i]], xs[is[i]]);
+                        let want = if small_first {
+                            kind.apply(v, u)
+                        } else {
+                            kind.apply(u, v)
+                        };
+                        assert_eq!(y[i], want, "{big:?} {small:?} {kind:?} at {i}");
+                    }
+                }
+            }
+        }
+        let x: Vec<f32> = (0..2 * 3 * 49).map(|i| (i % 11) as f32 - 4.0).collect();
+        let mut y = vec![0.0; 6];
+        global_avg_pool(&x, 49, &mut y);
+        for (c, v) in y.iter().enumerate() {
+            let want = x[c * 49..(c + 1) * 49].iter().sum::<f32>() / 49.0;
+            assert!((v - want).abs() < 1e-6, "{c}: {v} vs {want}");
         }
     }
 

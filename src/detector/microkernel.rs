@@ -49,6 +49,20 @@ fn act16(x: __m512, act: Act) -> __m512 {
         Act::Relu => _mm512_max_ps(x, _mm512_setzero_ps()),
         Act::Sigmoid => sigmoid16(x),
         Act::Silu => _mm512_mul_ps(x, sigmoid16(x)),
+        Act::HardSwish => {
+            let r6 = _mm512_min_ps(
+                _mm512_max_ps(_mm512_add_ps(x, _mm512_set1_ps(3.0)), _mm512_setzero_ps()),
+                _mm512_set1_ps(6.0),
+            );
+            _mm512_mul_ps(x, _mm512_mul_ps(r6, _mm512_set1_ps(1.0 / 6.0)))
+        }
+        Act::HardSigmoid { alpha, beta } => _mm512_min_ps(
+            _mm512_max_ps(
+                _mm512_fmadd_ps(x, _mm512_set1_ps(alpha), _mm512_set1_ps(beta)),
+                _mm512_setzero_ps(),
+            ),
+            _mm512_set1_ps(1.0),
+        ),
     }
 }
 

@@ -23,9 +23,9 @@ use super::tensor::{
 pub type ValueId = usize;
 
 /// Operators the engine runs (after folding); listed in "unsupported operator" errors.
-pub const RUNTIME_OPS: &str = "Conv, Relu, Sigmoid, Add, Sub, Mul, Div, Pow, Concat, MaxPool, \
-     Resize (nearest), Reshape, Flatten, Squeeze, Unsqueeze, Identity, Transpose, Split, Slice, \
-     Gather; plus, on constants, Constant, ConstantOfShape, Shape, Cast, Floor, Ceil, Sqrt, Neg";
+pub const RUNTIME_OPS: &str = "Conv, Gemm, MatMul (constant B), Relu, Sigmoid, HardSigmoid, \
+     HardSwish, Add, Sub, Mul, Div, Pow, Concat, MaxPool, GlobalAveragePool, Resize (nearest), \
+     Reshape, Flatten, Squeeze, Unsqueeze, Identity, Transpose, Split, Slice, Gather; plus, on constants, Constant, ConstantOfShape, Shape, Cast, Floor, Ceil, Sqrt, Neg";
 
 /// Planning choices.
 #[derive(Clone, Debug, Default)]
@@ -167,6 +167,12 @@ pub enum Bcast {
     ScalarA,
     /// The second input has one element.
     ScalarB,
+    /// The second input holds one value per run of `inner` consecutive outputs (the first input
+    /// has the output's shape): a `[n, c, 1, 1]` channel gate on `[n, c, h, w]`, as
+    /// squeeze-and-excitation multiplies, without an index per element.
+    RepeatB(usize),
+    /// As `RepeatB` with the roles of the inputs swapped.
+    RepeatA(usize),
     /// General numpy broadcasting: source index of each output element, per input.
     Index(Vec<u32>, Vec<u32>),
 }
@@ -181,6 +187,8 @@ pub enum Op {
         bcast: Bcast,
     },
     MaxPool(PoolParams),
+    /// Mean over everything after the first two axes (`[n, c, ...] -> [n, c, 1, ...]`).
+    GlobalAvgPool,
     /// Nearest-neighbour resize of the last two axes: source row of each output row, source
     /// column of each output column.
     ResizeNearest {
@@ -215,6 +223,7 @@ impl Op {
             Op::Act(a) => a.name().into(),
             Op::Binary { kind, .. } => format!("{kind:?}"),
             Op::MaxPool(_) => "MaxPool".into(),
+            Op::GlobalAvgPool => "GlobalAveragePool".into(),
             Op::ResizeNearest { .. } => "Resize".into(),
             Op::Concat { .. } => "Concat".into(),
             Op::Split { .. } => "Split".into(),
@@ -598,16 +607,32 @@ impl Planner {
         }
         match op {
             "Conv" => self.conv(node),
-            "Relu" | "Sigmoid" => {
+            "Relu" | "Sigmoid" | "HardSwish" | "HardSigmoid" => {
                 let x = self.req_input(node, 0)?;
                 let s = self.shape_of(&x);
                 let id = self.rt(&x, &node.input[0]);
-                let act = if op == "Relu" {
-                    Act::Relu
-                } else {
-                    Act::Sigmoid
+                let act = match op {
+                    "Relu" => Act::Relu,
+                    "Sigmoid" => Act::Sigmoid,
+                    "HardSwish" => Act::HardSwish,
+                    _ => Act::HardSigmoid {
+                        alpha: node.attr_f("alpha").unwrap_or(0.2),
+                        beta: node.attr_f("beta").unwrap_or(0.5),
+                    },
                 };
                 self.push_step(node, Op::Act(act), vec![id], vec![s])
+            }
+            "Gemm" | "MatMul" => self.fully_connected(node, op),
+            "GlobalAveragePool" => {
+                let x = self.req_input(node, 0)?;
+                let s = self.shape_of(&x);
+                if s.len() < 3 {
+                    return Err(node_err(node, format!("input {s:?} has no spatial axes")));
+                }
+                let mut out = s.clone();
+                out[2..].iter_mut().for_each(|d| *d = 1);
+                let id = self.rt(&x, &node.input[0]);
+                self.push_step(node, Op::GlobalAvgPool, vec![id], vec![out])
             }
             "Add" | "Sub" | "Mul" | "Div" | "Pow" => self.binary(node, op),
             "MaxPool" => self.maxpool(node),
@@ -808,6 +833,10 @@ impl Planner {
             Bcast::ScalarA
         } else if nb == 1 {
             Bcast::ScalarB
+        } else if let Some(inner) = (sa == out).then(|| repeat_run(&sb, &out)).flatten() {
+            Bcast::RepeatB(inner)
+        } else if let Some(inner) = (sb == out).then(|| repeat_run(&sa, &out)).flatten() {
+            Bcast::RepeatA(inner)
         } else {
             let ia = broadcast_index(&sa, &out)
                 .into_iter()
@@ -822,6 +851,99 @@ impl Planner {
         let ida = self.rt(&a, &node.input[0]);
         let idb = self.rt(&b, &node.input[1]);
         self.push_step(node, Op::Binary { kind, bcast }, vec![ida, idb], vec![out])
+    }
+
+    /// `Gemm` (`Y = alpha * A B + beta * C`, B constant) and `MatMul` with a constant 2-D `B`,
+    /// planned as a 1x1 convolution of `rows` 1x1 maps so they share the convolution's GEMM,
+    /// bias and fused activation. `C` must broadcast as a per-column bias.
+    fn fully_connected(&mut self, node: &NodeProto, op: &str) -> Result<(), DetectorError> {
+        let a = self.req_input(node, 0)?;
+        let sa = self.shape_of(&a);
+        let b = self
+            .const_input(node, 1)?
+            .ok_or_else(|| node_err(node, "missing B"))?;
+        let [kb0, kb1] = b.shape[..] else {
+            return Err(node_err(
+                node,
+                format!("B must be a 2-D constant, got {:?}", b.shape),
+            ));
+        };
+        let gemm = op == "Gemm";
+        if gemm && sa.len() != 2 {
+            return Err(node_err(node, format!("A must be 2-D, got {sa:?}")));
+        }
+        if gemm && node.attr_i("transA").unwrap_or(0) != 0 {
+            return Err(node_err(node, "transA=1 is not supported"));
+        }
+        let Some((&k, lead)) = sa.split_last() else {
+            return Err(node_err(node, "A is a scalar"));
+        };
+        let trans_b = gemm && node.attr_i("transB").unwrap_or(0) != 0;
+        let (bk, cout) = if trans_b { (kb1, kb0) } else { (kb0, kb1) };
+        if bk != k || k == 0 || cout == 0 {
+            return Err(node_err(
+                node,
+                format!("A {sa:?} and B {:?} do not multiply", b.shape),
+            ));
+        }
+        let alpha = if gemm {
+            node.attr_f("alpha").unwrap_or(1.0)
+        } else {
+            1.0
+        };
+        let bv = b.to_f32();
+        // The convolution wants `[cout, k]` rows.
+        let weight: Vec<f32> = if trans_b {
+            bv.iter().map(|&v| alpha * v).collect()
+        } else {
+            (0..cout * k)
+                .map(|i| alpha * bv[(i % k) * cout + i / k])
+                .collect()
+        };
+        let bias = match self.const_input(node, 2)? {
+            Some(c) if gemm => {
+                let beta = node.attr_f("beta").unwrap_or(1.0);
+                let v = c.to_f32();
+                let rows_one = c.shape.len() < 2 || c.shape[0] == 1;
+                match v.len() {
+                    1 => vec![beta * v[0]; cout],
+                    n if n == cout && rows_one => v.iter().map(|&x| beta * x).collect(),
+                    _ => {
+                        return Err(node_err(
+                            node,
+                            format!("C {:?} is not a per-column bias of {cout}", c.shape),
+                        ));
+                    }
+                }
+            }
+            _ => vec![0.0; cout],
+        };
+        let rows: usize = lead.iter().product();
+        let params = ConvParams {
+            n: rows,
+            cin: k,
+            h: 1,
+            w: 1,
+            cout,
+            oh: 1,
+            ow: 1,
+            kh: 1,
+            kw: 1,
+            sh: 1,
+            sw: 1,
+            ph: 0,
+            pw: 0,
+            dh: 1,
+            dw: 1,
+            group: 1,
+            weight,
+            bias,
+            act: Act::None,
+        };
+        let mut out = lead.to_vec();
+        out.push(cout);
+        let id = self.rt(&a, &node.input[0]);
+        self.push_step(node, Op::Conv(Box::new(params)), vec![id], vec![out])
     }
 
     fn maxpool(&mut self, node: &NodeProto) -> Result<(), DetectorError> {
@@ -981,6 +1103,25 @@ impl Planner {
         let id = self.rt(&x, &node.input[0]);
         self.push_step(node, Op::ResizeNearest { rows, cols }, vec![id], vec![out])
     }
+}
+
+/// `Some(inner)` when `small`, right-aligned to `out`, equals `out` on its leading axes and is 1
+/// on the rest: each of its values then covers `inner` consecutive output elements.
+fn repeat_run(small: &[usize], out: &[usize]) -> Option<usize> {
+    if small.len() > out.len() {
+        return None;
+    }
+    let pad = out.len() - small.len();
+    let full = |d: usize| if d < pad { 1 } else { small[d - pad] };
+    // Leading axes: the small tensor must match (unit leading axes of `out` also match).
+    let split = (0..=out.len())
+        .rev()
+        .find(|&d| (0..d).all(|i| full(i) == out[i]))?;
+    if (split..out.len()).any(|i| full(i) != 1) {
+        return None;
+    }
+    let inner: usize = out[split..].iter().product();
+    (inner > 1).then_some(inner)
 }
 
 /// `[top, left, bottom, right]` padding from `pads` or `auto_pad`.
