@@ -5,8 +5,12 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context as _;
-use rpeod::detector::plan::Op;
+use prost::Message as _;
+use rpeod::detector::arch_spec::ArchSpec;
+use rpeod::detector::graph_builder::Weights;
+use rpeod::detector::plan::{Op, Plan};
 use rpeod::detector::yolo::{draw_detections, load_image};
+use rpeod::detector::yznet::{self, BuiltModel};
 use rpeod::detector::{Detector, DetectorError, DetectorOptions, Engine, PlanOptions};
 
 use super::{Context, print_json};
@@ -174,10 +178,82 @@ pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A model built from the architecture spec instead of an ONNX file.
+#[derive(clap::Args)]
+pub struct ArchArgs {
+    /// Build this architecture from the spec (yznet, yznet-yolov5, yznet-yolov5-tiny) instead
+    /// of loading --model.
+    #[arg(long, value_name = "NAME", conflicts_with = "model")]
+    pub arch: Option<String>,
+    /// Architecture spec (default: the embedded data/yznet.toml).
+    #[arg(long, value_name = "FILE", requires = "arch")]
+    pub spec: Option<PathBuf>,
+    /// Weights for --arch from a safetensors file (tensor names = initializer names); default:
+    /// seeded random weights.
+    #[arg(long, value_name = "FILE", requires = "arch")]
+    pub weights: Option<PathBuf>,
+    /// Seed of the random weights.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl ArchArgs {
+    /// Builds `--arch` for a square `size` (`None`: the architecture's default).
+    fn build(&self, size: Option<usize>) -> anyhow::Result<Option<BuiltModel>> {
+        let Some(arch) = &self.arch else {
+            return Ok(None);
+        };
+        let spec = match &self.spec {
+            Some(p) => ArchSpec::load(p)?,
+            None => ArchSpec::builtin(),
+        };
+        let mut weights = match &self.weights {
+            Some(p) => Weights::from_safetensors(p)?,
+            None => Weights::random(self.seed),
+        };
+        let built = yznet::build(&spec, arch, size, &mut weights)
+            .with_context(|| format!("cannot build the architecture `{arch}`"))?;
+        weights.check_all_used()?;
+        Ok(Some(built))
+    }
+}
+
+/// The engine for `--model FILE` or `--arch NAME` at `size`.
+fn load_engine(
+    model: Option<&Path>,
+    arch: &ArchArgs,
+    size: Option<usize>,
+    threads: usize,
+) -> anyhow::Result<(Engine, Option<BuiltModel>)> {
+    let opts = PlanOptions {
+        input_hw: size.map(|s| (s, s)),
+    };
+    if let Some(built) = arch.build(size)? {
+        let plan = Plan::new(&built.model, &opts).with_context(|| {
+            format!(
+                "cannot plan the built architecture `{}`",
+                arch.arch.as_deref().unwrap_or("")
+            )
+        })?;
+        return Ok((Engine::new(plan, threads)?, Some(built)));
+    }
+    let model = model.context("give --model FILE or --arch NAME")?;
+    let e = Engine::from_file(model, &opts, threads).with_context(|| match size {
+        Some(s) => format!(
+            "cannot plan the model {} for a {s}x{s} input (exports with a fixed size only run at it)",
+            model.display()
+        ),
+        None => format!("cannot load the model {}", model.display()),
+    })?;
+    Ok((e, None))
+}
+
 #[derive(clap::Args)]
 pub struct BenchArgs {
-    #[arg(long, value_name = "FILE")]
-    pub model: PathBuf,
+    #[arg(long, value_name = "FILE", required_unless_present = "arch")]
+    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub arch: ArchArgs,
     /// Input size (the model must support it).
     #[arg(long, default_value_t = 640)]
     pub size: usize,
@@ -204,16 +280,17 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
     check_backend(args.backend)?;
     anyhow::ensure!(args.iters > 0, "--iters must be positive");
     anyhow::ensure!(args.size > 0, "--size must be positive");
-    let opts = PlanOptions {
-        input_hw: Some((args.size, args.size)),
+    let (mut e, _) = load_engine(
+        args.model.as_deref(),
+        &args.arch,
+        Some(args.size),
+        args.threads,
+    )?;
+    let model_name = match (&args.arch.arch, &args.model) {
+        (Some(a), _) => a.clone(),
+        (None, Some(m)) => m.display().to_string(),
+        (None, None) => String::new(),
     };
-    let mut e = Engine::from_file(&args.model, &opts, args.threads).with_context(|| {
-        format!(
-            "cannot plan the model {} for a {s}x{s} input (exports with a fixed size only run at it)",
-            args.model.display(),
-            s = args.size
-        )
-    })?;
     for (i, x) in e.input_mut().iter_mut().enumerate() {
         *x = ((i as u64 * 7919) % 256) as f32 / 255.0;
     }
@@ -259,7 +336,7 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
     let (median, p95, min) = (pick(0.5), pick(0.95), ms[0]);
     if args.json {
         print_json(&serde_json::json!({
-            "model": args.model.display().to_string(),
+            "model": model_name,
             "size": args.size,
             "threads": e.threads(),
             "iters": args.iters,
@@ -271,7 +348,7 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
     } else {
         println!(
             "{} at {}x{}, {} threads, {} runs: median {median:.2} ms, p95 {p95:.2} ms, min {min:.2} ms",
-            args.model.display(),
+            model_name,
             args.size,
             args.size,
             e.threads(),
@@ -283,8 +360,13 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
 
 #[derive(clap::Args)]
 pub struct InfoArgs {
-    #[arg(long, value_name = "FILE")]
-    pub model: PathBuf,
+    #[arg(long, value_name = "FILE", required_unless_present = "arch")]
+    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub arch: ArchArgs,
+    /// With --arch: also write the built graph (with its weights) as an ONNX file.
+    #[arg(long, value_name = "FILE", requires = "arch")]
+    pub save_onnx: Option<PathBuf>,
     /// Input size to plan for (default: the model's own).
     #[arg(long)]
     pub size: Option<usize>,
@@ -294,11 +376,16 @@ pub struct InfoArgs {
 }
 
 pub fn info(_ctx: &Context, args: InfoArgs) -> anyhow::Result<()> {
-    let opts = PlanOptions {
-        input_hw: args.size.map(|s| (s, s)),
+    let (e, built) = load_engine(args.model.as_deref(), &args.arch, args.size, 1)?;
+    if let (Some(path), Some(b)) = (&args.save_onnx, &built) {
+        std::fs::write(path, b.model.encode_to_vec())
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    let model_name = match (&args.arch.arch, &args.model) {
+        (Some(a), _) => a.clone(),
+        (None, Some(m)) => m.display().to_string(),
+        (None, None) => String::new(),
     };
-    let e = Engine::from_file(&args.model, &opts, 1)
-        .with_context(|| format!("cannot load the model {}", args.model.display()))?;
     let plan = e.plan();
     let st = &plan.stats;
     let shape = |id: usize| plan.values[id].shape.clone();
@@ -326,14 +413,24 @@ pub fn info(_ctx: &Context, args: InfoArgs) -> anyhow::Result<()> {
         .iter()
         .map(|(n, id)| serde_json::json!({"name": n, "shape": shape(*id)}))
         .collect();
+    // Built models count their parameters by part; the plan's count would include the Detect
+    // head's grid constants.
+    let parameters = built.as_ref().map_or(st.parameters, |b| b.total_params);
+    let parts: serde_json::Map<String, serde_json::Value> = built
+        .iter()
+        .flat_map(|b| b.parts.iter())
+        .map(|(k, v)| (k.clone(), (*v).into()))
+        .collect();
     if args.json {
         return print_json(&serde_json::json!({
-            "model": args.model.display().to_string(),
+            "model": model_name,
+            "backbone_parameters": built.as_ref().map(|b| b.backbone_params),
+            "parameters_by_part": parts,
             "producer": st.producer,
             "opset": st.opset,
             "input": {"name": plan.input_name, "shape": plan.input_shape()},
             "outputs": outputs,
-            "parameters": st.parameters,
+            "parameters": parameters,
             "onnx_nodes": st.onnx_nodes,
             "folded_nodes": st.folded_nodes,
             "fused_activations": st.fused_activations,
@@ -343,12 +440,16 @@ pub fn info(_ctx: &Context, args: InfoArgs) -> anyhow::Result<()> {
             "layers": layers,
         }));
     }
-    println!(
-        "{} ({}, opset {})",
-        args.model.display(),
-        st.producer,
-        st.opset
-    );
+    println!("{model_name} ({}, opset {})", st.producer, st.opset);
+    if let Some(b) = &built {
+        let by_part: Vec<String> = b.parts.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        println!(
+            "parameters: {} total, {} backbone ({})",
+            b.total_params,
+            b.backbone_params,
+            by_part.join(", ")
+        );
+    }
     println!("input  {} {:?}", plan.input_name, plan.input_shape());
     for (n, id) in &plan.outputs {
         println!("output {n} {:?}", shape(*id));
@@ -356,7 +457,7 @@ pub fn info(_ctx: &Context, args: InfoArgs) -> anyhow::Result<()> {
     println!(
         "{} parameters; {} ONNX nodes -> {} steps ({} folded to constants, {} activations fused); \
          {} buffers, {:.1} MiB of activations",
-        st.parameters,
+        parameters,
         st.onnx_nodes,
         plan.steps.len(),
         st.folded_nodes,

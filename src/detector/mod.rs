@@ -8,7 +8,9 @@
 //! Planning happens once; inference allocates nothing after the first run.
 
 pub mod activation;
+pub mod arch_spec;
 pub mod engine;
+pub mod graph_builder;
 pub mod kernels;
 /// Compiled only where AVX-512 is stable in the compiler (cfg `rpeod_avx512`, see build.rs).
 #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
@@ -18,6 +20,8 @@ pub mod onnx;
 pub mod plan;
 pub mod tensor;
 pub mod yolo;
+pub mod yolov5_neck;
+pub mod yznet;
 
 pub use engine::Engine;
 pub use plan::{Plan, PlanOptions};
@@ -44,6 +48,10 @@ pub enum DetectorError {
     Model(String),
     #[error("image {path}: {reason}")]
     Image { path: String, reason: String },
+    #[error("architecture spec {origin}: {reason}")]
+    Spec { origin: String, reason: String },
+    #[error("weights {origin}: {reason}")]
+    Weights { origin: String, reason: String },
     #[error("backend `{0}` is not implemented yet (only `cpu` is available)")]
     BackendNotImplemented(String),
 }
