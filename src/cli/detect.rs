@@ -274,6 +274,10 @@ pub struct BenchArgs {
     /// How many steps `--profile` lists.
     #[arg(long, default_value_t = 15)]
     pub profile_top: usize,
+    /// Write the first output of the last run as raw little-endian f32 (its shape is in the
+    /// JSON), for parity checks against another runtime on the same input.
+    #[arg(long, value_name = "FILE")]
+    pub save_output: Option<PathBuf>,
 }
 
 pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
@@ -332,6 +336,11 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
             );
         }
     }
+    let output_shape = e.output(0).map(|(_, s)| s.to_vec()).unwrap_or_default();
+    if let (Some(path), Some((y, _))) = (&args.save_output, e.output(0)) {
+        let bytes: Vec<u8> = y.iter().flat_map(|v| v.to_le_bytes()).collect();
+        std::fs::write(path, bytes).with_context(|| format!("cannot write {}", path.display()))?;
+    }
     let pick = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
     let (median, p95, min) = (pick(0.5), pick(0.95), ms[0]);
     if args.json {
@@ -344,6 +353,7 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
             "ms_median": median,
             "ms_p95": p95,
             "ms_min": min,
+            "output_shape": output_shape,
         }))
     } else {
         println!(

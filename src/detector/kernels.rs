@@ -252,35 +252,67 @@ unsafe fn conv_tile(
     }
 }
 
-/// Direct depthwise convolution (one filter per channel).
-fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
-    let (hw, ohw, kk) = (p.h * p.w, p.oh * p.ow, p.kh * p.kw);
-    let work = |(c, out): (usize, &mut [f32])| {
-        let plane = &x[c * hw..(c + 1) * hw];
-        let wt = &p.weight[c * kk..(c + 1) * kk];
-        out.fill(0.0);
-        for ky in 0..p.kh {
-            for kx in 0..p.kw {
-                let wv = wt[ky * p.kw + kx];
-                for oy in 0..p.oh {
-                    let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
-                    if iy < 0 || iy >= p.h as isize {
-                        continue;
+/// One channel of a depthwise convolution: `out` = `plane` convolved with `wt`, plus bias and
+/// activation. Stride-1 rows are contiguous slices the compiler vectorises; strided ones are not.
+#[inline(always)]
+fn depthwise_plane(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, out: &mut [f32]) {
+    out.fill(0.0);
+    for ky in 0..p.kh {
+        for kx in 0..p.kw {
+            let wv = wt[ky * p.kw + kx];
+            let x0 = kx * p.dw;
+            let lo = p.pw.saturating_sub(x0).div_ceil(p.sw).min(p.ow);
+            let hi = ((p.w + p.pw).saturating_sub(x0))
+                .div_ceil(p.sw)
+                .clamp(lo, p.ow);
+            if lo == hi {
+                continue;
+            }
+            for oy in 0..p.oh {
+                let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
+                if iy < 0 || iy >= p.h as isize {
+                    continue;
+                }
+                let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
+                let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
+                if p.sw == 1 {
+                    let s = &src[lo + x0 - p.pw..hi + x0 - p.pw];
+                    for (o, &v) in row[lo..hi].iter_mut().zip(s) {
+                        *o += wv * v;
                     }
-                    let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
-                    let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
-                    let x0 = kx * p.dw;
-                    let lo = p.pw.saturating_sub(x0).div_ceil(p.sw).min(p.ow);
-                    let hi = ((p.w + p.pw).saturating_sub(x0))
-                        .div_ceil(p.sw)
-                        .clamp(lo, p.ow);
+                } else {
                     for ox in lo..hi {
                         row[ox] += wv * src[ox * p.sw + x0 - p.pw];
                     }
                 }
             }
         }
-        bias_act(out, p.bias[c], p.act);
+    }
+    bias_act(out, bias, p.act);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn depthwise_plane_avx2(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, out: &mut [f32]) {
+    depthwise_plane(p, plane, wt, bias, out)
+}
+
+/// Direct depthwise convolution (one filter per channel), channels spread over the pool.
+fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
+    let (hw, ohw, kk) = (p.h * p.w, p.oh * p.ow, p.kh * p.kw);
+    #[cfg(target_arch = "x86_64")]
+    let avx2 =
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+    let work = |(c, out): (usize, &mut [f32])| {
+        let plane = &x[c * hw..(c + 1) * hw];
+        let wt = &p.weight[c * kk..(c + 1) * kk];
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            unsafe { depthwise_plane_avx2(p, plane, wt, p.bias[c], out) };
+            return;
+        }
+        depthwise_plane(p, plane, wt, p.bias[c], out)
     };
     if threads > 1 {
         y.par_chunks_mut(ohw).enumerate().for_each(work);
@@ -817,6 +849,8 @@ mod tests {
             params(6, 6, (8, 9), 5, 2, 2, 1, 6, Act::None),
             params(8, 4, (7, 7), 3, 1, 2, 2, 2, Act::Relu),
             params(6, 6, (8, 9), 5, 2, 2, 1, 6, Act::HardSwish),
+            params(10, 10, (9, 23), 5, 1, 2, 1, 10, Act::HardSwish),
+            params(4, 4, (9, 23), 3, 1, 2, 2, 4, Act::None),
             params(24, 40, (7, 7), 1, 1, 0, 1, 1, Act::HardSwish),
             // A fully connected layer seen as a 1x1 convolution of a 1x1 map (SE, Gemm).
             params(
