@@ -368,6 +368,7 @@ impl<'w> GraphBuilder<'w> {
 
     /// Convolution (BatchNorm folded: weight and bias) with "same" padding, `groups` groups,
     /// then `act`. Parameters are `{name}.weight` and `{name}.bias`; returns the output.
+    #[allow(clippy::too_many_arguments)]
     pub fn conv(
         &mut self,
         name: &str,

@@ -10,6 +10,7 @@
 pub mod activation;
 pub mod arch_spec;
 pub mod engine;
+pub mod gpu_engine;
 pub mod graph_builder;
 pub mod kernels;
 /// Compiled only where AVX-512 is stable in the compiler (cfg `rpeod_avx512`, see build.rs).
@@ -52,6 +53,8 @@ pub enum DetectorError {
     Spec { origin: String, reason: String },
     #[error("weights {origin}: {reason}")]
     Weights { origin: String, reason: String },
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
     #[error("backend `{0}` is not implemented yet (only `cpu` is available)")]
     BackendNotImplemented(String),
 }

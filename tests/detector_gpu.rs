@@ -1,0 +1,82 @@
+//! The detector's GPU engine against the CPU engine on the same plans: the shared YOLOv5n on the
+//! golden input (raw `output0`, max abs error <= 1e-3 of the output's scale) and the built YZNet
+//! graphs (depthwise, squeeze-and-excitation, pooling, fully connected). Skips with a printed
+//! reason without a wgpu adapter unless `RPEOD_REQUIRE_GPU` is set (CI runs lavapipe).
+
+mod common;
+
+use common::shared;
+use rpeod::detector::arch_spec::ArchSpec;
+use rpeod::detector::gpu_engine::GpuEngine;
+use rpeod::detector::graph_builder::Weights;
+use rpeod::detector::plan::Plan;
+use rpeod::detector::{Engine, PlanOptions, yznet};
+
+/// Runs `plan` on both engines with the golden input (`runs` times on the GPU); returns
+/// (max abs error, scale) per output.
+fn compare(ctx: &rpeod::gpu::GpuContext, plan: Plan, runs: usize) -> Vec<(f32, f32)> {
+    let mut cpu = Engine::new(plan.clone(), 2).unwrap();
+    let input: Vec<f32> = (0..cpu.input_mut().len())
+        .map(|i| ((i as u64 * 7919) % 256) as f32 / 255.0)
+        .collect();
+    cpu.input_mut().copy_from_slice(&input);
+    cpu.run();
+    let mut gpu = GpuEngine::new(ctx, plan).unwrap();
+    // With runs > 1, later runs must not depend on what earlier ones left in the buffers.
+    for _ in 0..runs {
+        gpu.run(ctx, &input).unwrap();
+    }
+    (0..gpu.plan().outputs.len())
+        .map(|i| {
+            let (c, cs) = cpu.output(i).unwrap();
+            let (g, gs) = gpu.output(i).unwrap();
+            assert_eq!(cs, gs);
+            let scale = c.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let err = c
+                .iter()
+                .zip(g)
+                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            (err, scale)
+        })
+        .collect()
+}
+
+#[test]
+fn yolov5n_gpu_matches_cpu_on_the_golden_input() {
+    let Some(m) = shared("models/yolov5n/yolov5n.onnx") else {
+        return;
+    };
+    let Some(ctx) = common::gpu() else { return };
+    let model = rpeod::detector::onnx::load_model(&m).unwrap();
+    let plan = Plan::new(&model, &PlanOptions::default()).unwrap();
+    let t = std::time::Instant::now();
+    // One run: YOLOv5n takes tens of seconds on lavapipe with two loaded cores.
+    let res = compare(&ctx, plan, 1);
+    eprintln!(
+        "yolov5n on {}: {res:?} ({:.1} s)",
+        ctx.info.name,
+        t.elapsed().as_secs_f64()
+    );
+    let (err, scale) = res[0];
+    assert!(scale > 1.0, "scale {scale}");
+    assert!(
+        err <= 1e-3 * scale,
+        "output0: max abs error {err}, scale {scale}"
+    );
+}
+
+#[test]
+fn yznet_graphs_gpu_match_cpu() {
+    let Some(ctx) = common::gpu() else { return };
+    let spec = ArchSpec::builtin();
+    for arch in ["yznet", "yznet-yolov5-tiny"] {
+        let b = yznet::build(&spec, arch, Some(64), &mut Weights::random(5)).unwrap();
+        let plan = Plan::new(&b.model, &PlanOptions::default()).unwrap();
+        let (err, scale) = compare(&ctx, plan, 2)[0];
+        eprintln!("{arch}: max abs error {err}, scale {scale}");
+        assert!(
+            err <= 1e-3 * scale.max(1.0),
+            "{arch}: max abs error {err}, scale {scale}"
+        );
+    }
+}
