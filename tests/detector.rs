@@ -84,7 +84,7 @@ fn astronaut_is_a_person() {
     };
     let mut det = Detector::from_file(&m, DetectorOptions::default()).unwrap();
     let photo = rpeod::detector::yolo::load_image(&img).unwrap();
-    let dets = det.detect(&photo);
+    let dets = det.detect(&photo).unwrap();
     let person = dets
         .iter()
         .find(|d| d.class == 0)
@@ -96,7 +96,7 @@ fn astronaut_is_a_person() {
     );
     assert!(person.x1 >= 0.0 && person.y2 <= 512.0);
     // Deterministic: the same image twice gives the same boxes.
-    assert_eq!(det.detect(&photo), dets);
+    assert_eq!(det.detect(&photo).unwrap(), dets);
 }
 
 #[test]
@@ -150,14 +150,8 @@ fn bench_and_model_info_cli() {
     let v = common::json(&o);
     assert!(v["ms_median"].as_f64().unwrap() > 0.0);
     assert!(v["ms_p95"].as_f64().unwrap() >= v["ms_median"].as_f64().unwrap());
-    let o = rpeod(&[
-        "detect-bench",
-        "--model",
-        m.to_str().unwrap(),
-        "--backend",
-        "gpu",
-    ]);
-    assert_clean_failure(&o, &["not implemented yet"]);
+    // `--backend gpu` is tested in tests/detector_gpu.rs (YOLOv5n takes seconds per run on
+    // lavapipe).
 }
 
 #[test]
@@ -222,15 +216,7 @@ fn bad_and_unusual_images() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(stdout(&o).lines().count(), 2);
-    let o = rpeod(&[
-        "detect",
-        "--model",
-        m.to_str().unwrap(),
-        "--backend",
-        "gpu",
-        grey.to_str().unwrap(),
-    ]);
-    assert_clean_failure(&o, &["gpu", "not implemented yet"]);
+    // `--backend gpu` (and its error without an adapter): tests/detector_gpu.rs.
     let o = rpeod(&[
         "detect",
         "--model",

@@ -80,3 +80,62 @@ fn yznet_graphs_gpu_match_cpu() {
         );
     }
 }
+
+#[test]
+fn backend_gpu_cli() {
+    let bench = [
+        "detect-bench",
+        "--arch",
+        "yznet-yolov5-tiny",
+        "--size",
+        "64",
+        "--iters",
+        "2",
+        "--backend",
+        "gpu",
+        "--json",
+    ];
+    let Some(_ctx) = common::gpu() else {
+        // Without an adapter the CLI says so instead of falling back to the CPU.
+        let o = common::rpeod(&bench);
+        common::assert_clean_failure(&o, &["--backend gpu needs a GPU adapter"]);
+        return;
+    };
+    let o = common::rpeod(&bench);
+    let v = common::json(&o);
+    assert_eq!(v["backend"], "gpu");
+    assert!(v["ms_median"].as_f64().unwrap() > 0.0);
+    // detect on a real photo through the GPU: same detections as the CPU (random weights give
+    // none reliably, so the shared YOLOv5n at its own size; one image keeps it to a few runs).
+    let (Some(m), Some(img)) = (
+        shared("models/yolov5n/yolov5n.onnx"),
+        shared("data/images/astronaut.png"),
+    ) else {
+        return;
+    };
+    let run = |backend: &str| {
+        let o = common::rpeod(&[
+            "detect",
+            "--model",
+            m.to_str().unwrap(),
+            "--backend",
+            backend,
+            "--json",
+            img.to_str().unwrap(),
+        ]);
+        common::json(&o)
+    };
+    let (c, g) = (run("cpu"), run("gpu"));
+    let (dc, dg) = (
+        c["detections"].as_array().unwrap(),
+        g["detections"].as_array().unwrap(),
+    );
+    assert!(!dc.is_empty());
+    assert_eq!(dc.len(), dg.len(), "{c} vs {g}");
+    for (a, b) in dc.iter().zip(dg) {
+        for k in 0..6 {
+            let (x, y) = (a[k].as_f64().unwrap(), b[k].as_f64().unwrap());
+            assert!((x - y).abs() <= 0.05 * x.abs().max(1.0), "{a} vs {b}");
+        }
+    }
+}

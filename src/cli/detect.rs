@@ -7,11 +7,13 @@ use std::time::Instant;
 use anyhow::Context as _;
 use prost::Message as _;
 use rpeod::detector::arch_spec::ArchSpec;
+use rpeod::detector::gpu_engine::GpuEngine;
 use rpeod::detector::graph_builder::Weights;
 use rpeod::detector::plan::{Op, Plan};
 use rpeod::detector::yolo::{draw_detections, load_image};
 use rpeod::detector::yznet::{self, BuiltModel};
-use rpeod::detector::{Detector, DetectorError, DetectorOptions, Engine, PlanOptions};
+use rpeod::detector::{Detector, DetectorOptions, Engine, PlanOptions};
+use rpeod::gpu::GpuContext;
 
 use super::{Context, print_json};
 
@@ -19,15 +21,14 @@ use super::{Context, print_json};
 #[derive(Clone, Copy, Debug, PartialEq, clap::ValueEnum)]
 pub enum Backend {
     Cpu,
-    /// Not implemented yet: refused with an error, never a silent fallback to the CPU.
+    /// wgpu (the adapter from `WGPU_BACKEND` etc.); an error without one, never a silent
+    /// fallback to the CPU.
     Gpu,
 }
 
-fn check_backend(b: Backend) -> anyhow::Result<()> {
-    match b {
-        Backend::Cpu => Ok(()),
-        Backend::Gpu => Err(DetectorError::BackendNotImplemented("gpu".into()).into()),
-    }
+/// The GPU for `--backend gpu`.
+fn gpu_context() -> anyhow::Result<GpuContext> {
+    GpuContext::new().context("--backend gpu needs a GPU adapter")
 }
 
 #[derive(clap::Args)]
@@ -112,7 +113,6 @@ fn check_options(conf: f32, iou: f32, size: usize) -> anyhow::Result<()> {
 }
 
 pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
-    check_backend(args.backend)?;
     check_options(args.conf, args.iou, args.size)?;
     let images = collect_images(&args.inputs)?;
     let opts = DetectorOptions {
@@ -129,6 +129,9 @@ pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
             s = args.size
         )
     })?;
+    if args.backend == Backend::Gpu {
+        det.use_gpu(gpu_context()?)?;
+    }
     let names = class_names(&args.model);
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -136,7 +139,9 @@ pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
     for path in images {
         let mut img = load_image(&path)?;
         let t = Instant::now();
-        let dets = det.detect(&img);
+        let dets = det
+            .detect(&img)
+            .with_context(|| format!("detection failed on {}", path.display()))?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         if args.json {
             let rows: Vec<[f64; 6]> = dets
@@ -281,8 +286,11 @@ pub struct BenchArgs {
 }
 
 pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
-    check_backend(args.backend)?;
     anyhow::ensure!(args.iters > 0, "--iters must be positive");
+    anyhow::ensure!(
+        !(args.profile && args.backend == Backend::Gpu),
+        "--profile times CPU steps; it is not available with --backend gpu"
+    );
     anyhow::ensure!(args.size > 0, "--size must be positive");
     let (mut e, _) = load_engine(
         args.model.as_deref(),
@@ -298,16 +306,31 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
     for (i, x) in e.input_mut().iter_mut().enumerate() {
         *x = ((i as u64 * 7919) % 256) as f32 / 255.0;
     }
+    // The GPU engine runs the same plan; the CPU engine's input buffer holds the input.
+    let mut gpu = match args.backend {
+        Backend::Cpu => None,
+        Backend::Gpu => {
+            let ctx = gpu_context()?;
+            let g = GpuEngine::new(&ctx, e.plan().clone())?;
+            Some((ctx, g))
+        }
+    };
+    let mut once = |e: &mut Engine| -> anyhow::Result<()> {
+        match &mut gpu {
+            Some((ctx, g)) => g.run(ctx, e.input_mut())?,
+            None => e.run(),
+        }
+        Ok(())
+    };
     for _ in 0..3 {
-        e.run();
+        once(&mut e)?;
     }
-    let mut ms: Vec<f64> = (0..args.iters)
-        .map(|_| {
-            let t = Instant::now();
-            e.run();
-            t.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
+    let mut ms = Vec::with_capacity(args.iters);
+    for _ in 0..args.iters {
+        let t = Instant::now();
+        once(&mut e)?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
     ms.sort_by(f64::total_cmp);
     if args.profile {
         let mut times = vec![0.0; e.plan().steps.len()];
@@ -336,8 +359,12 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
             );
         }
     }
-    let output_shape = e.output(0).map(|(_, s)| s.to_vec()).unwrap_or_default();
-    if let (Some(path), Some((y, _))) = (&args.save_output, e.output(0)) {
+    let out0 = match &gpu {
+        Some((_, g)) => g.output(0),
+        None => e.output(0),
+    };
+    let output_shape = out0.map(|(_, s)| s.to_vec()).unwrap_or_default();
+    if let (Some(path), Some((y, _))) = (&args.save_output, out0) {
         let bytes: Vec<u8> = y.iter().flat_map(|v| v.to_le_bytes()).collect();
         std::fs::write(path, bytes).with_context(|| format!("cannot write {}", path.display()))?;
     }
@@ -349,7 +376,8 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
             "size": args.size,
             "threads": e.threads(),
             "iters": args.iters,
-            "backend": "cpu",
+            "backend": if gpu.is_some() { "gpu" } else { "cpu" },
+            "device": gpu.as_ref().map(|(c, _)| c.info.name.clone()),
             "ms_median": median,
             "ms_p95": p95,
             "ms_min": min,

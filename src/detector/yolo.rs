@@ -309,6 +309,8 @@ pub fn load_image(path: &Path) -> Result<RgbImage, DetectorError> {
 /// A YOLOv5 detector: the planned engine plus pre- and post-processing.
 pub struct Detector {
     engine: Engine,
+    /// When set, inference runs here; the CPU engine's input buffer stages the letterboxed image.
+    gpu: Option<(crate::gpu::GpuContext, super::gpu_engine::GpuEngine)>,
     opts: DetectorOptions,
     /// Values per head row (5 + classes).
     stride: usize,
@@ -349,9 +351,22 @@ impl Detector {
         };
         Ok(Detector {
             engine,
+            gpu: None,
             opts,
             stride,
         })
+    }
+
+    /// Runs inference on `ctx`'s GPU from now on (the same plan, uploaded once).
+    pub fn use_gpu(&mut self, ctx: crate::gpu::GpuContext) -> Result<(), DetectorError> {
+        let g = super::gpu_engine::GpuEngine::new(&ctx, self.engine.plan().clone())?;
+        self.gpu = Some((ctx, g));
+        Ok(())
+    }
+
+    /// The GPU adapter's name when inference runs on one.
+    pub fn gpu_name(&self) -> Option<&str> {
+        self.gpu.as_ref().map(|(c, _)| c.info.name.as_str())
     }
 
     pub fn engine(&self) -> &Engine {
@@ -366,22 +381,33 @@ impl Detector {
         self.stride - 5
     }
 
-    /// Detects objects in an RGB image.
-    pub fn detect(&mut self, img: &RgbImage) -> Vec<Detection> {
+    /// Detects objects in an RGB image (errors only from a GPU that fails).
+    pub fn detect(&mut self, img: &RgbImage) -> Result<Vec<Detection>, DetectorError> {
         let (lb, g) = letterbox(img, self.opts.size);
         to_nchw(&lb, self.engine.input_mut());
-        self.engine.run();
-        let (pred, _) = self.engine.output(0).expect("checked in new");
+        let pred = match &mut self.gpu {
+            Some((ctx, gpu)) => {
+                gpu.run(ctx, self.engine.input_mut())?;
+                gpu.output(0)
+            }
+            None => {
+                self.engine.run();
+                self.engine.output(0)
+            }
+        };
+        let (pred, _) =
+            pred.ok_or_else(|| DetectorError::Model("the model has no output".into()))?;
         let cands = candidates(pred, self.stride, self.opts.conf);
         let keep = nms(&cands, self.opts.iou, self.opts.max_det);
         let (w, h) = (img.width() as usize, img.height() as usize);
-        keep.into_iter()
+        Ok(keep
+            .into_iter()
             .map(|i| {
                 let mut d = cands[i];
                 unletterbox(&mut d, &g, w, h);
                 d
             })
-            .collect()
+            .collect())
     }
 }
 
