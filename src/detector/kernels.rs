@@ -252,11 +252,50 @@ unsafe fn conv_tile(
     }
 }
 
+/// Widest input row the stride-2 depthwise path splits on the stack (half of it per parity).
+const DW_HALF_MAX: usize = 1024;
+
 /// One channel of a depthwise convolution: `out` = `plane` convolved with `wt`, plus bias and
-/// activation. Stride-1 rows are contiguous slices the compiler vectorises; strided ones are not.
+/// activation. Stride-1 rows are contiguous slices the compiler vectorises; stride-2 rows are
+/// first split into even and odd columns so they are too; other strides run scalar.
 #[inline(always)]
 fn depthwise_plane(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, out: &mut [f32]) {
     out.fill(0.0);
+    if p.sw == 2 && p.dw == 1 && p.w <= 2 * DW_HALF_MAX {
+        let mut parts = [[0f32; DW_HALF_MAX]; 2];
+        for oy in 0..p.oh {
+            let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
+            for ky in 0..p.kh {
+                let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
+                if iy < 0 || iy >= p.h as isize {
+                    continue;
+                }
+                let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
+                for (i, &v) in src.iter().enumerate() {
+                    parts[i & 1][i >> 1] = v;
+                }
+                for kx in 0..p.kw {
+                    let lo = p.pw.saturating_sub(kx).div_ceil(2).min(p.ow);
+                    let hi = ((p.w + p.pw).saturating_sub(kx))
+                        .div_ceil(2)
+                        .clamp(lo, p.ow);
+                    if lo == hi {
+                        continue;
+                    }
+                    // Source column of output `ox` is 2 ox + d = 2 (ox + d div 2) + d mod 2.
+                    let d = kx as isize - p.pw as isize;
+                    let part = &parts[d.rem_euclid(2) as usize];
+                    let a = (lo as isize + d.div_euclid(2)) as usize;
+                    let wv = wt[ky * p.kw + kx];
+                    for (o, &v) in row[lo..hi].iter_mut().zip(&part[a..a + (hi - lo)]) {
+                        *o += wv * v;
+                    }
+                }
+            }
+        }
+        bias_act(out, bias, p.act);
+        return;
+    }
     for ky in 0..p.kh {
         for kx in 0..p.kw {
             let wv = wt[ky * p.kw + kx];
@@ -850,6 +889,9 @@ mod tests {
             params(8, 4, (7, 7), 3, 1, 2, 2, 2, Act::Relu),
             params(6, 6, (8, 9), 5, 2, 2, 1, 6, Act::HardSwish),
             params(10, 10, (9, 23), 5, 1, 2, 1, 10, Act::HardSwish),
+            params(8, 8, (11, 13), 3, 2, 1, 1, 8, Act::Relu),
+            params(8, 8, (12, 14), 5, 2, 2, 1, 8, Act::Silu),
+            params(4, 4, (10, 9), 3, 2, 0, 1, 4, Act::None),
             params(4, 4, (9, 23), 3, 1, 2, 2, 4, Act::None),
             params(24, 40, (7, 7), 1, 1, 0, 1, 1, Act::HardSwish),
             // A fully connected layer seen as a 1x1 convolution of a 1x1 map (SE, Gemm).
