@@ -12,7 +12,8 @@ use super::graph_builder::{BuildAct, GraphBuilder, Weights};
 use super::onnx::ModelProto;
 use super::yolov5_neck::{Scale, neck_and_head};
 
-/// Names `--arch` accepts: the classifier and the spec's detection graphs.
+/// The classifier form's name; `--arch` also accepts the spec's detection graphs
+/// ([`arch_names`]).
 pub const CLASSIFIER: &str = "yznet";
 
 /// A built model and where its parameters are.
