@@ -5,9 +5,15 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context as _;
-use rpeod::detector::plan::Op;
+use prost::Message as _;
+use rpeod::detector::arch_spec::ArchSpec;
+use rpeod::detector::gpu_engine::GpuEngine;
+use rpeod::detector::graph_builder::Weights;
+use rpeod::detector::plan::{Op, Plan};
 use rpeod::detector::yolo::{draw_detections, load_image};
-use rpeod::detector::{Detector, DetectorError, DetectorOptions, Engine, PlanOptions};
+use rpeod::detector::yznet::{self, BuiltModel};
+use rpeod::detector::{Detector, DetectorOptions, Engine, PlanOptions};
+use rpeod::gpu::GpuContext;
 
 use super::{Context, print_json};
 
@@ -15,15 +21,14 @@ use super::{Context, print_json};
 #[derive(Clone, Copy, Debug, PartialEq, clap::ValueEnum)]
 pub enum Backend {
     Cpu,
-    /// Not implemented yet: refused with an error, never a silent fallback to the CPU.
+    /// wgpu (the adapter from `WGPU_BACKEND` etc.); an error without one, never a silent
+    /// fallback to the CPU.
     Gpu,
 }
 
-fn check_backend(b: Backend) -> anyhow::Result<()> {
-    match b {
-        Backend::Cpu => Ok(()),
-        Backend::Gpu => Err(DetectorError::BackendNotImplemented("gpu".into()).into()),
-    }
+/// The GPU for `--backend gpu`.
+fn gpu_context() -> anyhow::Result<GpuContext> {
+    GpuContext::new().context("--backend gpu needs a GPU adapter")
 }
 
 #[derive(clap::Args)]
@@ -108,7 +113,6 @@ fn check_options(conf: f32, iou: f32, size: usize) -> anyhow::Result<()> {
 }
 
 pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
-    check_backend(args.backend)?;
     check_options(args.conf, args.iou, args.size)?;
     let images = collect_images(&args.inputs)?;
     let opts = DetectorOptions {
@@ -125,6 +129,9 @@ pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
             s = args.size
         )
     })?;
+    if args.backend == Backend::Gpu {
+        det.use_gpu(gpu_context()?)?;
+    }
     let names = class_names(&args.model);
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -132,7 +139,9 @@ pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
     for path in images {
         let mut img = load_image(&path)?;
         let t = Instant::now();
-        let dets = det.detect(&img);
+        let dets = det
+            .detect(&img)
+            .with_context(|| format!("detection failed on {}", path.display()))?;
         let ms = t.elapsed().as_secs_f64() * 1e3;
         if args.json {
             let rows: Vec<[f64; 6]> = dets
@@ -174,10 +183,82 @@ pub fn run(_ctx: &Context, args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A model built from the architecture spec instead of an ONNX file.
+#[derive(clap::Args)]
+pub struct ArchArgs {
+    /// Build this architecture from the spec (yznet, yznet-yolov5, yznet-yolov5-tiny) instead
+    /// of loading --model.
+    #[arg(long, value_name = "NAME", conflicts_with = "model")]
+    pub arch: Option<String>,
+    /// Architecture spec (default: the embedded data/yznet.toml).
+    #[arg(long, value_name = "FILE", requires = "arch")]
+    pub spec: Option<PathBuf>,
+    /// Weights for --arch from a safetensors file (tensor names = initializer names); default:
+    /// seeded random weights.
+    #[arg(long, value_name = "FILE", requires = "arch")]
+    pub weights: Option<PathBuf>,
+    /// Seed of the random weights.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl ArchArgs {
+    /// Builds `--arch` for a square `size` (`None`: the architecture's default).
+    fn build(&self, size: Option<usize>) -> anyhow::Result<Option<BuiltModel>> {
+        let Some(arch) = &self.arch else {
+            return Ok(None);
+        };
+        let spec = match &self.spec {
+            Some(p) => ArchSpec::load(p)?,
+            None => ArchSpec::builtin(),
+        };
+        let mut weights = match &self.weights {
+            Some(p) => Weights::from_safetensors(p)?,
+            None => Weights::random(self.seed),
+        };
+        let built = yznet::build(&spec, arch, size, &mut weights)
+            .with_context(|| format!("cannot build the architecture `{arch}`"))?;
+        weights.check_all_used()?;
+        Ok(Some(built))
+    }
+}
+
+/// The engine for `--model FILE` or `--arch NAME` at `size`.
+fn load_engine(
+    model: Option<&Path>,
+    arch: &ArchArgs,
+    size: Option<usize>,
+    threads: usize,
+) -> anyhow::Result<(Engine, Option<BuiltModel>)> {
+    let opts = PlanOptions {
+        input_hw: size.map(|s| (s, s)),
+    };
+    if let Some(built) = arch.build(size)? {
+        let plan = Plan::new(&built.model, &opts).with_context(|| {
+            format!(
+                "cannot plan the built architecture `{}`",
+                arch.arch.as_deref().unwrap_or("")
+            )
+        })?;
+        return Ok((Engine::new(plan, threads)?, Some(built)));
+    }
+    let model = model.context("give --model FILE or --arch NAME")?;
+    let e = Engine::from_file(model, &opts, threads).with_context(|| match size {
+        Some(s) => format!(
+            "cannot plan the model {} for a {s}x{s} input (exports with a fixed size only run at it)",
+            model.display()
+        ),
+        None => format!("cannot load the model {}", model.display()),
+    })?;
+    Ok((e, None))
+}
+
 #[derive(clap::Args)]
 pub struct BenchArgs {
-    #[arg(long, value_name = "FILE")]
-    pub model: PathBuf,
+    #[arg(long, value_name = "FILE", required_unless_present = "arch")]
+    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub arch: ArchArgs,
     /// Input size (the model must support it).
     #[arg(long, default_value_t = 640)]
     pub size: usize,
@@ -198,35 +279,58 @@ pub struct BenchArgs {
     /// How many steps `--profile` lists.
     #[arg(long, default_value_t = 15)]
     pub profile_top: usize,
+    /// Write the first output of the last run as raw little-endian f32 (its shape is in the
+    /// JSON), for parity checks against another runtime on the same input.
+    #[arg(long, value_name = "FILE")]
+    pub save_output: Option<PathBuf>,
 }
 
 pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
-    check_backend(args.backend)?;
     anyhow::ensure!(args.iters > 0, "--iters must be positive");
+    anyhow::ensure!(
+        !(args.profile && args.backend == Backend::Gpu),
+        "--profile times CPU steps; it is not available with --backend gpu"
+    );
     anyhow::ensure!(args.size > 0, "--size must be positive");
-    let opts = PlanOptions {
-        input_hw: Some((args.size, args.size)),
+    let (mut e, _) = load_engine(
+        args.model.as_deref(),
+        &args.arch,
+        Some(args.size),
+        args.threads,
+    )?;
+    let model_name = match (&args.arch.arch, &args.model) {
+        (Some(a), _) => a.clone(),
+        (None, Some(m)) => m.display().to_string(),
+        (None, None) => String::new(),
     };
-    let mut e = Engine::from_file(&args.model, &opts, args.threads).with_context(|| {
-        format!(
-            "cannot plan the model {} for a {s}x{s} input (exports with a fixed size only run at it)",
-            args.model.display(),
-            s = args.size
-        )
-    })?;
     for (i, x) in e.input_mut().iter_mut().enumerate() {
         *x = ((i as u64 * 7919) % 256) as f32 / 255.0;
     }
+    // The GPU engine runs the same plan; the CPU engine's input buffer holds the input.
+    let mut gpu = match args.backend {
+        Backend::Cpu => None,
+        Backend::Gpu => {
+            let ctx = gpu_context()?;
+            let g = GpuEngine::new(&ctx, e.plan().clone())?;
+            Some((ctx, g))
+        }
+    };
+    let mut once = |e: &mut Engine| -> anyhow::Result<()> {
+        match &mut gpu {
+            Some((ctx, g)) => g.run(ctx, e.input_mut())?,
+            None => e.run(),
+        }
+        Ok(())
+    };
     for _ in 0..3 {
-        e.run();
+        once(&mut e)?;
     }
-    let mut ms: Vec<f64> = (0..args.iters)
-        .map(|_| {
-            let t = Instant::now();
-            e.run();
-            t.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
+    let mut ms = Vec::with_capacity(args.iters);
+    for _ in 0..args.iters {
+        let t = Instant::now();
+        once(&mut e)?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
     ms.sort_by(f64::total_cmp);
     if args.profile {
         let mut times = vec![0.0; e.plan().steps.len()];
@@ -255,23 +359,34 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
             );
         }
     }
+    let out0 = match &gpu {
+        Some((_, g)) => g.output(0),
+        None => e.output(0),
+    };
+    let output_shape = out0.map(|(_, s)| s.to_vec()).unwrap_or_default();
+    if let (Some(path), Some((y, _))) = (&args.save_output, out0) {
+        let bytes: Vec<u8> = y.iter().flat_map(|v| v.to_le_bytes()).collect();
+        std::fs::write(path, bytes).with_context(|| format!("cannot write {}", path.display()))?;
+    }
     let pick = |q: f64| ms[((ms.len() - 1) as f64 * q).round() as usize];
     let (median, p95, min) = (pick(0.5), pick(0.95), ms[0]);
     if args.json {
         print_json(&serde_json::json!({
-            "model": args.model.display().to_string(),
+            "model": model_name,
             "size": args.size,
             "threads": e.threads(),
             "iters": args.iters,
-            "backend": "cpu",
+            "backend": if gpu.is_some() { "gpu" } else { "cpu" },
+            "device": gpu.as_ref().map(|(c, _)| c.info.name.clone()),
             "ms_median": median,
             "ms_p95": p95,
             "ms_min": min,
+            "output_shape": output_shape,
         }))
     } else {
         println!(
             "{} at {}x{}, {} threads, {} runs: median {median:.2} ms, p95 {p95:.2} ms, min {min:.2} ms",
-            args.model.display(),
+            model_name,
             args.size,
             args.size,
             e.threads(),
@@ -283,8 +398,13 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
 
 #[derive(clap::Args)]
 pub struct InfoArgs {
-    #[arg(long, value_name = "FILE")]
-    pub model: PathBuf,
+    #[arg(long, value_name = "FILE", required_unless_present = "arch")]
+    pub model: Option<PathBuf>,
+    #[command(flatten)]
+    pub arch: ArchArgs,
+    /// With --arch: also write the built graph (with its weights) as an ONNX file.
+    #[arg(long, value_name = "FILE", requires = "arch")]
+    pub save_onnx: Option<PathBuf>,
     /// Input size to plan for (default: the model's own).
     #[arg(long)]
     pub size: Option<usize>,
@@ -294,11 +414,16 @@ pub struct InfoArgs {
 }
 
 pub fn info(_ctx: &Context, args: InfoArgs) -> anyhow::Result<()> {
-    let opts = PlanOptions {
-        input_hw: args.size.map(|s| (s, s)),
+    let (e, built) = load_engine(args.model.as_deref(), &args.arch, args.size, 1)?;
+    if let (Some(path), Some(b)) = (&args.save_onnx, &built) {
+        std::fs::write(path, b.model.encode_to_vec())
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    let model_name = match (&args.arch.arch, &args.model) {
+        (Some(a), _) => a.clone(),
+        (None, Some(m)) => m.display().to_string(),
+        (None, None) => String::new(),
     };
-    let e = Engine::from_file(&args.model, &opts, 1)
-        .with_context(|| format!("cannot load the model {}", args.model.display()))?;
     let plan = e.plan();
     let st = &plan.stats;
     let shape = |id: usize| plan.values[id].shape.clone();
@@ -326,14 +451,24 @@ pub fn info(_ctx: &Context, args: InfoArgs) -> anyhow::Result<()> {
         .iter()
         .map(|(n, id)| serde_json::json!({"name": n, "shape": shape(*id)}))
         .collect();
+    // Built models count their parameters by part; the plan's count would include the Detect
+    // head's grid constants.
+    let parameters = built.as_ref().map_or(st.parameters, |b| b.total_params);
+    let parts: serde_json::Map<String, serde_json::Value> = built
+        .iter()
+        .flat_map(|b| b.parts.iter())
+        .map(|(k, v)| (k.clone(), (*v).into()))
+        .collect();
     if args.json {
         return print_json(&serde_json::json!({
-            "model": args.model.display().to_string(),
+            "model": model_name,
+            "backbone_parameters": built.as_ref().map(|b| b.backbone_params),
+            "parameters_by_part": parts,
             "producer": st.producer,
             "opset": st.opset,
             "input": {"name": plan.input_name, "shape": plan.input_shape()},
             "outputs": outputs,
-            "parameters": st.parameters,
+            "parameters": parameters,
             "onnx_nodes": st.onnx_nodes,
             "folded_nodes": st.folded_nodes,
             "fused_activations": st.fused_activations,
@@ -343,12 +478,16 @@ pub fn info(_ctx: &Context, args: InfoArgs) -> anyhow::Result<()> {
             "layers": layers,
         }));
     }
-    println!(
-        "{} ({}, opset {})",
-        args.model.display(),
-        st.producer,
-        st.opset
-    );
+    println!("{model_name} ({}, opset {})", st.producer, st.opset);
+    if let Some(b) = &built {
+        let by_part: Vec<String> = b.parts.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        println!(
+            "parameters: {} total, {} backbone ({})",
+            b.total_params,
+            b.backbone_params,
+            by_part.join(", ")
+        );
+    }
     println!("input  {} {:?}", plan.input_name, plan.input_shape());
     for (n, id) in &plan.outputs {
         println!("output {n} {:?}", shape(*id));
@@ -356,7 +495,7 @@ pub fn info(_ctx: &Context, args: InfoArgs) -> anyhow::Result<()> {
     println!(
         "{} parameters; {} ONNX nodes -> {} steps ({} folded to constants, {} activations fused); \
          {} buffers, {:.1} MiB of activations",
-        st.parameters,
+        parameters,
         st.onnx_nodes,
         plan.steps.len(),
         st.folded_nodes,
