@@ -31,6 +31,208 @@ pub struct Config {
     pub player: PlayerConfig,
     pub frontend: FrontendConfig,
     pub eval: EvalConfig,
+    pub source: SourceConfig,
+    pub mavlink: MavlinkConfig,
+    pub follow: FollowConfig,
+    pub target: TargetConfig,
+    pub service: ServiceConfig,
+}
+
+/// Where `rpeod run` gets its camera frames and IMU samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SourceKind {
+    /// Replay of an EuRoC ASL folder at `speed` x wall-clock (the stand-in for live sensors).
+    Euroc,
+}
+
+/// `[source]`: the sensors of `rpeod run`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SourceConfig {
+    pub kind: SourceKind,
+    /// The ASL folder (with `mav0/`) replayed by `kind = "euroc"`; empty = none configured.
+    pub path: PathBuf,
+    /// Replay speed relative to the recording (1.0 = real time); must be > 0 for a service.
+    pub speed: f64,
+    /// Frames waiting for the front end; when full the oldest is dropped (and counted).
+    pub frame_queue: usize,
+    /// IMU samples waiting for the estimator (never dropped; 4000 = 20 s at 200 Hz).
+    pub imu_queue: usize,
+}
+
+impl Default for SourceConfig {
+    fn default() -> Self {
+        SourceConfig {
+            kind: SourceKind::Euroc,
+            path: PathBuf::new(),
+            speed: 1.0,
+            frame_queue: 4,
+            imu_queue: 4000,
+        }
+    }
+}
+
+/// `[mavlink]`: the link to the flight controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MavlinkConfig {
+    /// `udpin:HOST:PORT` (listen; replies go to the last sender), `udpout:HOST:PORT` or
+    /// `serial:DEVICE:BAUD`; empty disables the link.
+    pub url: String,
+    /// The vehicle's system id: ours too (a companion computer shares the vehicle's id).
+    pub system_id: u8,
+    /// Our component id (197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY).
+    pub component_id: u8,
+    /// The autopilot's component id, target of commands and setpoints.
+    pub autopilot_component_id: u8,
+    /// HEARTBEAT rate, Hz.
+    pub heartbeat_hz: f64,
+    /// Most ODOMETRY messages per second, Hz (estimates arriving faster are thinned).
+    pub odometry_max_hz: f64,
+    /// Our TIMESYNC requests per second, Hz (0 = never ask, only answer).
+    pub timesync_hz: f64,
+    /// `T_flu_imu`: the vehicle body (x forward, y left, z up) from the IMU, row-major 4x4.
+    /// The default is EuRoC's and the simulator's IMU (x up, y right, z forward).
+    pub t_flu_imu: [f64; 16],
+}
+
+impl Default for MavlinkConfig {
+    fn default() -> Self {
+        MavlinkConfig {
+            url: String::new(),
+            system_id: 1,
+            component_id: 197,
+            autopilot_component_id: 1,
+            heartbeat_hz: 1.0,
+            odometry_max_hz: 50.0,
+            timesync_hz: 1.0,
+            t_flu_imu: [
+                0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+            ],
+        }
+    }
+}
+
+impl MavlinkConfig {
+    /// The mounting as an isometry (validated by [`Config::load`]).
+    pub fn mounting(&self) -> Result<nalgebra::Isometry3<f64>, crate::calib::RigidError> {
+        crate::calib::isometry_from_row_major(&self.t_flu_imu)
+    }
+}
+
+/// `[follow]`: flying after the tracked target with PX4 OFFBOARD setpoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FollowConfig {
+    /// Stream SET_POSITION_TARGET_LOCAL_NED setpoints (needs `target.model`).
+    pub enabled: bool,
+    /// Horizontal distance kept from the target, m.
+    pub standoff_m: f64,
+    /// Height of the setpoint above the target's centre, m.
+    pub height_m: f64,
+    /// Fastest the setpoint moves, m/s.
+    pub max_speed_mps: f64,
+    /// Setpoint stream rate, Hz (PX4 leaves OFFBOARD below 2 Hz).
+    pub setpoint_hz: f64,
+    /// Geofence box in the world frame (z up), minimum corner [x, y, z], m.
+    pub geofence_min: [f64; 3],
+    /// Geofence box maximum corner [x, y, z], m.
+    pub geofence_max: [f64; 3],
+    /// Ask PX4 to switch to OFFBOARD (MAV_CMD_DO_SET_MODE) once setpoints have streamed.
+    pub request_offboard: bool,
+    /// Ask PX4 to arm (MAV_CMD_COMPONENT_ARM_DISARM) after OFFBOARD is acknowledged.
+    pub request_arm: bool,
+    /// Setpoints stream at least this long before any request, s (>= 1).
+    pub stream_before_request_s: f64,
+    /// A command without COMMAND_ACK after this long is sent again, s.
+    pub ack_timeout_s: f64,
+}
+
+impl Default for FollowConfig {
+    fn default() -> Self {
+        FollowConfig {
+            enabled: false,
+            standoff_m: 2.5,
+            height_m: 1.0,
+            max_speed_mps: 2.0,
+            setpoint_hz: 20.0,
+            geofence_min: [-10.0, -10.0, 0.3],
+            geofence_max: [10.0, 10.0, 5.0],
+            request_offboard: false,
+            request_arm: false,
+            stream_before_request_s: 1.0,
+            ack_timeout_s: 1.0,
+        }
+    }
+}
+
+/// `[target]`: detection, localisation and tracking of the target.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TargetConfig {
+    /// YOLOv5 ONNX model; empty = no detector (odometry only).
+    pub model: PathBuf,
+    /// Class index followed (0 = COCO person).
+    pub class: usize,
+    /// Lowest detection score used.
+    pub min_score: f32,
+    /// Detector worker threads (0: all cores).
+    pub detector_threads: usize,
+    /// Side of the central box region whose valid depth pixels give the range, as a fraction of
+    /// the box (0 < f <= 1).
+    pub depth_window: f64,
+    /// Depth pixels outside [min_depth_m, max_depth_m] are invalid, m.
+    pub min_depth_m: f64,
+    pub max_depth_m: f64,
+    /// Standard deviation of one localised position, m.
+    pub measurement_sigma_m: f64,
+    /// White acceleration noise of the constant-velocity model, m/s^2 (per sqrt(s)).
+    pub accel_noise: f64,
+    /// Measurements farther than this many standard deviations (Mahalanobis) are rejected.
+    pub gate_sigma: f64,
+    /// The track is lost when not updated for this long, s.
+    pub lost_after_s: f64,
+}
+
+impl Default for TargetConfig {
+    fn default() -> Self {
+        TargetConfig {
+            model: PathBuf::new(),
+            class: 0,
+            min_score: 0.4,
+            detector_threads: 0,
+            depth_window: 0.3,
+            min_depth_m: 0.2,
+            max_depth_m: 30.0,
+            measurement_sigma_m: 0.2,
+            accel_noise: 1.0,
+            gate_sigma: 4.0,
+            lost_after_s: 1.5,
+        }
+    }
+}
+
+/// `[service]`: running under systemd.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServiceConfig {
+    /// A `status` log line every this many seconds, s.
+    pub status_interval_s: f64,
+    /// The pipeline is healthy (systemd WATCHDOG=1 pings) while an estimate came within this, s.
+    pub health_timeout_s: f64,
+    /// Stop after this long, s (0 = run until SIGTERM/SIGINT or the source ends).
+    pub duration_s: f64,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            status_interval_s: 5.0,
+            health_timeout_s: 2.0,
+            duration_s: 0.0,
+        }
+    }
 }
 
 /// Which implementation runs a GPU-capable stage.
@@ -229,7 +431,7 @@ impl Config {
         Ok(cfg)
     }
 
-    fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+    pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         let bad = |key, msg: &str| {
             Err(ConfigError::Invalid {
                 path: path.to_path_buf(),
@@ -287,8 +489,150 @@ impl Config {
                 "must be >= 0 and epipolar_threshold_px > 0",
             );
         }
+        self.validate_service(path)?;
         if tracing_subscriber::EnvFilter::try_new(&self.log.level).is_err() {
             return bad("log.level", "is not a valid filter (try `info` or `debug`)");
+        }
+        Ok(())
+    }
+
+    /// `[source]`, `[mavlink]`, `[follow]`, `[target]`, `[service]`.
+    fn validate_service(&self, path: &Path) -> Result<(), ConfigError> {
+        let bad = |key, msg: &str| {
+            Err(ConfigError::Invalid {
+                path: path.to_path_buf(),
+                key,
+                msg: msg.to_string(),
+            })
+        };
+        let pos = |x: f64| x.is_finite() && x > 0.0;
+        let s = &self.source;
+        if !pos(s.speed) {
+            return bad(
+                "source.speed",
+                "must be a positive number (1.0 = real time)",
+            );
+        }
+        if s.frame_queue == 0 {
+            return bad("source.frame_queue", "must be at least 1");
+        }
+        if s.imu_queue < 10 {
+            return bad("source.imu_queue", "must be at least 10");
+        }
+        let m = &self.mavlink;
+        if !m.url.is_empty() {
+            if let Err(e) = crate::link::LinkUrl::parse(&m.url) {
+                return bad("mavlink.url", &e.to_string());
+            }
+        }
+        if m.system_id == 0 || m.component_id == 0 {
+            return bad(
+                "mavlink.system_id",
+                "and mavlink.component_id must be 1..=255",
+            );
+        }
+        if !(pos(m.heartbeat_hz) && m.heartbeat_hz <= 10.0) {
+            return bad("mavlink.heartbeat_hz", "must be in (0, 10] Hz");
+        }
+        if !(m.odometry_max_hz.is_finite() && (30.0..=1000.0).contains(&m.odometry_max_hz)) {
+            return bad(
+                "mavlink.odometry_max_hz",
+                "must be in [30, 1000] Hz (EKF2 wants >= 30 Hz)",
+            );
+        }
+        if !(m.timesync_hz.is_finite() && (0.0..=10.0).contains(&m.timesync_hz)) {
+            return bad("mavlink.timesync_hz", "must be in [0, 10] Hz");
+        }
+        if let Err(e) = m.mounting() {
+            return bad(
+                "mavlink.t_flu_imu",
+                &format!("is not a rigid transform: {e}"),
+            );
+        }
+        let f = &self.follow;
+        if !pos(f.standoff_m) {
+            return bad("follow.standoff_m", "must be a positive distance in m");
+        }
+        if !f.height_m.is_finite() {
+            return bad("follow.height_m", "must be a finite height in m");
+        }
+        if !pos(f.max_speed_mps) {
+            return bad("follow.max_speed_mps", "must be a positive speed in m/s");
+        }
+        if !(f.setpoint_hz.is_finite() && (10.0..=100.0).contains(&f.setpoint_hz)) {
+            return bad("follow.setpoint_hz", "must be in [10, 100] Hz");
+        }
+        if !(0..3).all(|i| {
+            f.geofence_min[i].is_finite()
+                && f.geofence_max[i].is_finite()
+                && f.geofence_min[i] < f.geofence_max[i]
+        }) {
+            return bad(
+                "follow.geofence_min",
+                "must be finite and below follow.geofence_max on every axis",
+            );
+        }
+        if !(f.stream_before_request_s.is_finite() && f.stream_before_request_s >= 1.0) {
+            return bad("follow.stream_before_request_s", "must be at least 1 s");
+        }
+        if !pos(f.ack_timeout_s) {
+            return bad(
+                "follow.ack_timeout_s",
+                "must be a positive number of seconds",
+            );
+        }
+        if f.request_arm && !f.request_offboard {
+            return bad(
+                "follow.request_arm",
+                "needs follow.request_offboard (arming is only asked for in OFFBOARD)",
+            );
+        }
+        let t = &self.target;
+        if !(0.0..=1.0).contains(&t.min_score) {
+            return bad("target.min_score", "must be within [0, 1]");
+        }
+        if !(t.depth_window > 0.0 && t.depth_window <= 1.0) {
+            return bad("target.depth_window", "must be in (0, 1]");
+        }
+        if !(t.min_depth_m >= 0.0 && pos(t.max_depth_m) && t.min_depth_m < t.max_depth_m) {
+            return bad(
+                "target.min_depth_m",
+                "must be >= 0 and below target.max_depth_m",
+            );
+        }
+        if !pos(t.measurement_sigma_m) {
+            return bad(
+                "target.measurement_sigma_m",
+                "must be a positive distance in m",
+            );
+        }
+        if !pos(t.accel_noise) {
+            return bad("target.accel_noise", "must be positive");
+        }
+        if !pos(t.gate_sigma) {
+            return bad("target.gate_sigma", "must be positive");
+        }
+        if !pos(t.lost_after_s) {
+            return bad(
+                "target.lost_after_s",
+                "must be a positive number of seconds",
+            );
+        }
+        let v = &self.service;
+        if !pos(v.status_interval_s) {
+            return bad(
+                "service.status_interval_s",
+                "must be a positive number of seconds",
+            );
+        }
+        if !pos(v.health_timeout_s) {
+            return bad(
+                "service.health_timeout_s",
+                "must be a positive number of seconds",
+            );
+        }
+        if !(v.duration_s.is_finite() && v.duration_s >= 0.0) {
+            return bad("service.duration_s", "must be >= 0 s (0 = no limit)");
         }
         Ok(())
     }
@@ -333,5 +677,29 @@ mod tests {
             .to_string();
         assert!(e.contains("affine"), "{e}");
         assert_eq!(Config::parse(p, "").unwrap(), Config::default());
+    }
+
+    #[test]
+    fn service_tables_are_checked() {
+        let p = Path::new("my.toml");
+        let e = |t: &str| Config::parse(p, t).unwrap_err().to_string();
+        assert!(e("[mavlink]\nurl = \"tcp:x\"\n").contains("mavlink.url"));
+        assert!(e("[mavlink]\nodometry_max_hz = 10.0\n").contains("mavlink.odometry_max_hz"));
+        assert!(
+            e("[mavlink]\nt_flu_imu = [2.0,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]\n")
+                .contains("mavlink.t_flu_imu")
+        );
+        assert!(
+            e("[follow]\nstream_before_request_s = 0.5\n")
+                .contains("follow.stream_before_request_s")
+        );
+        assert!(e("[follow]\nrequest_arm = true\n").contains("follow.request_arm"));
+        assert!(e("[follow]\ngeofence_min = [0.0, 0.0, 9.0]\n").contains("follow.geofence_min"));
+        assert!(e("[target]\ndepth_window = 0.0\n").contains("target.depth_window"));
+        assert!(e("[source]\nspeed = 0.0\n").contains("source.speed"));
+        assert!(e("[source]\nkind = \"v4l2\"\n").contains("v4l2"));
+        assert!(e("[service]\nwatchdog = 1\n").contains("watchdog"));
+        let c = Config::parse(p, "[mavlink]\nurl = \"udpin:0.0.0.0:14540\"\n").unwrap();
+        assert_eq!(c.mavlink.url, "udpin:0.0.0.0:14540");
     }
 }

@@ -18,6 +18,8 @@ pub mod geometry;
 pub mod gpu;
 pub mod imu;
 pub mod link;
+pub mod service;
 pub mod shared;
 pub mod sim;
+pub mod target;
 pub mod types;

@@ -44,6 +44,8 @@ enum Command {
     Track(cli::track::Args),
     /// Detect objects in images with a YOLOv5 ONNX model (CPU engine).
     Detect(cli::detect::Args),
+    /// The onboard service: replay/sensors -> front end -> estimator -> MAVLink to PX4 (+ follow).
+    Run(cli::run::Args),
     /// Time the detector's inference (median and p95 latency).
     DetectBench(cli::detect::BenchArgs),
     /// What the planner makes of an ONNX model: layers, output shapes, parameter count.
@@ -71,6 +73,7 @@ fn main() -> ExitCode {
                 Command::Simulate(a) => cli::simulate::run(&ctx, a),
                 Command::Track(a) => cli::track::run(&ctx, a),
                 Command::Detect(a) => cli::detect::run(&ctx, a),
+                Command::Run(a) => cli::run::run(&ctx, a),
                 Command::DetectBench(a) => cli::detect::bench(&ctx, a),
                 Command::ModelInfo(a) => cli::detect::info(&ctx, a),
             }

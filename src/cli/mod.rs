@@ -4,6 +4,7 @@ pub mod demo;
 pub mod detect;
 pub mod eval;
 pub mod info;
+pub mod run;
 pub mod simulate;
 pub mod track;
 

@@ -1,3 +1,38 @@
-//! The link to the flight controller. So far: the frame conventions MAVLink needs.
+//! The link to the flight controller: MAVLink 2 over UDP or a serial port (mavlink 0.21).
+//!
+//! - [`frames`]: ENU/FLU -> NED/FRD conversions PX4 needs;
+//! - [`messages`]: builders for every message we send (HEARTBEAT, ODOMETRY, TIMESYNC,
+//!   COMMAND_LONG, SET_POSITION_TARGET_LOCAL_NED), pure functions unit-tested field by field;
+//! - [`timesync`]: answering PX4's TIMESYNC and estimating the offset to its clock;
+//! - [`connection`]: [`Link`], the opened connection with our own header and a receive that
+//!   never fails on bad bytes;
+//! - [`follow`]: the follow controller and the OFFBOARD / arm request state machine.
+//!
+//! Our clock is [`clock::monotonic_ns`] (CLOCK_MONOTONIC): TIMESYNC's `tc1` and ODOMETRY's
+//! `time_usec` both use it, so PX4 can map our stamps onto its own clock.
 
+pub mod clock;
+pub mod connection;
+pub mod follow;
 pub mod frames;
+pub mod messages;
+pub mod timesync;
+
+pub use connection::{Link, LinkUrl};
+
+/// Why the link could not be opened or used.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error(
+        "`{0}` is not a MAVLink URL (expected udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD)"
+    )]
+    Url(String),
+    #[error("cannot open MAVLink link {url}: {err}")]
+    Open { url: String, err: std::io::Error },
+    #[error("cannot send {what} on {url}: {msg}")]
+    Send {
+        url: String,
+        what: &'static str,
+        msg: String,
+    },
+}

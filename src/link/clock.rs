@@ -1,0 +1,26 @@
+//! The one clock the link stamps with: `CLOCK_MONOTONIC` in nanoseconds.
+//!
+//! Monotonic (never steps with NTP), shared by every thread and process on the machine, so a
+//! TIMESYNC answer and an ODOMETRY stamp taken in different threads are comparable.
+
+/// Nanoseconds of `CLOCK_MONOTONIC` (since an arbitrary point, usually boot).
+pub fn monotonic_ns() -> i64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    debug_assert_eq!(rc, 0);
+    ts.tv_sec as i64 * 1_000_000_000 + ts.tv_nsec as i64
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn never_goes_back() {
+        let a = super::monotonic_ns();
+        let b = super::monotonic_ns();
+        assert!(a > 0 && b >= a);
+    }
+}

@@ -1,0 +1,127 @@
+//! TIMESYNC: the offset between our clock and the autopilot's.
+//!
+//! Protocol (MAVLink's, as PX4 implements it): a request has `tc1 = 0` and `ts1` = the sender's
+//! clock in ns; the answer echoes `ts1` and puts the responder's clock in `tc1`. From the answer
+//! to our own request sent at `ts1` and received at `now`: round trip `now - ts1`, offset
+//! `tc1 - (ts1 + now) / 2` (their clock minus ours, assuming a symmetric path).
+//!
+//! The estimate is a running average of the samples with the shortest round trips, so one slow
+//! packet does not move it: a sample whose round trip exceeds 2x the best recent one (and
+//! 10 ms) is ignored.
+
+/// What one TIMESYNC message is, from our side.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TimesyncKind {
+    /// A request from the peer: answer it.
+    Request { ts1: i64 },
+    /// An answer to one of our requests.
+    Response { tc1: i64, ts1: i64 },
+}
+
+/// Classifies a TIMESYNC by its fields.
+pub fn classify(tc1: i64, ts1: i64) -> TimesyncKind {
+    if tc1 == 0 {
+        TimesyncKind::Request { ts1 }
+    } else {
+        TimesyncKind::Response { tc1, ts1 }
+    }
+}
+
+/// Filtered offset to the autopilot's clock.
+#[derive(Debug, Clone, Default)]
+pub struct TimeSync {
+    /// Our requests still unanswered (their `ts1`), newest last; a few are kept.
+    pending: Vec<i64>,
+    offset_ns: Option<f64>,
+    best_rtt_ns: Option<i64>,
+    samples: u64,
+    rejected: u64,
+}
+
+/// Samples averaged (exponential weight 1/N) once there are that many.
+const WINDOW: f64 = 10.0;
+
+impl TimeSync {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Remembers a request we sent at `ts1` (our clock, ns).
+    pub fn sent(&mut self, ts1: i64) {
+        self.pending.push(ts1);
+        if self.pending.len() > 8 {
+            self.pending.remove(0);
+        }
+    }
+
+    /// Takes an answer `(tc1, ts1)` received at `now_ns`; returns the round trip (ns) when it
+    /// answers one of ours (answers to other nodes' requests are ignored).
+    pub fn response(&mut self, tc1: i64, ts1: i64, now_ns: i64) -> Option<i64> {
+        let k = self.pending.iter().position(|&t| t == ts1)?;
+        self.pending.remove(k);
+        let rtt = now_ns - ts1;
+        if rtt < 0 {
+            return None;
+        }
+        let best = self.best_rtt_ns.map_or(rtt, |b| b.min(rtt));
+        // The best round trip ages slowly so a network that got slower is accepted again.
+        self.best_rtt_ns = Some(best + (rtt - best) / 20);
+        if rtt > (2 * best).max(10_000_000) {
+            self.rejected += 1;
+            return Some(rtt);
+        }
+        let sample = tc1 as f64 - (ts1 as f64 + now_ns as f64) * 0.5;
+        self.samples += 1;
+        let w = 1.0 / (self.samples as f64).min(WINDOW);
+        self.offset_ns = Some(match self.offset_ns {
+            Some(o) => o + w * (sample - o),
+            None => sample,
+        });
+        Some(rtt)
+    }
+
+    /// Their clock minus ours, ns, once an answer came.
+    pub fn offset_ns(&self) -> Option<i64> {
+        self.offset_ns.map(|o| o.round() as i64)
+    }
+
+    /// Answers used and answers rejected for their round trip.
+    pub fn counts(&self) -> (u64, u64) {
+        (self.samples, self.rejected)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn requests_and_responses_are_told_apart() {
+        assert_eq!(classify(0, 5), TimesyncKind::Request { ts1: 5 });
+        assert_eq!(classify(7, 5), TimesyncKind::Response { tc1: 7, ts1: 5 });
+    }
+
+    #[test]
+    fn offset_from_symmetric_round_trips_ignoring_slow_ones() {
+        let offset = 123_456_789_000i64;
+        let mut ts = TimeSync::new();
+        assert_eq!(ts.response(1, 1, 2), None, "not ours");
+        for k in 0..20i64 {
+            let sent = 1_000_000_000 * k;
+            let rtt = if k == 7 { 80_000_000 } else { 2_000_000 };
+            ts.sent(sent);
+            let tc1 = if k == 7 {
+                sent + 1_000_000 + offset
+            } else {
+                sent + rtt / 2 + offset
+            };
+            assert_eq!(ts.response(tc1, sent, sent + rtt), Some(rtt));
+            // A slow answer with an asymmetric path would bias the offset by 30 ms.
+            if k == 7 {
+                assert_eq!(ts.counts().1, 1);
+            }
+        }
+        assert_eq!(ts.offset_ns(), Some(offset));
+        assert_eq!(ts.counts(), (19, 1));
+    }
+}

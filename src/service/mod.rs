@@ -1,0 +1,21 @@
+//! The onboard service behind `rpeod run`: the real-time pipeline and what running under
+//! systemd needs.
+//!
+//! - [`pipeline`]: the threads (ingest -> front end -> estimator -> MAVLink; detector on the
+//!   newest frame), their channels, the status line, the clean stop;
+//! - [`odometry`]: the estimator seam ([`Odometry`]) and [`GroundTruthOdometry`], the one
+//!   implementation today (ground-truth replay; not VIO);
+//! - [`queue`]: the drop-oldest frame queue;
+//! - [`stats`]: counters and latency percentiles for the status line;
+//! - [`notify`]: sd_notify (READY, WATCHDOG, STOPPING) over `$NOTIFY_SOCKET`;
+//! - [`signals`]: SIGTERM/SIGINT -> a stop flag.
+
+pub mod notify;
+pub mod odometry;
+pub mod pipeline;
+pub mod queue;
+pub mod signals;
+pub mod stats;
+
+pub use odometry::{GroundTruthOdometry, Odometry};
+pub use pipeline::{RunReport, ServiceError, run};

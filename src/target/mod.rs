@@ -1,0 +1,29 @@
+//! Target localisation: a detection box plus depth -> a 3-D point -> a tracked world position.
+//!
+//! - [`depth`]: the depth image aligned with cam0 (the simulator's `depth0` stream, 16-bit
+//!   millimetres of camera z) and the robust range of a box (median of the valid pixels in its
+//!   central region);
+//! - [`locate`]: box centre + range -> camera optical frame (through [`crate::geometry::Camera`])
+//!   -> world through `T_w_b * T_b_c`;
+//! - [`track`]: a constant-velocity Kalman filter in the world frame with gating and a lost
+//!   timeout.
+//!
+//! Frames: camera optical (x right, y down, z forward); world z-up (rpeod's world).
+
+pub mod depth;
+pub mod locate;
+pub mod track;
+
+pub use depth::{DepthStream, median_depth};
+pub use locate::{BoxPx, localise};
+pub use track::{TargetTrack, TrackParams};
+
+/// Why a target input could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum TargetError {
+    #[error("{}: {msg}", path.display())]
+    Depth {
+        path: std::path::PathBuf,
+        msg: String,
+    },
+}
