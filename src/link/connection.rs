@@ -133,11 +133,12 @@ impl Link {
         self.header
     }
 
-    /// Sends with our header. On `udpin` nothing goes out (Ok) until a peer has been heard.
-    pub fn send(&self, msg: &MavMessage) -> Result<(), LinkError> {
+    /// Sends with our header; `Ok(false)` when nothing went out because no peer is known yet
+    /// (`udpin` before the first datagram arrived).
+    pub fn send(&self, msg: &MavMessage) -> Result<bool, LinkError> {
         self.conn
             .send(&self.header, msg)
-            .map(|_| ())
+            .map(|n| n > 0)
             .map_err(|e| LinkError::Send {
                 url: self.url.clone(),
                 what: super::messages::name(msg),
@@ -229,7 +230,7 @@ mod tests {
             .unwrap();
         raw.send_to(&[0u8; 40], ("127.0.0.1", port)).unwrap();
         let client = Link::open(&format!("udpout:127.0.0.1:{port}"), 1, 1).unwrap();
-        client.send(&super::super::messages::heartbeat()).unwrap();
+        assert!(client.send(&super::super::messages::heartbeat()).unwrap());
         let mut c = LinkCounters::default();
         let mut got = None;
         for _ in 0..50 {

@@ -11,7 +11,7 @@ use mavlink::dialects::common::{
 };
 use nalgebra::{Isometry3, Matrix3, Vector3};
 
-use super::frames::{enu_to_ned, imu_state_to_ned, r_flu_frd};
+use super::frames::{imu_state_to_ned, r_flu_frd};
 use crate::estimator::EstimatorOutput;
 
 /// `POSITION_TARGET_TYPEMASK` for position + yaw: velocity, acceleration and yaw rate ignored
@@ -212,6 +212,7 @@ pub fn name(m: &MavMessage) -> &'static str {
 mod tests {
     use super::*;
     use crate::imu::{ImuBias, NavState};
+    use crate::link::frames::enu_to_ned;
     use nalgebra::{Quaternion, UnitQuaternion};
     use std::f64::consts::FRAC_PI_2;
 

@@ -724,7 +724,8 @@ fn link_rx(link: &Link, shared: &Shared, ack_tx: &Sender<(MavCmd, MavResult)>) {
             MavMessage::TIMESYNC(t) => match classify(t.tc1, t.ts1) {
                 TimesyncKind::Request { ts1 } => {
                     match link.send(&messages::timesync_reply(ts1, monotonic_ns(), from)) {
-                        Ok(()) => Counters::add(&c.timesync_answered, 1),
+                        Ok(true) => Counters::add(&c.timesync_answered, 1),
+                        Ok(false) => {}
                         Err(e) => tracing::warn!("{e}"),
                     }
                 }
@@ -773,9 +774,11 @@ fn link_tx(
         .then(|| FollowController::new(cfg.follow.clone()));
     let mut requester = OffboardRequester::new(&cfg.follow);
     let mut last_sp_at: Option<Instant> = None;
+    // True only when the message went out: on `udpin` nothing does before PX4 is heard, and
+    // the OFFBOARD wait must count setpoints PX4 could see.
     let send = |msg: &MavMessage| -> bool {
         match link.send(msg) {
-            Ok(()) => true,
+            Ok(sent) => sent,
             Err(e) => {
                 tracing::warn!("{e}");
                 false

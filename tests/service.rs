@@ -1,0 +1,322 @@
+//! `rpeod run` end to end against a real MAVLink peer: `tools/fake_autopilot.py` (pymavlink)
+//! plays PX4 over UDP while rpeod replays a simulated sequence with a walking target.
+//!
+//! Needs python3 with pymavlink (CI installs it into `target/ci-venv`; `RPEOD_PYTHON` names
+//! another interpreter) and the shared YOLOv5n model; skips with a reason otherwise, unless
+//! `RPEOD_REQUIRE_SHARED` is set.
+
+mod common;
+
+use std::io::Read as _;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use rpeod::sim::{SimOptions, simulate};
+
+const REPO: &str = env!("CARGO_MANIFEST_DIR");
+
+fn skip_or_panic(msg: &str) {
+    if std::env::var_os(common::REQUIRE_SHARED_ENV).is_some_and(|v| !v.is_empty() && v != "0") {
+        panic!("{msg}, and {} forbids skipping", common::REQUIRE_SHARED_ENV);
+    }
+    eprintln!("SKIPPED: {msg}");
+}
+
+/// A python with pymavlink: `RPEOD_PYTHON`, CI's venv, or the system's python3.
+fn python_with_pymavlink() -> Option<PathBuf> {
+    let candidates: Vec<PathBuf> = std::env::var_os("RPEOD_PYTHON")
+        .map(PathBuf::from)
+        .into_iter()
+        .chain([
+            Path::new(REPO).join("target/ci-venv/bin/python"),
+            Path::new(REPO).join("target/bench-venv/bin/python"),
+            PathBuf::from("python3"),
+        ])
+        .collect();
+    candidates.into_iter().find(|py| {
+        Command::new(py)
+            .args(["-c", "import pymavlink"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    })
+}
+
+fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn f(j: &serde_json::Value, k: &str) -> f64 {
+    j[k].as_f64()
+        .unwrap_or_else(|| panic!("`{k}` missing in {j}"))
+}
+
+/// The whole service, once: odometry, heartbeat, timesync, follow setpoints, OFFBOARD/arm
+/// requests, a forced reset, malformed input, and SIGTERM.
+#[test]
+fn service_against_a_fake_autopilot() {
+    let Some(python) = python_with_pymavlink() else {
+        skip_or_panic("no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
+        return;
+    };
+    let Some(model) = common::shared("models/yolov5n/yolov5n.onnx") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    let t = Instant::now();
+    simulate(
+        &seq,
+        &SimOptions {
+            seconds: 14.0,
+            target: true,
+            depth: true,
+            rate_cam_hz: 10.0,
+            photos: common::shared("data/images"),
+            ..SimOptions::default()
+        },
+        &|_, _| {},
+    )
+    .unwrap();
+    eprintln!("simulated in {:.1} s", t.elapsed().as_secs_f64());
+
+    let (standoff, height) = (2.5, 1.0);
+    let cfg = dir.path().join("config.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[follow]\nstandoff_m = {standoff}\nheight_m = {height}\nrequest_offboard = true\nrequest_arm = true\n\
+             [service]\nstatus_interval_s = 2.0\n"
+        ),
+    )
+    .unwrap();
+    let port = free_udp_port();
+    let log = std::fs::File::create(dir.path().join("rpeod.log")).unwrap();
+    let mut rpeod = Command::new(env!("CARGO_BIN_EXE_rpeod"))
+        .args(["--config", cfg.to_str().unwrap(), "run"])
+        .args(["--source", &format!("euroc:{}", seq.display())])
+        .args([
+            "--speed",
+            "1",
+            "--mavlink",
+            &format!("udpin:127.0.0.1:{port}"),
+        ])
+        .args(["--follow", "--model", model.to_str().unwrap()])
+        .env_remove("RUST_LOG")
+        .env_remove("NOTIFY_SOCKET")
+        .stdout(Stdio::piped())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let pid = rpeod.id() as libc::pid_t;
+    let fake = Command::new(&python)
+        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
+        .args(["--port", &port.to_string(), "--duration", "10"])
+        .args(["--sequence", seq.to_str().unwrap()])
+        .args([
+            "--standoff",
+            &standoff.to_string(),
+            "--height",
+            &height.to_string(),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // A forced estimator reset half way through.
+    std::thread::sleep(Duration::from_secs(5));
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(pid, libc::SIGUSR1) };
+    let fake = fake.wait_with_output().unwrap();
+    let stderr_log = || std::fs::read_to_string(dir.path().join("rpeod.log")).unwrap_or_default();
+    assert!(
+        fake.status.success(),
+        "fake autopilot failed:\n{}\nrpeod log:\n{}",
+        common::stderr(&fake),
+        stderr_log()
+    );
+    assert!(
+        rpeod.try_wait().unwrap().is_none(),
+        "rpeod exited early:\n{}",
+        stderr_log()
+    );
+    // SIGTERM: exit 0 within 1 s.
+    let t = Instant::now();
+    // SAFETY: signalling our own child, still running.
+    unsafe { libc::kill(pid, libc::SIGTERM) };
+    let status = loop {
+        if let Some(s) = rpeod.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(3),
+            "rpeod ignores SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let stop_s = t.elapsed().as_secs_f64();
+    let mut out = String::new();
+    rpeod
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    let log = stderr_log();
+    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
+    assert!(!log.contains("panicked"), "{log}");
+    assert!(stop_s < 1.0, "stopped in {stop_s:.2} s");
+
+    let j: serde_json::Value = serde_json::from_str(common::stdout(&fake).trim()).unwrap();
+    let r: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| {
+        panic!("rpeod's report is not JSON ({e}): {out}\n{log}");
+    });
+    println!("fake autopilot: {j}");
+    println!("rpeod report: {r}");
+    for l in log.lines().filter(|l| l.contains("status:")) {
+        println!("{l}");
+    }
+    // Identity and HEARTBEAT.
+    assert_eq!(
+        j["header_ok"], true,
+        "every message from (1, 197): {}",
+        j["sysid_compid"]
+    );
+    let hb = j["heartbeats"].as_array().unwrap();
+    assert!(
+        (8..=12).contains(&hb.len()),
+        "{} heartbeats in 10 s",
+        hb.len()
+    );
+    assert!((f(&j, "heartbeat_hz") - 1.0).abs() < 0.1);
+    assert!(hb.iter().all(|h| h["type"] == 18 && h["autopilot"] == 8));
+    // ODOMETRY: rate, quaternions, frames, estimator, ground truth in NED/FRD.
+    assert!(
+        f(&j, "odometry_hz") >= 30.0,
+        "ODOMETRY at {} Hz",
+        j["odometry_hz"]
+    );
+    assert!(f(&j, "quat_norm_err_max") < 1e-6);
+    assert_eq!(j["bad_frames"], 0);
+    assert_eq!(j["bad_estimator_type"], 0);
+    assert!(f(&j, "pos_err_samples") > 250.0);
+    assert!(
+        f(&j, "pos_err_max") < 0.01,
+        "position error {} m",
+        j["pos_err_max"]
+    );
+    assert!(
+        f(&j, "att_err_max_deg") < 0.5,
+        "attitude error {} deg",
+        j["att_err_max_deg"]
+    );
+    assert!(
+        f(&j, "gt_progress") > 200.0,
+        "ODOMETRY must move along the trajectory"
+    );
+    assert_eq!(j["quality_min"], 100);
+    // The SIGUSR1 reset: reset_counter went 0 -> 1.
+    assert_eq!(j["reset_counter_values"], serde_json::json!([0, 1]));
+    // TIMESYNC both ways: our requests answered on CLOCK_MONOTONIC; rpeod measured our 5 s offset.
+    assert!(f(&j, "timesync_replies") >= 0.8 * f(&j, "timesync_requests_sent"));
+    assert_eq!(j["timesync_bad_replies"], 0);
+    assert!(f(&j, "timesync_requests_from_rpeod") >= 5.0);
+    let offset = f(&r, "timesync_offset_ns");
+    assert!((offset - 5e9).abs() < 5e6, "offset {offset} ns");
+    // Malformed bytes (garbage, a truncated frame, a bad checksum) were sent three times and
+    // rpeod kept answering and streaming after the last of them.
+    assert_eq!(j["garbage_sent"], 3);
+    assert!(f(&j, "replies_after_garbage") >= 1.0);
+    assert!(f(&j, "odometry_after_garbage") >= 30.0);
+    // Follow: position + yaw setpoints at >= 10 Hz in LOCAL_NED, at the standoff from the
+    // target's ground truth while it is tracked.
+    assert!(
+        f(&j, "setpoint_hz") >= 10.0,
+        "setpoints at {} Hz",
+        j["setpoint_hz"]
+    );
+    assert_eq!(j["setpoint_bad"], 0);
+    assert!(
+        f(&j, "setpoint_following") >= 20.0,
+        "only {} setpoints at the standoff (detections {}, target updates {})",
+        j["setpoint_following"],
+        r["detections"],
+        r["target_updates"]
+    );
+    assert!(f(&j, "setpoint_yaw_err_max_deg") < 15.0);
+    // OFFBOARD then ARM, after >= 1 s of setpoints, each acknowledged.
+    let cmds = j["commands"].as_array().unwrap();
+    let first_sp = f(&j, "first_setpoint_t");
+    let mode = cmds
+        .iter()
+        .find(|c| c["command"] == 176)
+        .expect("DO_SET_MODE");
+    assert_eq!(
+        (mode["param1"].as_f64(), mode["param2"].as_f64()),
+        (Some(1.0), Some(6.0))
+    );
+    assert!(
+        f(mode, "t") - first_sp >= 0.9,
+        "OFFBOARD asked {} s after the stream began",
+        f(mode, "t") - first_sp
+    );
+    let arm = cmds.iter().find(|c| c["command"] == 400).expect("ARM");
+    assert_eq!(arm["param1"].as_f64(), Some(1.0));
+    assert!(f(arm, "t") >= f(mode, "t"));
+    assert_eq!(cmds.len(), 2, "each command once (acknowledged): {cmds:?}");
+    // rpeod's own view.
+    assert!(f(&r, "frames_in") >= 80.0);
+    assert_eq!(r["estimator"], "ground-truth replay (not VIO)");
+}
+
+/// `--follow` without a model fails at start, naming the fix.
+#[test]
+fn follow_without_a_model_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = common::rpeod(&[
+        "run",
+        "--source",
+        &format!("euroc:{}", dir.path().display()),
+        "--mavlink",
+        "udpin:127.0.0.1:0",
+        "--follow",
+    ]);
+    common::assert_clean_failure(&o, &["--model"]);
+}
+
+/// `--duration` stops cleanly with a report, without any link.
+#[test]
+fn duration_stops_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    simulate(
+        dir.path(),
+        &SimOptions {
+            seconds: 3.0,
+            rate_cam_hz: 5.0,
+            photos: None,
+            ..SimOptions::default()
+        },
+        &|_, _| {},
+    )
+    .unwrap();
+    let t = Instant::now();
+    let o = common::rpeod(&[
+        "-q",
+        "run",
+        "--source",
+        &format!("euroc:{}", dir.path().display()),
+        "--duration",
+        "1.5",
+    ]);
+    let r = common::json(&o);
+    assert_eq!(r["stop_reason"], "duration");
+    assert!(t.elapsed() < Duration::from_secs(10));
+    assert!(f(&r, "imu_in") > 150.0 && f(&r, "estimates") > 150.0, "{r}");
+    assert!(f(&r, "stop_s") < 1.0);
+}

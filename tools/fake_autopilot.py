@@ -1,0 +1,257 @@
+"""A scripted PX4 stand-in for rpeod's service test: a real MAVLink 2 peer (pymavlink).
+
+It talks to `rpeod run --mavlink udpin:127.0.0.1:PORT` from `udpout`, as PX4 (system 1,
+component 1):
+- sends HEARTBEATs (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4) at 1 Hz and TIMESYNC requests at 2 Hz
+  on a clock `--clock-offset-s` ahead of CLOCK_MONOTONIC (so rpeod's offset estimate is checkable);
+- answers rpeod's TIMESYNC requests and acknowledges its COMMAND_LONGs (ACCEPTED);
+- sends malformed bytes a few times (garbage, a truncated frame, a frame with a bad checksum);
+- records everything rpeod sends for `--duration` seconds and prints one JSON object of
+  measurements; the Rust test (tests/service.rs) holds the pass/fail thresholds.
+
+ODOMETRY positions are compared with the sequence's ground truth converted to NED/FRD by the
+nearest ground-truth sample (rpeod stamps ODOMETRY with its own clock, not the dataset's).
+"""
+import argparse
+import bisect
+import json
+import math
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import bench_env  # noqa: E402
+
+bench_env.ensure(["pymavlink==2.4.49"], ["pymavlink"])
+
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mav  # noqa: E402
+
+
+def qmul(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return (
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    )
+
+
+def mat_to_q(m):
+    tr = m[0][0] + m[1][1] + m[2][2]
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        return (0.25 * s, (m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s)
+    if m[0][0] > m[1][1] and m[0][0] > m[2][2]:
+        s = math.sqrt(1.0 + m[0][0] - m[1][1] - m[2][2]) * 2
+        return ((m[2][1] - m[1][2]) / s, 0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s)
+    if m[1][1] > m[2][2]:
+        s = math.sqrt(1.0 + m[1][1] - m[0][0] - m[2][2]) * 2
+        return ((m[0][2] - m[2][0]) / s, (m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s)
+    s = math.sqrt(1.0 + m[2][2] - m[0][0] - m[1][1]) * 2
+    return ((m[1][0] - m[0][1]) / s, (m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s)
+
+
+def q_angle(a, b):
+    d = abs(sum(x * y for x, y in zip(a, b)))
+    return 2 * math.acos(min(1.0, d))
+
+
+# R_ned_enu * R_enu_imu * R_imu_flu * R_flu_frd, with the default (EuRoC) mounting.
+Q_NED_ENU = mat_to_q([[0, 1, 0], [1, 0, 0], [0, 0, -1]])
+Q_FLU_IMU = mat_to_q([[0, 0, 1], [0, -1, 0], [1, 0, 0]])
+Q_IMU_FLU = (Q_FLU_IMU[0], -Q_FLU_IMU[1], -Q_FLU_IMU[2], -Q_FLU_IMU[3])
+Q_FLU_FRD = mat_to_q([[1, 0, 0], [0, -1, 0], [0, 0, -1]])
+
+
+def read_csv(path):
+    rows = []
+    with open(path) as f:
+        for line in f:
+            if line.startswith("#") or not line.strip():
+                continue
+            rows.append([float(x) for x in line.split(",")])
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--port", type=int, required=True)
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--sequence", required=True, help="the ASL folder rpeod replays")
+    ap.add_argument("--clock-offset-s", type=float, default=5.0)
+    ap.add_argument("--standoff", type=float, default=2.5)
+    ap.add_argument("--height", type=float, default=1.0)
+    a = ap.parse_args()
+
+    gt = read_csv(os.path.join(a.sequence, "mav0/state_groundtruth_estimate0/data.csv"))
+    gt_ned = [(r[2], r[1], -r[3]) for r in gt]
+    gt_q = [qmul(qmul(qmul(Q_NED_ENU, (r[4], r[5], r[6], r[7])), Q_IMU_FLU), Q_FLU_FRD) for r in gt]
+    tpath = os.path.join(a.sequence, "mav0/target0/data.csv")
+    target = read_csv(tpath) if os.path.exists(tpath) else []
+    target_t = [r[0] for r in target]
+
+    def nearest_gt(p, hint):
+        # Local search around the previous match (the trajectory is sampled at 200 Hz).
+        best, best_d = None, float("inf")
+        lo = 0 if hint is None else max(0, hint - 400)
+        hi = len(gt_ned) if hint is None else min(len(gt_ned), hint + 400)
+        for i in range(lo, hi):
+            g = gt_ned[i]
+            d = (g[0] - p[0]) ** 2 + (g[1] - p[1]) ** 2 + (g[2] - p[2]) ** 2
+            if d < best_d:
+                best, best_d = i, d
+        return best, math.sqrt(best_d)
+
+    conn = mavutil.mavlink_connection(
+        f"udpout:127.0.0.1:{a.port}", source_system=1, source_component=1, dialect="common"
+    )
+    off_ns = int(a.clock_offset_s * 1e9)
+
+    def our_clock():
+        return time.monotonic_ns() + off_ns
+
+    res = {
+        "heartbeats": [], "odometry": 0, "odometry_times": [], "quat_norm_err_max": 0.0,
+        "bad_frames": 0, "bad_estimator_type": 0, "pos_err_max": 0.0, "att_err_max_deg": 0.0,
+        "pos_err_samples": 0, "gt_progress": 0, "reset_counters": [], "quality": [],
+        "timesync_requests_sent": 0, "timesync_replies": 0, "timesync_bad_replies": 0,
+        "timesync_requests_from_rpeod": 0, "setpoints": 0, "setpoint_times": [],
+        "setpoint_bad": 0, "setpoint_following": 0, "setpoint_dist_err": [], "setpoint_holds": 0,
+        "setpoint_yaw_err_max_deg": 0.0, "commands": [], "garbage_sent": 0,
+        "sysid_compid": [], "header_ok": True, "replies_after_garbage": 0,
+        "odometry_after_garbage": 0,
+    }
+    pending_ts = {}
+    start = time.monotonic()
+    next_hb = start
+    next_ts = start + 0.25
+    garbage_at = [start + 2.0, start + 5.0, start + 8.0]
+    last_garbage = start + 8.0
+    hint = None
+    last_gt_t = None
+    prev_sp = None
+    while time.monotonic() - start < a.duration:
+        now = time.monotonic()
+        if now >= next_hb:
+            conn.mav.heartbeat_send(
+                mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
+                mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, mav.MAV_STATE_STANDBY,
+            )
+            next_hb += 1.0
+        if now >= next_ts:
+            ts1 = our_clock()
+            pending_ts[ts1] = time.monotonic_ns()
+            conn.mav.timesync_send(0, ts1)
+            res["timesync_requests_sent"] += 1
+            next_ts += 0.5
+        if garbage_at and now >= garbage_at[0]:
+            garbage_at.pop(0)
+            # Random bytes, a truncated MAVLink 2 frame, and a heartbeat with a broken CRC.
+            conn.write(bytes(range(7, 200, 3)))
+            conn.write(b"\xfd\x09\x00\x00\x05\x01\x01\x00\x00")
+            hb = conn.mav.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, 0)
+            buf = bytearray(hb.pack(conn.mav))
+            buf[-1] ^= 0xFF
+            conn.write(bytes(buf))
+            res["garbage_sent"] += 1
+        m = conn.recv_match(blocking=True, timeout=0.01)
+        if m is None:
+            continue
+        t_rx = time.monotonic() - start
+        typ = m.get_type()
+        if typ == "BAD_DATA":
+            continue
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if src not in res["sysid_compid"]:
+            res["sysid_compid"].append(src)
+        if src != (1, 197):
+            res["header_ok"] = False
+        if typ == "HEARTBEAT":
+            res["heartbeats"].append({"t": t_rx, "type": m.type, "autopilot": m.autopilot})
+        elif typ == "ODOMETRY":
+            res["odometry"] += 1
+            if time.monotonic() > last_garbage:
+                res["odometry_after_garbage"] += 1
+            res["odometry_times"].append(t_rx)
+            n = math.sqrt(sum(x * x for x in m.q))
+            res["quat_norm_err_max"] = max(res["quat_norm_err_max"], abs(n - 1.0))
+            if m.frame_id != mav.MAV_FRAME_LOCAL_FRD or m.child_frame_id != mav.MAV_FRAME_BODY_FRD:
+                res["bad_frames"] += 1
+            if m.estimator_type != mav.MAV_ESTIMATOR_TYPE_VIO:
+                res["bad_estimator_type"] += 1
+            res["reset_counters"].append(m.reset_counter)
+            res["quality"].append(m.quality)
+            i, d = nearest_gt((m.x, m.y, m.z), hint)
+            if i is not None:
+                hint = i
+                res["pos_err_max"] = max(res["pos_err_max"], d)
+                res["att_err_max_deg"] = max(
+                    res["att_err_max_deg"], math.degrees(q_angle(tuple(m.q), gt_q[i]))
+                )
+                res["pos_err_samples"] += 1
+                if last_gt_t is not None and gt[i][0] > last_gt_t:
+                    res["gt_progress"] += 1
+                last_gt_t = gt[i][0]
+        elif typ == "TIMESYNC":
+            if m.tc1 == 0:
+                res["timesync_requests_from_rpeod"] += 1
+                conn.mav.timesync_send(our_clock(), m.ts1)
+            elif m.ts1 in pending_ts:
+                sent = pending_ts.pop(m.ts1)
+                got = time.monotonic_ns()
+                # rpeod's clock is CLOCK_MONOTONIC: its tc1 lies between our send and receipt.
+                if sent - 1_000_000 <= m.tc1 <= got + 1_000_000:
+                    res["timesync_replies"] += 1
+                    if time.monotonic() > last_garbage:
+                        res["replies_after_garbage"] += 1
+                else:
+                    res["timesync_bad_replies"] += 1
+        elif typ == "SET_POSITION_TARGET_LOCAL_NED":
+            res["setpoints"] += 1
+            res["setpoint_times"].append(t_rx)
+            if (m.type_mask != 2552 or m.coordinate_frame != mav.MAV_FRAME_LOCAL_NED
+                    or (m.target_system, m.target_component) != (1, 1)):
+                res["setpoint_bad"] += 1
+            sp = (m.x, m.y, m.z)
+            if prev_sp == sp:
+                res["setpoint_holds"] += 1
+            prev_sp = sp
+            if target and last_gt_t is not None:
+                k = min(bisect.bisect_left(target_t, last_gt_t), len(target) - 1)
+                tn, te, td = target[k][2], target[k][1], -target[k][3]
+                horiz = math.hypot(m.x - tn, m.y - te)
+                dz = -(m.z - td)
+                err = abs(horiz - a.standoff) + abs(dz - a.height)
+                res["setpoint_dist_err"].append(round(err, 3))
+                if abs(horiz - a.standoff) < 0.5 and abs(dz - a.height) < 0.4:
+                    res["setpoint_following"] += 1
+                    want = math.atan2(te - m.y, tn - m.x)
+                    e = abs((m.yaw - want + math.pi) % (2 * math.pi) - math.pi)
+                    res["setpoint_yaw_err_max_deg"] = max(res["setpoint_yaw_err_max_deg"], math.degrees(e))
+        elif typ == "COMMAND_LONG":
+            res["commands"].append({"t": t_rx, "command": m.command, "param1": m.param1,
+                                    "param2": m.param2, "target": [m.target_system, m.target_component]})
+            conn.mav.command_ack_send(m.command, mav.MAV_RESULT_ACCEPTED, 0, 0, src[0], src[1])
+    res["odometry_hz"] = len(res["odometry_times"]) / max(1e-9, res["odometry_times"][-1] - res["odometry_times"][0]) if len(res["odometry_times"]) > 1 else 0.0
+    st = res["setpoint_times"]
+    res["setpoint_hz"] = (len(st) - 1) / max(1e-9, st[-1] - st[0]) if len(st) > 1 else 0.0
+    hb = res["heartbeats"]
+    res["heartbeat_hz"] = (len(hb) - 1) / max(1e-9, hb[-1]["t"] - hb[0]["t"]) if len(hb) > 1 else 0.0
+    res["first_setpoint_t"] = st[0] if st else None
+    del res["odometry_times"]
+    del res["setpoint_times"]
+    res["reset_counter_values"] = sorted(set(res.pop("reset_counters")))
+    q = res.pop("quality")
+    res["quality_min"] = min(q) if q else None
+    e = sorted(res.pop("setpoint_dist_err"))
+    res["setpoint_err_median"] = e[len(e) // 2] if e else None
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
