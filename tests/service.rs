@@ -320,3 +320,83 @@ fn duration_stops_cleanly() {
     assert!(f(&r, "imu_in") > 150.0 && f(&r, "estimates") > 150.0, "{r}");
     assert!(f(&r, "stop_s") < 1.0);
 }
+
+/// An estimator far slower than the camera: records what it was fed, in order.
+struct SlowOdometry {
+    log: std::sync::Arc<std::sync::Mutex<Vec<(bool, i64)>>>,
+}
+
+impl rpeod::service::Odometry for SlowOdometry {
+    fn imu(&mut self, s: &rpeod::types::ImuSample) -> Option<rpeod::estimator::EstimatorOutput> {
+        self.log.lock().unwrap().push((false, s.t_ns));
+        None
+    }
+
+    fn frame(
+        &mut self,
+        f: &rpeod::frontend::FrameFeatures,
+    ) -> Option<rpeod::estimator::EstimatorOutput> {
+        self.log.lock().unwrap().push((true, f.t_ns));
+        std::thread::sleep(Duration::from_millis(250));
+        None
+    }
+
+    fn name(&self) -> &'static str {
+        "slow test estimator"
+    }
+}
+
+/// Back-pressure: a slow estimator never slows ingest, frames are dropped oldest-first and
+/// counted, IMU is never dropped, and every frame reaches the estimator after all IMU up to its
+/// time.
+#[test]
+fn a_slow_estimator_drops_frames_never_imu_and_never_blocks_ingest() {
+    let dir = tempfile::tempdir().unwrap();
+    simulate(
+        dir.path(),
+        &SimOptions {
+            seconds: 3.0,
+            rate_cam_hz: 20.0,
+            photos: None,
+            ..SimOptions::default()
+        },
+        &|_, _| {},
+    )
+    .unwrap();
+    let mut cfg = rpeod::config::Config::default();
+    cfg.source.path = dir.path().to_path_buf();
+    cfg.source.speed = 2.0;
+    cfg.source.frame_queue = 2;
+    let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let l = log.clone();
+    let r = rpeod::service::run_with(
+        &cfg,
+        std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false)),
+        move |_| Ok(Box::new(SlowOdometry { log: l })),
+    )
+    .unwrap();
+    println!("{r:?}");
+    assert_eq!(r.stop_reason, "end of source");
+    let ingest_s = r.ingest_s.expect("ingest reached the end");
+    assert!(ingest_s < 3.0 / 2.0 + 0.5, "ingest took {ingest_s:.2} s");
+    assert_eq!(r.frames_in, 61);
+    assert_eq!(r.imu_in, 601);
+    assert!(r.frames_dropped > 20, "dropped {}", r.frames_dropped);
+    let log = log.lock().unwrap();
+    let imu: Vec<i64> = log.iter().filter(|e| !e.0).map(|e| e.1).collect();
+    let frames: Vec<i64> = log.iter().filter(|e| e.0).map(|e| e.1).collect();
+    assert_eq!(imu.len(), 601, "every IMU sample reached the estimator");
+    assert!(imu.windows(2).all(|w| w[0] < w[1]));
+    assert_eq!(frames.len() as u64 + r.frames_dropped, 61);
+    assert!(frames.windows(2).all(|w| w[0] < w[1]));
+    // Time order across the two streams: no IMU sample after a frame is older than it, and
+    // every IMU sample up to a frame's time came before the frame.
+    let mut newest_frame = i64::MIN;
+    for &(is_frame, t) in log.iter() {
+        if is_frame {
+            newest_frame = t;
+        } else {
+            assert!(t > newest_frame, "IMU {t} after frame {newest_frame}");
+        }
+    }
+}

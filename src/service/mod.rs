@@ -18,4 +18,4 @@ pub mod signals;
 pub mod stats;
 
 pub use odometry::{GroundTruthOdometry, Odometry};
-pub use pipeline::{RunReport, ServiceError, run};
+pub use pipeline::{RunReport, ServiceError, ground_truth_odometry, run, run_with};

@@ -85,6 +85,8 @@ pub struct RunReport {
     pub elapsed_s: f64,
     /// From the stop request to every thread joined, s.
     pub stop_s: f64,
+    /// How long ingest took to deliver the whole source (None when stopped before its end), s.
+    pub ingest_s: Option<f64>,
     pub imu_in: u64,
     pub frames_in: u64,
     pub frames_dropped: u64,
@@ -145,6 +147,7 @@ struct Shared {
     timesync: Mutex<TimeSync>,
     /// The autopilot's (system, component), once its HEARTBEAT was heard.
     autopilot: Mutex<Option<(u8, u8)>>,
+    ingest_s: Mutex<Option<f64>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -203,10 +206,31 @@ fn spawn<F: FnOnce() + Send + 'static>(
         .map_err(|e| ServiceError::Spawn(name, e))
 }
 
-/// Runs the service with `cfg` until SIGTERM/SIGINT, `stop`, `[service] duration_s` or the end
-/// of the source. Start-up problems are errors; READY=1 goes to systemd once everything is
-/// open.
+/// The estimator `rpeod run` uses today: [`GroundTruthOdometry`] over the sequence's ground
+/// truth (an error naming the folder when it has none).
+pub fn ground_truth_odometry(seq: &EurocSequence) -> Result<Box<dyn Odometry>, ServiceError> {
+    let gt = seq
+        .groundtruth
+        .clone()
+        .ok_or_else(|| ServiceError::NoGroundTruth(seq.root.clone()))?;
+    let o = GroundTruthOdometry::new(gt)
+        .ok_or_else(|| ServiceError::NoGroundTruth(seq.root.clone()))?;
+    Ok(Box::new(o))
+}
+
+/// Runs the service with `cfg` and [`ground_truth_odometry`] until SIGTERM/SIGINT, `stop`,
+/// `[service] duration_s` or the end of the source. Start-up problems are errors; READY=1 goes
+/// to systemd once everything is open.
 pub fn run(cfg: &Config, stop: Arc<AtomicBool>) -> Result<RunReport, ServiceError> {
+    run_with(cfg, stop, ground_truth_odometry)
+}
+
+/// [`run`] with another estimator, made from the opened sequence (its calibration, IMU noise).
+pub fn run_with(
+    cfg: &Config,
+    stop: Arc<AtomicBool>,
+    make_odometry: impl FnOnce(&EurocSequence) -> Result<Box<dyn Odometry>, ServiceError>,
+) -> Result<RunReport, ServiceError> {
     let start = Instant::now();
     if cfg.follow.enabled && cfg.target.model.as_os_str().is_empty() {
         return Err(ServiceError::FollowWithoutModel);
@@ -234,17 +258,9 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>) -> Result<RunReport, ServiceErro
         .as_ref()
         .filter(|_| stereo)
         .map(|c| c.calib.clone());
-    let gt = seq
-        .groundtruth
-        .clone()
-        .ok_or_else(|| ServiceError::NoGroundTruth(root.clone()))?;
-    let odometry: Box<dyn Odometry> = Box::new(
-        GroundTruthOdometry::new(gt).ok_or_else(|| ServiceError::NoGroundTruth(root.clone()))?,
-    );
+    let odometry = make_odometry(&seq)?;
     let estimator_name = odometry.name();
-    tracing::warn!(
-        "estimator: {estimator_name}; ODOMETRY is the sequence's ground truth, not an estimate"
-    );
+    tracing::warn!("estimator: {estimator_name}");
     let detector = if cfg.target.model.as_os_str().is_empty() {
         None
     } else {
@@ -296,6 +312,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>) -> Result<RunReport, ServiceErro
         target: Mutex::new(TargetTrack::new(TrackParams::from_config(&cfg.target))),
         timesync: Mutex::new(TimeSync::new()),
         autopilot: Mutex::new(None),
+        ingest_s: Mutex::new(None),
     });
 
     let (frame_tx, frame_rx) = drop_oldest::<Arc<Stamped<Frame>>>(cfg.source.frame_queue);
@@ -321,8 +338,11 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>) -> Result<RunReport, ServiceErro
                     load_images: true,
                 },
             );
+            let t0 = Instant::now();
+            let mut complete = true;
             for ev in player {
                 if shared.stopped() {
+                    complete = false;
                     break;
                 }
                 match ev {
@@ -335,6 +355,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>) -> Result<RunReport, ServiceErro
                             );
                         }
                         if !send_or_stop(&imu_tx, Stamped::now(s), &shared) {
+                            complete = false;
                             break;
                         }
                     }
@@ -349,7 +370,10 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>) -> Result<RunReport, ServiceErro
                     Err(e) => tracing::warn!("skipped a frame: {e}"),
                 }
             }
-            tracing::debug!("ingest finished");
+            if complete {
+                *lock(&shared.ingest_s) = Some(t0.elapsed().as_secs_f64());
+                tracing::info!("the source ended after {:.2} s", t0.elapsed().as_secs_f64());
+            }
         })?);
     }
 
@@ -644,6 +668,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>) -> Result<RunReport, ServiceErro
         stop_reason,
         elapsed_s: elapsed,
         stop_s,
+        ingest_s: *lock(&shared.ingest_s),
         imu_in: Counters::get(&c.imu_in),
         frames_in: Counters::get(&c.frames_in),
         frames_dropped: frames_dropped.load(Ordering::Relaxed),
