@@ -4,6 +4,8 @@
 //! TIMESYNC answer and an ODOMETRY stamp taken in different threads are comparable.
 
 /// Nanoseconds of `CLOCK_MONOTONIC` (since an arbitrary point, usually boot).
+// `time_t` and `c_long` are i64 here but narrower on 32-bit targets: the casts stay.
+#[allow(clippy::unnecessary_cast)]
 pub fn monotonic_ns() -> i64 {
     let mut ts = libc::timespec {
         tv_sec: 0,

@@ -161,7 +161,7 @@ impl TargetTrack {
         }
         let dt = dt_s(self.t_ns, t_ns).max(0.0);
         let p = self.x.fixed_rows::<3>(0) + self.x.fixed_rows::<3>(3) * dt;
-        Some((p.into(), self.x.fixed_rows::<3>(3).into()))
+        Some((p, self.x.fixed_rows::<3>(3).into()))
     }
 
     /// Position standard deviations (m) at the filter's time.
