@@ -16,6 +16,13 @@ use rpeod::sim::{SimOptions, simulate};
 
 const REPO: &str = env!("CARGO_MANIFEST_DIR");
 
+/// The timing-sensitive tests run one at a time (2-core CI machines).
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn skip_or_panic(msg: &str) {
     if std::env::var_os(common::REQUIRE_SHARED_ENV).is_some_and(|v| !v.is_empty() && v != "0") {
         panic!("{msg}, and {} forbids skipping", common::REQUIRE_SHARED_ENV);
@@ -61,6 +68,7 @@ fn f(j: &serde_json::Value, k: &str) -> f64 {
 /// requests, a forced reset, malformed input, and SIGTERM.
 #[test]
 fn service_against_a_fake_autopilot() {
+    let _serial = serial();
     let Some(python) = python_with_pymavlink() else {
         skip_or_panic("no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
         return;
@@ -250,6 +258,11 @@ fn service_against_a_fake_autopilot() {
         r["target_updates"]
     );
     assert!(f(&j, "setpoint_yaw_err_max_deg") < 15.0);
+    // The target walks out of view in this flight: the setpoint then holds still.
+    assert!(
+        f(&j, "holds_after_following") >= 10.0,
+        "a lost target should produce a hold"
+    );
     // OFFBOARD then ARM, after >= 1 s of setpoints, each acknowledged.
     let cmds = j["commands"].as_array().unwrap();
     let first_sp = f(&j, "first_setpoint_t");
@@ -293,6 +306,7 @@ fn follow_without_a_model_is_refused() {
 /// `--duration` stops cleanly with a report, without any link.
 #[test]
 fn duration_stops_cleanly() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     simulate(
         dir.path(),
@@ -351,6 +365,7 @@ impl rpeod::service::Odometry for SlowOdometry {
 /// time.
 #[test]
 fn a_slow_estimator_drops_frames_never_imu_and_never_blocks_ingest() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     simulate(
         dir.path(),

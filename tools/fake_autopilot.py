@@ -121,7 +121,7 @@ def main():
         "pos_err_samples": 0, "gt_progress": 0, "reset_counters": [], "quality": [],
         "timesync_requests_sent": 0, "timesync_replies": 0, "timesync_bad_replies": 0,
         "timesync_requests_from_rpeod": 0, "setpoints": 0, "setpoint_times": [],
-        "setpoint_bad": 0, "setpoint_following": 0, "setpoint_dist_err": [], "setpoint_holds": 0,
+        "setpoint_bad": 0, "setpoint_following": 0, "setpoint_dist_err": [], "setpoint_holds": 0, "holds_after_following": 0,
         "setpoint_yaw_err_max_deg": 0.0, "commands": [], "garbage_sent": 0,
         "sysid_compid": [], "header_ok": True, "replies_after_garbage": 0,
         "odometry_after_garbage": 0,
@@ -220,6 +220,9 @@ def main():
             sp = (m.x, m.y, m.z)
             if prev_sp == sp:
                 res["setpoint_holds"] += 1
+                if res["setpoint_following"] > 0:
+                    # Holding after having followed: the target was lost.
+                    res["holds_after_following"] += 1
             prev_sp = sp
             if target and last_gt_t is not None:
                 k = min(bisect.bisect_left(target_t, last_gt_t), len(target) - 1)

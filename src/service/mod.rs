@@ -5,6 +5,7 @@
 //!   newest frame), their channels, the status line, the clean stop;
 //! - [`odometry`]: the estimator seam ([`Odometry`]) and [`GroundTruthOdometry`], the one
 //!   implementation today (ground-truth replay; not VIO);
+//! - [`source`]: the sensor source seam ([`source::Source`]) and the EuRoC replay;
 //! - [`queue`]: the drop-oldest frame queue;
 //! - [`stats`]: counters and latency percentiles for the status line;
 //! - [`notify`]: sd_notify (READY, WATCHDOG, STOPPING) over `$NOTIFY_SOCKET`;
@@ -15,6 +16,7 @@ pub mod odometry;
 pub mod pipeline;
 pub mod queue;
 pub mod signals;
+pub mod source;
 pub mod stats;
 
 pub use odometry::{GroundTruthOdometry, Odometry};

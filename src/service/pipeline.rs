@@ -32,10 +32,11 @@ use super::notify::{Notifier, watchdog_interval};
 use super::odometry::{GroundTruthOdometry, Odometry};
 use super::queue::drop_oldest;
 use super::signals;
+use super::source::{EurocReplay, Source};
 use super::stats::{Counters, Latencies, Percentiles};
 use crate::config::Config;
 use crate::dataset::player::Frame;
-use crate::dataset::{DatasetError, EurocSequence, Event, Player, PlayerOptions};
+use crate::dataset::{DatasetError, EurocSequence, Event};
 use crate::detector::{Detector, DetectorError, DetectorOptions};
 use crate::estimator::EstimatorOutput;
 use crate::frontend::{FrameFeatures, Tracker};
@@ -328,25 +329,22 @@ pub fn run_with(
     {
         let shared = shared.clone();
         let with_detector = detector.is_some();
-        let speed = cfg.source.speed;
+        let source: Box<dyn Source> = Box::new(EurocReplay {
+            seq,
+            speed: cfg.source.speed,
+            stereo,
+        });
+        tracing::info!("source: {}", source.describe());
         threads.push(spawn("ingest", move || {
-            let player = Player::new(
-                &seq,
-                PlayerOptions {
-                    speed,
-                    stereo,
-                    load_images: true,
-                },
-            );
             let t0 = Instant::now();
             let mut complete = true;
-            for ev in player {
+            source.run(&mut |ev| {
                 if shared.stopped() {
                     complete = false;
-                    break;
+                    return false;
                 }
                 match ev {
-                    Ok(Event::Imu(s)) => {
+                    Event::Imu(s) => {
                         Counters::add(&shared.counters.imu_in, 1);
                         if imu_tx.is_full() {
                             tracing::error!(
@@ -356,10 +354,10 @@ pub fn run_with(
                         }
                         if !send_or_stop(&imu_tx, Stamped::now(s), &shared) {
                             complete = false;
-                            break;
+                            return false;
                         }
                     }
-                    Ok(Event::Frame(f)) => {
+                    Event::Frame(f) => {
                         Counters::add(&shared.counters.frames_in, 1);
                         let m = Arc::new(Stamped::now(f));
                         if with_detector {
@@ -367,9 +365,9 @@ pub fn run_with(
                         }
                         frame_tx.send(m);
                     }
-                    Err(e) => tracing::warn!("skipped a frame: {e}"),
                 }
-            }
+                true
+            });
             if complete {
                 *lock(&shared.ingest_s) = Some(t0.elapsed().as_secs_f64());
                 tracing::info!("the source ended after {:.2} s", t0.elapsed().as_secs_f64());
