@@ -338,6 +338,7 @@ pub fn run_with(
         threads.push(spawn("ingest", move || {
             let t0 = Instant::now();
             let mut complete = true;
+            let mut warned_full = false;
             source.run(&mut |ev| {
                 if shared.stopped() {
                     complete = false;
@@ -346,12 +347,15 @@ pub fn run_with(
                 match ev {
                     Event::Imu(s) => {
                         Counters::add(&shared.counters.imu_in, 1);
-                        if imu_tx.is_full() {
+                        // Logged once per episode, not per sample.
+                        let full = imu_tx.is_full();
+                        if full && !warned_full {
                             tracing::error!(
                                 "the estimator is {} IMU samples behind: ingest waits",
                                 imu_tx.len()
                             );
                         }
+                        warned_full = full;
                         if !send_or_stop(&imu_tx, Stamped::now(s), &shared) {
                             complete = false;
                             return false;
