@@ -319,17 +319,31 @@ fn duration_stops_cleanly() {
         &|_, _| {},
     )
     .unwrap();
+    // systemd's side: a notify socket and a watchdog of 0.5 s (pings every 0.25 s).
+    let sock_path = dir.path().join("notify.sock");
+    let sock = std::os::unix::net::UnixDatagram::bind(&sock_path).unwrap();
+    sock.set_nonblocking(true).unwrap();
     let t = Instant::now();
-    let o = common::rpeod(&[
-        "-q",
-        "run",
-        "--source",
-        &format!("euroc:{}", dir.path().display()),
-        "--duration",
-        "1.5",
-    ]);
+    let o = Command::new(env!("CARGO_BIN_EXE_rpeod"))
+        .args(["-q", "run", "--duration", "1.5"])
+        .args(["--source", &format!("euroc:{}", dir.path().display())])
+        .env_remove("RUST_LOG")
+        .env_remove("WATCHDOG_PID")
+        .env("NOTIFY_SOCKET", &sock_path)
+        .env("WATCHDOG_USEC", "500000")
+        .output()
+        .unwrap();
     let r = common::json(&o);
     assert_eq!(r["stop_reason"], "duration");
+    let mut got = Vec::new();
+    let mut buf = [0u8; 512];
+    while let Ok(n) = sock.recv(&mut buf) {
+        got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+    }
+    assert_eq!(got.first().map(String::as_str), Some("READY=1"), "{got:?}");
+    assert_eq!(got.last().map(String::as_str), Some("STOPPING=1"), "{got:?}");
+    let pings = got.iter().filter(|m| *m == "WATCHDOG=1").count();
+    assert!(pings >= 4, "{pings} watchdog pings in 1.5 s: {got:?}");
     assert!(t.elapsed() < Duration::from_secs(10));
     assert!(f(&r, "imu_in") > 150.0 && f(&r, "estimates") > 150.0, "{r}");
     assert!(f(&r, "stop_s") < 1.0);
