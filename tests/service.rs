@@ -341,7 +341,11 @@ fn duration_stops_cleanly() {
         got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
     }
     assert_eq!(got.first().map(String::as_str), Some("READY=1"), "{got:?}");
-    assert_eq!(got.last().map(String::as_str), Some("STOPPING=1"), "{got:?}");
+    assert_eq!(
+        got.last().map(String::as_str),
+        Some("STOPPING=1"),
+        "{got:?}"
+    );
     let pings = got.iter().filter(|m| *m == "WATCHDOG=1").count();
     assert!(pings >= 4, "{pings} watchdog pings in 1.5 s: {got:?}");
     assert!(t.elapsed() < Duration::from_secs(10));

@@ -98,6 +98,10 @@ pub struct RunReport {
     pub odometry_hz: f64,
     pub latency_frame_to_odometry: Percentiles,
     pub latency_imu_to_odometry: Percentiles,
+    /// Per stage of a frame: waiting for the front end, the front end, the estimator (ms).
+    pub frontend_wait_ms: Percentiles,
+    pub frontend_ms: Percentiles,
+    pub estimator_frame_ms: Percentiles,
     pub detector_ms: Percentiles,
     pub detections: u64,
     pub target_updates: u64,
@@ -141,6 +145,11 @@ struct Shared {
     frame_latency: Latencies,
     imu_latency: Latencies,
     detector_latency: Latencies,
+    /// Per stage, ms: frame arrival -> front end start (queueing), the front end's work, the
+    /// estimator's work on a frame.
+    frontend_wait: Latencies,
+    frontend_work: Latencies,
+    estimator_work: Latencies,
     latest: Mutex<Option<Estimate>>,
     /// Recent body poses `T_w_b` by sensor time, for localising detections.
     poses: Mutex<VecDeque<(TimestampNs, Isometry3<f64>)>>,
@@ -308,6 +317,9 @@ pub fn run_with(
         frame_latency: Latencies::default(),
         imu_latency: Latencies::default(),
         detector_latency: Latencies::default(),
+        frontend_wait: Latencies::default(),
+        frontend_work: Latencies::default(),
+        estimator_work: Latencies::default(),
         latest: Mutex::new(None),
         poses: Mutex::new(VecDeque::new()),
         target: Mutex::new(TargetTrack::new(TrackParams::from_config(&cfg.target))),
@@ -395,7 +407,13 @@ pub fn run_with(
                 };
                 let f = &m.v;
                 let right = f.cam1.as_ref().map(|i| i.as_raw().as_slice());
-                match tracker.process(f.t_ns, f.cam0.as_raw(), right, &mut out) {
+                let t0 = Instant::now();
+                shared
+                    .frontend_wait
+                    .push(t0.duration_since(m.arrival).as_secs_f64() * 1e3);
+                let r = tracker.process(f.t_ns, f.cam0.as_raw(), right, &mut out);
+                shared.frontend_work.push(t0.elapsed().as_secs_f64() * 1e3);
+                match r {
                     Ok(()) => {
                         Counters::add(&shared.counters.frames_tracked, 1);
                         let s = Stamped {
@@ -491,7 +509,9 @@ pub fn run_with(
                                 let e = odometry.imu(&s.v);
                                 publish(e, s.arrival, s.mono_ns, false, &shared);
                             }
+                            let t0 = Instant::now();
                             let e = odometry.frame(&f.v);
+                            shared.estimator_work.push(t0.elapsed().as_secs_f64() * 1e3);
                             publish(e, f.arrival, f.mono_ns, true, &shared);
                         }
                         Err(_) => feat_open = false,
@@ -681,6 +701,9 @@ pub fn run_with(
         odometry_hz: sent as f64 / elapsed.max(1e-9),
         latency_frame_to_odometry: shared.frame_latency.total(),
         latency_imu_to_odometry: shared.imu_latency.total(),
+        frontend_wait_ms: shared.frontend_wait.total(),
+        frontend_ms: shared.frontend_work.total(),
+        estimator_frame_ms: shared.estimator_work.total(),
         detector_ms: shared.detector_latency.total(),
         detections: Counters::get(&c.detections),
         target_updates: Counters::get(&c.target_updates),
@@ -705,10 +728,15 @@ fn status_line(shared: &Shared, dropped: u64, last: &mut (Instant, u64), healthy
     let fl = shared.frame_latency.window();
     let il = shared.imu_latency.window();
     let dl = shared.detector_latency.window();
+    let (qw, fw, ew) = (
+        shared.frontend_wait.window(),
+        shared.frontend_work.window(),
+        shared.estimator_work.window(),
+    );
     let latest = *lock(&shared.latest);
     let tracking = latest.is_some_and(|e| lock(&shared.target).is_tracking(e.out.t_ns));
     format!(
-        "{} frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}); latency frame->odometry median {:.1} ms p99 {:.1} ms, imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link rx {} bad {}",
+        "{} frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}); latency frame->odometry median {:.1} ms p99 {:.1} ms (queue {:.1}, front end {:.1}, estimator {:.2} ms), imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link rx {} bad {}",
         if healthy { "healthy" } else { "UNHEALTHY" },
         Counters::get(&c.frames_in),
         dropped,
@@ -717,6 +745,9 @@ fn status_line(shared: &Shared, dropped: u64, last: &mut (Instant, u64), healthy
         sent,
         fl.median_ms,
         fl.p99_ms,
+        qw.median_ms,
+        fw.median_ms,
+        ew.median_ms,
         il.median_ms,
         Counters::get(&c.detector_runs),
         dl.median_ms,
