@@ -34,13 +34,14 @@ use super::queue::drop_oldest;
 use super::signals;
 use super::source::{EurocReplay, Source};
 use super::stats::{Counters, Latencies, Percentiles};
-use crate::config::Config;
+use crate::config::{Backend, Config};
 use crate::dataset::player::Frame;
 use crate::dataset::{DatasetError, EurocSequence, Event};
 use crate::detector::{Detector, DetectorError, DetectorOptions};
 use crate::estimator::EstimatorOutput;
 use crate::frontend::{FrameFeatures, Tracker};
 use crate::geometry::Camera;
+use crate::gpu::GpuContext;
 use crate::link::clock::monotonic_ns;
 use crate::link::follow::{FollowController, OffboardRequester, Request, setpoint_to_ned};
 use crate::link::timesync::{TimeSync, TimesyncKind, classify};
@@ -74,6 +75,8 @@ pub enum ServiceError {
     Link(#[from] LinkError),
     #[error(transparent)]
     Target(#[from] TargetError),
+    #[error("[frontend] backend = \"gpu\": {0}")]
+    Gpu(crate::gpu::GpuError),
     #[error("cannot start the {0} thread: {1}")]
     Spawn(&'static str, std::io::Error),
 }
@@ -391,13 +394,32 @@ pub fn run_with(
         })?);
     }
 
-    // Front end.
+    // Front end, on the backend `[frontend] backend` names (never a silent CPU fallback for
+    // `gpu`; `auto` says which it took).
+    let gpu = match cfg.frontend.backend {
+        Backend::Cpu => None,
+        Backend::Gpu => Some(GpuContext::new().map_err(ServiceError::Gpu)?),
+        Backend::Auto => GpuContext::new()
+            .inspect_err(|e| tracing::info!("front end backend auto: {e}; running on the CPU"))
+            .ok(),
+    };
+    if let Some(g) = &gpu {
+        tracing::info!(
+            "front end KLT on the GPU: {} ({:?})",
+            g.info.name,
+            g.info.backend
+        );
+    }
     {
         let shared = shared.clone();
-        let params = cfg.frontend.tracker_params();
+        let mut params = cfg.frontend.tracker_params();
+        params.stereo = stereo;
         let cam0 = cam0.clone();
         threads.push(spawn("frontend", move || {
             let mut tracker = Tracker::new(params, &cam0, cam1.as_ref());
+            if let Some(g) = gpu {
+                tracker = tracker.with_gpu(g);
+            }
             let mut out = FrameFeatures::default();
             loop {
                 let m = match frame_rx.recv_timeout(POLL) {
