@@ -88,7 +88,7 @@ pub struct MavlinkConfig {
     pub autopilot_component_id: u8,
     /// HEARTBEAT rate, Hz.
     pub heartbeat_hz: f64,
-    /// Most ODOMETRY messages per second, Hz (estimates arriving faster are thinned).
+    /// IMU-rate ODOMETRY is thinned to this rate, Hz; every frame estimate is sent as well.
     pub odometry_max_hz: f64,
     /// Our TIMESYNC requests per second, Hz (0 = never ask, only answer).
     pub timesync_hz: f64,
