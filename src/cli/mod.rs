@@ -5,6 +5,7 @@ pub mod detect;
 pub mod euroc;
 pub mod eval;
 pub mod info;
+pub mod run;
 pub mod simulate;
 pub mod track;
 
