@@ -224,6 +224,17 @@ pub struct ServiceConfig {
     pub health_timeout_s: f64,
     /// Stop after this long, s (0 = run until SIGTERM/SIGINT or the source ends).
     pub duration_s: f64,
+    /// The estimator: `vio` (the sliding-window VIO) or `ground-truth` (replays the sequence's
+    /// ground truth, as a motion-capture feed would; for link tests, not odometry).
+    pub odometry: OdometryKind,
+}
+
+/// `[service] odometry`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OdometryKind {
+    Vio,
+    GroundTruth,
 }
 
 impl Default for ServiceConfig {
@@ -232,6 +243,7 @@ impl Default for ServiceConfig {
             status_interval_s: 5.0,
             health_timeout_s: 2.0,
             duration_s: 0.0,
+            odometry: OdometryKind::Vio,
         }
     }
 }

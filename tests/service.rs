@@ -214,13 +214,16 @@ fn service_against_a_fake_autopilot() {
     assert_eq!(j["bad_frames"], 0);
     assert_eq!(j["bad_estimator_type"], 0);
     assert!(f(&j, "pos_err_samples") > 250.0);
+    // The sliding-window VIO against the simulator's ground truth (after PX4's initial
+    // alignment, in the fake), through a forced reset half way.
     assert!(
-        f(&j, "pos_err_max") < 0.01,
-        "position error {} m",
+        f(&j, "pos_err_median") < 0.05 && f(&j, "pos_err_max") < 0.15,
+        "position error median {} m, max {} m",
+        j["pos_err_median"],
         j["pos_err_max"]
     );
     assert!(
-        f(&j, "att_err_max_deg") < 0.5,
+        f(&j, "att_err_max_deg") < 3.0,
         "attitude error {} deg",
         j["att_err_max_deg"]
     );
@@ -228,7 +231,7 @@ fn service_against_a_fake_autopilot() {
         f(&j, "gt_progress") > 200.0,
         "ODOMETRY must move along the trajectory"
     );
-    assert_eq!(j["quality_min"], 100);
+    assert!(f(&j, "quality_min") >= 1.0, "quality {}", j["quality_min"]);
     // The SIGUSR1 reset: reset_counter went 0 -> 1.
     assert_eq!(j["reset_counter_values"], serde_json::json!([0, 1]));
     // TIMESYNC both ways: our requests answered on CLOCK_MONOTONIC; rpeod measured our 5 s offset.
@@ -285,7 +288,7 @@ fn service_against_a_fake_autopilot() {
     assert_eq!(cmds.len(), 2, "each command once (acknowledged): {cmds:?}");
     // rpeod's own view.
     assert!(f(&r, "frames_in") >= 80.0);
-    assert_eq!(r["estimator"], "ground-truth replay (not VIO)");
+    assert_eq!(r["estimator"], "sliding-window VIO");
 }
 
 /// `--follow` without a model fails at start, naming the fix.

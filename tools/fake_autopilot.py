@@ -10,7 +10,10 @@ component 1):
   measurements; the Rust test (tests/service.rs) holds the pass/fail thresholds.
 
 ODOMETRY positions are compared with the sequence's ground truth converted to NED/FRD by the
-nearest ground-truth sample (rpeod stamps ODOMETRY with its own clock, not the dataset's).
+nearest ground-truth sample (rpeod stamps ODOMETRY with its own clock, not the dataset's), after
+the initial alignment PX4's EKF2 would also make: the first ODOMETRY (the simulated vehicle hovers
+at rest for its first second) is put on the first ground-truth pose by a yaw rotation and a
+translation (VIO's world has its own origin and yaw; ground-truth replay needs none).
 """
 import argparse
 import bisect
@@ -66,6 +69,11 @@ Q_NED_ENU = mat_to_q([[0, 1, 0], [1, 0, 0], [0, 0, -1]])
 Q_FLU_IMU = mat_to_q([[0, 0, 1], [0, -1, 0], [1, 0, 0]])
 Q_IMU_FLU = (Q_FLU_IMU[0], -Q_FLU_IMU[1], -Q_FLU_IMU[2], -Q_FLU_IMU[3])
 Q_FLU_FRD = mat_to_q([[1, 0, 0], [0, -1, 0], [0, 0, -1]])
+
+
+def yaw_of(q):
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def read_csv(path):
@@ -134,6 +142,7 @@ def main():
     last_garbage = start + 8.0
     hint = None
     last_gt_t = None
+    align = None  # (dyaw, odometry origin, ground-truth origin)
     prev_sp = None
     while time.monotonic() - start < a.duration:
         now = time.monotonic()
@@ -186,12 +195,22 @@ def main():
                 res["bad_estimator_type"] += 1
             res["reset_counters"].append(m.reset_counter)
             res["quality"].append(m.quality)
-            i, d = nearest_gt((m.x, m.y, m.z), hint)
+            q_odo = tuple(m.q)
+            if align is None:
+                align = (yaw_of(gt_q[0]) - yaw_of(q_odo), (m.x, m.y, m.z), gt_ned[0])
+                res["align_yaw_deg"] = math.degrees(align[0])
+            dyaw, o0, g0 = align
+            c, sn = math.cos(dyaw), math.sin(dyaw)
+            dx, dy, dz = m.x - o0[0], m.y - o0[1], m.z - o0[2]
+            p = (g0[0] + c * dx - sn * dy, g0[1] + sn * dx + c * dy, g0[2] + dz)
+            q_al = qmul((math.cos(dyaw / 2), 0.0, 0.0, math.sin(dyaw / 2)), q_odo)
+            i, d = nearest_gt(p, hint)
             if i is not None:
                 hint = i
                 res["pos_err_max"] = max(res["pos_err_max"], d)
+                res.setdefault("pos_errs", []).append(d)
                 res["att_err_max_deg"] = max(
-                    res["att_err_max_deg"], math.degrees(q_angle(tuple(m.q), gt_q[i]))
+                    res["att_err_max_deg"], math.degrees(q_angle(q_al, gt_q[i]))
                 )
                 res["pos_err_samples"] += 1
                 if last_gt_t is not None and gt[i][0] > last_gt_t:
@@ -248,6 +267,8 @@ def main():
     res["first_setpoint_t"] = st[0] if st else None
     del res["odometry_times"]
     del res["setpoint_times"]
+    pe = sorted(res.pop("pos_errs", [])) or [float("nan")]
+    res["pos_err_median"] = pe[len(pe) // 2]
     res["reset_counter_values"] = sorted(set(res.pop("reset_counters")))
     q = res.pop("quality")
     res["quality_min"] = min(q) if q else None

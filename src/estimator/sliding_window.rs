@@ -169,6 +169,10 @@ pub struct SlidingWindow {
     reset_requested: bool,
     lost_count: usize,
     observed_in_newest: usize,
+    /// The last estimate before a reset: the next initialisation continues its position and yaw
+    /// (and, for a requested reset, its velocity) so the world frame the outputs live in does
+    /// not jump; PX4 is told through `resets` all the same.
+    resume: Option<(NavState, bool)>,
     first_frame_ns: Option<TimestampNs>,
     initialised_at_ns: Option<TimestampNs>,
     timing: FrameTiming,
@@ -201,6 +205,7 @@ impl SlidingWindow {
             reset_requested: false,
             lost_count: 0,
             observed_in_newest: 0,
+            resume: None,
             first_frame_ns: None,
             initialised_at_ns: None,
             timing: FrameTiming::default(),
@@ -380,6 +385,22 @@ impl SlidingWindow {
     }
 
     fn reset(&mut self, reason: ResetReason) {
+        // Resume from the newest state unless it is the reason for the reset.
+        let trusted = matches!(reason, ResetReason::Requested | ResetReason::Lost);
+        self.resume = self
+            .frames
+            .iter()
+            .rev()
+            .map(|f| f.state)
+            .find(|s| {
+                s.position
+                    .iter()
+                    .chain(s.velocity.iter())
+                    .all(|x| x.is_finite())
+                    && s.rotation.coords.iter().all(|x| x.is_finite())
+            })
+            .map(|s| (s, trusted))
+            .or(self.resume);
         self.frames.clear();
         self.landmarks.clear();
         self.index.clear();
@@ -424,15 +445,33 @@ impl SlidingWindow {
                 (q, Vector3::zeros(), false)
             }
         };
-        let state = NavState {
+        let mut state = NavState {
             rotation,
             position: Vector3::zeros(),
             velocity: Vector3::zeros(),
         };
+        let mut resumed_velocity = false;
+        if let Some((last, trusted)) = self.resume.take() {
+            // Keep the last yaw: rotate the gravity-only attitude about world z.
+            let yaw_of = |q: &UnitQuaternion<f64>| {
+                let x = q * Vector3::x();
+                x.y.atan2(x.x)
+            };
+            let dyaw = yaw_of(&last.rotation) - yaw_of(&rotation);
+            state.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), dyaw) * rotation;
+            state.position = last.position;
+            if trusted && !at_rest {
+                state.velocity = last.velocity;
+                resumed_velocity = true;
+            }
+        }
+        let rotation = state.rotation;
         let bias = ImuBias::new(gyro_bias, Vector3::zeros());
         // The prior fixes the gauge (position, yaw) and states what rest tells.
         let (sigma_rp, sigma_v, sigma_bg) = if at_rest {
             (0.02, 0.02, 0.003)
+        } else if resumed_velocity {
+            (0.05, 0.3, 0.02)
         } else {
             (0.05, 1.0, 0.02)
         };

@@ -3,8 +3,9 @@
 //!
 //! - [`pipeline`]: the threads (ingest -> front end -> estimator -> MAVLink; detector on the
 //!   newest frame), their channels, the status line, the clean stop;
-//! - [`odometry`]: the estimator seam ([`Odometry`]) and [`GroundTruthOdometry`], the one
-//!   implementation today (ground-truth replay; not VIO);
+//! - [`odometry`]: the estimator seam ([`Odometry`]) and [`GroundTruthOdometry`]
+//!   (ground-truth replay, for motion-capture feeds and link tests; not VIO);
+//! - [`vio_odometry`]: [`VioOdometry`], the sliding-window VIO in that seam (the default);
 //! - [`source`]: the sensor source seam ([`source::Source`]) and the EuRoC replay;
 //! - [`queue`]: the drop-oldest frame queue;
 //! - [`stats`]: counters and latency percentiles for the status line;
@@ -18,6 +19,8 @@ pub mod queue;
 pub mod signals;
 pub mod source;
 pub mod stats;
+pub mod vio_odometry;
 
 pub use odometry::{GroundTruthOdometry, Odometry};
-pub use pipeline::{RunReport, ServiceError, ground_truth_odometry, run, run_with};
+pub use pipeline::{RunReport, ServiceError, ground_truth_odometry, run, run_with, vio_odometry};
+pub use vio_odometry::VioOdometry;

@@ -3,7 +3,7 @@
 //! [`Odometry`] is what the estimator thread drives: IMU samples and front-end frames in time
 //! order (a frame comes after every IMU sample up to its timestamp), estimates back in
 //! [`EstimatorOutput`] (world z-up, body = IMU frame). The sliding-window VIO will implement
-//! it; until then [`GroundTruthOdometry`] is the only implementation.
+//! it ([`super::VioOdometry`]); [`GroundTruthOdometry`] replays ground truth instead.
 
 use crate::dataset::GroundTruthState;
 use crate::estimator::EstimatorOutput;

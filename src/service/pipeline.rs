@@ -58,7 +58,7 @@ pub enum ServiceError {
     #[error(transparent)]
     Dataset(#[from] DatasetError),
     #[error(
-        "{0}: no ground truth (state_groundtruth_estimate0); the only estimator today replays it"
+        "{0}: no ground truth (state_groundtruth_estimate0), which [service] odometry = \"ground-truth\" replays"
     )]
     NoGroundTruth(PathBuf),
     #[error("{0}: no {1} stream")]
@@ -219,8 +219,8 @@ fn spawn<F: FnOnce() + Send + 'static>(
         .map_err(|e| ServiceError::Spawn(name, e))
 }
 
-/// The estimator `rpeod run` uses today: [`GroundTruthOdometry`] over the sequence's ground
-/// truth (an error naming the folder when it has none).
+/// [`GroundTruthOdometry`] over the sequence's ground truth (an error naming the folder when it
+/// has none): `[service] odometry = "ground-truth"`.
 pub fn ground_truth_odometry(seq: &EurocSequence) -> Result<Box<dyn Odometry>, ServiceError> {
     let gt = seq
         .groundtruth
@@ -231,11 +231,25 @@ pub fn ground_truth_odometry(seq: &EurocSequence) -> Result<Box<dyn Odometry>, S
     Ok(Box::new(o))
 }
 
-/// Runs the service with `cfg` and [`ground_truth_odometry`] until SIGTERM/SIGINT, `stop`,
+/// The sliding-window VIO with `[estimator]` (the default, `[service] odometry = "vio"`).
+pub fn vio_odometry(
+    cfg: &Config,
+) -> impl FnOnce(&EurocSequence) -> Result<Box<dyn Odometry>, ServiceError> + use<> {
+    let params = cfg.estimator;
+    let stereo = cfg.frontend.stereo;
+    move |seq| {
+        Ok(Box::new(super::VioOdometry::from_sequence(seq, params, stereo)?) as Box<dyn Odometry>)
+    }
+}
+
+/// Runs the service with `cfg` and the estimator `[service] odometry` names until SIGTERM/SIGINT, `stop`,
 /// `[service] duration_s` or the end of the source. Start-up problems are errors; READY=1 goes
 /// to systemd once everything is open.
 pub fn run(cfg: &Config, stop: Arc<AtomicBool>) -> Result<RunReport, ServiceError> {
-    run_with(cfg, stop, ground_truth_odometry)
+    match cfg.service.odometry {
+        crate::config::OdometryKind::Vio => run_with(cfg, stop, vio_odometry(cfg)),
+        crate::config::OdometryKind::GroundTruth => run_with(cfg, stop, ground_truth_odometry),
+    }
 }
 
 /// [`run`] with another estimator, made from the opened sequence (its calibration, IMU noise).
@@ -563,7 +577,13 @@ pub fn run_with(
                 let t = m.v.t_ns;
                 let rgb = image::DynamicImage::ImageLuma8(m.v.cam0.clone()).to_rgb8();
                 let t0 = Instant::now();
-                let dets = det.detect(&rgb);
+                let dets = match det.detect(&rgb) {
+                    Ok(d) => d,
+                    Err(e) => {
+                        tracing::warn!("detector: frame at {t} ns skipped: {e}");
+                        continue;
+                    }
+                };
                 shared
                     .detector_latency
                     .push(t0.elapsed().as_secs_f64() * 1e3);
