@@ -1,7 +1,12 @@
 // Pyramidal Lucas-Kanade, one invocation per tracking job: the GPU twin of
 // src/frontend/klt.rs (same window corner, same tpatch gradients, same stopping rules), so the
-// CPU and GPU paths agree to float rounding. Images are the CPU pyramid's padded 8-bit levels,
-// four pixels per u32.
+// CPU and GPU paths agree to float rounding. Images are padded 8-bit pyramid levels (the CPU's
+// layout, uploaded or built by frontend_pyramid.wgsl), four pixels per u32.
+//
+// A job either starts at its own point or is chained: it starts where another job's forward
+// result landed, if that job passed its forward-backward check (stereo matching of the features
+// just tracked, in the same submit). Plain jobs run in `main` and `main_back`, chained ones in
+// `main_chained` and `main_chained_back`, each a dispatch of its own.
 
 struct Level {
     offset: u32, // byte offset of the padded buffer in `img`
@@ -18,7 +23,7 @@ struct Job {
     gx: f32,
     gy: f32,
     back: u32, // 1: also track the result back from dst to src, starting at p
-    pad: u32,
+    seed: u32, // NO_SEED, or the job whose checked forward result is this job's start
 };
 
 struct Params {
@@ -28,7 +33,7 @@ struct Params {
     n_jobs: u32,
     eps: f32,
     min_eig: f32,
-    pad0: f32,
+    fb2: f32, // a seed's back-tracked point must land within sqrt(fb2) px of its start
     pad1: f32,
 };
 
@@ -50,6 +55,7 @@ struct Out {
 @group(0) @binding(4) var<storage, read_write> results: array<Out>;
 
 const PAD: i32 = 16;
+const NO_SEED: u32 = 0xffffffffu;
 const LANES: u32 = 8u;
 const MAX_WIN: u32 = 31u;
 
@@ -196,44 +202,85 @@ fn track(src: u32, dst: u32, p: vec2<f32>, guess: vec2<f32>) -> vec3<f32> {
     return vec3<f32>(q, select(0.0, 1.0, inside && !failed));
 }
 
-// Pass 1: every job forward.
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let j = gid.x;
+// The start of job j: its own point, or its seed's checked forward result; (x, y, ok).
+fn origin(job: Job) -> vec3<f32> {
+    if (job.seed == NO_SEED) {
+        return vec3<f32>(job.px, job.py, 1.0);
+    }
+    let s = results[job.seed];
+    let sj = jobs[job.seed];
+    let d = vec2<f32>(s.bx - sj.px, s.by - sj.py);
+    let ok = s.ok == 3u && dot(d, d) <= params.fb2;
+    return vec3<f32>(s.x, s.y, select(0.0, 1.0, ok));
+}
+
+// Forward pass of job j (a no-op unless its kind is `chained`).
+fn forward(j: u32, chained: bool) {
     if (j >= params.n_jobs) {
         return;
     }
     let job = jobs[j];
+    if ((job.seed != NO_SEED) != chained) {
+        return;
+    }
     var out = Out(0.0, 0.0, 0.0, 0.0, 0u, 0u, 0u, 0u);
-    let r = track(job.src, job.dst, vec2<f32>(job.px, job.py), vec2<f32>(job.gx, job.gy));
-    if (r.z != 0.0) {
-        out.x = r.x;
-        out.y = r.y;
-        out.ok = 1u;
+    let o = origin(job);
+    if (o.z != 0.0) {
+        var guess = vec2<f32>(job.gx, job.gy);
+        if (chained) {
+            guess = o.xy;
+        }
+        let r = track(job.src, job.dst, o.xy, guess);
+        if (r.z != 0.0) {
+            out.x = r.x;
+            out.y = r.y;
+            out.ok = 1u;
+        }
     }
     results[j] = out;
 }
 
-// Pass 2 (a second dispatch in the same submit): the forward results tracked back, for the
-// jobs that ask for a forward-backward check. One track per invocation: llvmpipe miscompiled a
-// shader that ran both passes in one invocation (the second track stopped after one level).
-@compute @workgroup_size(64)
-fn main_back(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let j = gid.x;
+// Back-check of job j: its forward result tracked back, starting at its origin. One track per
+// invocation: llvmpipe miscompiled a shader that ran both passes in one invocation (the second
+// track stopped after one level).
+fn backward(j: u32, chained: bool) {
     if (j >= params.n_jobs) {
         return;
     }
     let job = jobs[j];
+    if ((job.seed != NO_SEED) != chained) {
+        return;
+    }
     var out = results[j];
     if (job.back == 0u || out.ok == 0u) {
         return;
     }
-    let p = vec2<f32>(job.px, job.py);
-    let r = track(job.dst, job.src, vec2<f32>(out.x, out.y), p);
+    let o = origin(job);
+    let r = track(job.dst, job.src, vec2<f32>(out.x, out.y), o.xy);
     if (r.z != 0.0) {
         out.bx = r.x;
         out.by = r.y;
         out.ok = 3u;
     }
     results[j] = out;
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    forward(gid.x, false);
+}
+
+@compute @workgroup_size(64)
+fn main_back(@builtin(global_invocation_id) gid: vec3<u32>) {
+    backward(gid.x, false);
+}
+
+@compute @workgroup_size(64)
+fn main_chained(@builtin(global_invocation_id) gid: vec3<u32>) {
+    forward(gid.x, true);
+}
+
+@compute @workgroup_size(64)
+fn main_chained_back(@builtin(global_invocation_id) gid: vec3<u32>) {
+    backward(gid.x, true);
 }

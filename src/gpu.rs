@@ -12,6 +12,8 @@ pub enum GpuError {
     Device { adapter: String, msg: String },
     #[error("GPU readback failed: {0}")]
     Readback(String),
+    #[error("GPU stage refused its input: {0}")]
+    Input(String),
 }
 
 /// A device and its queue.
@@ -47,4 +49,78 @@ impl GpuContext {
             info,
         })
     }
+}
+
+/// A GPU buffer that grows to the largest size asked for and is then reused, so a stage
+/// allocates on its first frames only.
+pub(crate) struct GrowBuffer {
+    buf: Option<wgpu::Buffer>,
+    size: u64,
+    usage: wgpu::BufferUsages,
+    label: &'static str,
+}
+
+impl GrowBuffer {
+    pub(crate) fn new(label: &'static str, usage: wgpu::BufferUsages) -> Self {
+        GrowBuffer {
+            buf: None,
+            size: 0,
+            usage,
+            label,
+        }
+    }
+
+    /// Makes the buffer hold at least `size` bytes; true when it was (re)allocated, so bind
+    /// groups that name it must be rebuilt.
+    pub(crate) fn ensure(&mut self, ctx: &GpuContext, size: u64) -> bool {
+        let size = size.max(16).next_multiple_of(16);
+        if self.buf.is_some() && self.size >= size {
+            return false;
+        }
+        self.buf = Some(ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(self.label),
+            size,
+            usage: self.usage,
+            mapped_at_creation: false,
+        }));
+        self.size = size;
+        true
+    }
+
+    /// The buffer; [`GrowBuffer::ensure`] must have run.
+    pub(crate) fn get(&self) -> &wgpu::Buffer {
+        self.buf.as_ref().expect("GrowBuffer::ensure runs first")
+    }
+}
+
+/// Maps the first `size` bytes of `staging` (a MAP_READ buffer whose copy was just submitted),
+/// waits for them, hands them to `f` and unmaps. Also returns how long the wait took (the GPU's
+/// work and the copy), so callers can split their time.
+pub(crate) fn read_back<R>(
+    ctx: &GpuContext,
+    staging: &wgpu::Buffer,
+    size: u64,
+    f: impl FnOnce(&[u8]) -> R,
+) -> Result<(R, std::time::Duration), GpuError> {
+    let start = std::time::Instant::now();
+    let slice = staging.slice(..size);
+    let (tx, rx) = std::sync::mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    ctx.device
+        .poll(wgpu::PollType::wait_indefinitely())
+        .map_err(|e| GpuError::Readback(e.to_string()))?;
+    rx.recv()
+        .map_err(|e| GpuError::Readback(e.to_string()))?
+        .map_err(|e| GpuError::Readback(e.to_string()))?;
+    let waited = start.elapsed();
+    let r = {
+        let data = slice
+            .get_mapped_range()
+            .map_err(|e| GpuError::Readback(e.to_string()))?;
+        f(&data)
+    };
+    staging.unmap();
+    Ok((r, waited))
 }

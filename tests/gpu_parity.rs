@@ -4,6 +4,7 @@ mod common;
 
 use rpeod::dataset::euroc::load_image;
 use rpeod::dataset::{CameraStream, EurocSequence, ReadOptions};
+use rpeod::frontend::gpu_frame::{GpuFrameInput, GpuFrameOutput, GpuFrontend};
 use rpeod::frontend::gpu_klt::{GpuKlt, KltJob};
 use rpeod::frontend::klt::{self, KltParams};
 use rpeod::frontend::pyramid::Pyramid;
@@ -19,6 +20,94 @@ fn pyramid(cam: &CameraStream, i: usize, levels: usize) -> Pyramid {
         levels,
     );
     p
+}
+
+/// Number of bytes that differ between two pyramids' padded levels (sizes must match).
+fn pyramid_diff(a: &Pyramid, b: &Pyramid) -> (usize, u8) {
+    assert_eq!(a.levels.len(), b.levels.len());
+    let (mut n, mut worst) = (0, 0u8);
+    for (la, lb) in a.levels.iter().zip(&b.levels) {
+        assert_eq!((la.w, la.h, la.img.len()), (lb.w, lb.h, lb.img.len()));
+        for (&x, &y) in la.img.iter().zip(&lb.img) {
+            n += (x != y) as usize;
+            worst = worst.max(x.abs_diff(y));
+        }
+    }
+    (n, worst)
+}
+
+/// The GPU builds both cameras' pyramids bit-identical to the CPU, at the camera size and at an
+/// odd size (unaligned rows, odd halvings); its corners match the CPU detector's.
+#[test]
+fn gpu_pyramids_and_corners_match_cpu() {
+    let Some(dir) = common::shared("data/euroc/V1_01_micro") else {
+        return;
+    };
+    let Some(ctx) = common::gpu() else { return };
+    let seq = EurocSequence::open(&dir, &ReadOptions::default()).unwrap();
+    let (c0, c1) = (seq.cam0.as_ref().unwrap(), seq.cam1.as_ref().unwrap());
+    let params = KltParams::default();
+    let dp = DetectParams::default();
+    let mut front = GpuFrontend::new(&ctx);
+    let mut out = GpuFrameOutput::default();
+    let (mut gl, mut gr) = (Pyramid::default(), Pyramid::default());
+    let (mut same, mut total) = (0usize, 0usize);
+    for (k, f) in [10usize, 40, 70].into_iter().enumerate() {
+        let l = load_image(&c0.frames[f].path, Some(&c0.calib)).unwrap();
+        let r = load_image(&c1.frames[f].path, Some(&c1.calib)).unwrap();
+        let (w, h) = (l.width() as usize, l.height() as usize);
+        // The third frame is cropped to an odd size.
+        let (cw, ch) = if k == 2 { (333, 211) } else { (w, h) };
+        let crop = |img: &[u8]| -> Vec<u8> {
+            (0..ch)
+                .flat_map(|y| img[y * w..y * w + cw].iter().copied())
+                .collect()
+        };
+        let (li, ri) = (crop(l.as_raw()), crop(r.as_raw()));
+        let input = GpuFrameInput {
+            left: &li,
+            left_size: (cw, ch),
+            right: Some((&ri, (cw, ch))),
+            track: &[],
+            levels: 4,
+            detect_border: Some(dp.border),
+            read_pyramids: true,
+        };
+        front
+            .frame(&ctx, &input, &params, 0.5, &mut out, &mut gl, &mut gr)
+            .unwrap();
+        assert_eq!(out.timing.submits, 1);
+        let (mut cl, mut cr) = (Pyramid::default(), Pyramid::default());
+        cl.build(&li, cw, ch, 4);
+        cr.build(&ri, cw, ch, 4);
+        let (dl, wl) = pyramid_diff(&cl, &gl);
+        let (dr, wr) = pyramid_diff(&cr, &gr);
+        println!(
+            "frame {f} ({cw}x{ch}): pyramid bytes differing left {dl} (max {wl}), right {dr} (max {wr}); {} local maxima",
+            out.maxima_found
+        );
+        assert_eq!((dl, dr), (0, 0), "GPU pyramid differs from the CPU's");
+        assert_eq!(
+            out.maxima_found,
+            out.local_maxima.len(),
+            "candidate list overflowed"
+        );
+        // Corners, without and with existing features to keep away from.
+        let mut cpu_det = Detector::default();
+        let mut gpu_det = Detector::default();
+        let mut existing = Vec::new();
+        for _ in 0..2 {
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            cpu_det.detect(&cl.levels[0], &existing, 150, &dp, &mut a);
+            gpu_det.select_from(cw, ch, &out.local_maxima, &existing, 150, &dp, &mut b);
+            total += a.len().max(b.len());
+            same += a.iter().filter(|p| b.contains(p)).count();
+            existing = a.iter().step_by(3).copied().collect();
+        }
+    }
+    println!("GPU vs CPU corners: {same} of {total} identical");
+    assert!(total > 300);
+    assert!(same as f64 >= 0.99 * total as f64);
 }
 
 #[test]
@@ -150,8 +239,11 @@ fn gpu_tracker_matches_cpu_tracker() {
     }
     println!("GPU vs CPU tracker: {same} of {total} observations shared, {close} within 0.02 px");
     assert!(total > 500);
-    assert!(same as f64 >= 0.98 * total as f64);
-    assert!(close as f64 >= 0.98 * same as f64);
+    assert!(same as f64 >= 0.99 * total as f64);
+    assert!(close as f64 >= 0.99 * same as f64);
+    let t = gpu.last_gpu_timing().expect("GPU backend");
+    println!("last frame: {t:?}");
+    assert_eq!(t.submits, 1, "one submit per frame");
 
     // The CLI's `--backend gpu` runs the same tracker.
     let o = common::rpeod(&[

@@ -32,7 +32,8 @@ pub struct Args {
 }
 
 /// What `--json` prints. Timings cover the front end's work on both cameras (pyramids,
-/// tracking, detection, RANSAC, stereo), not PNG decoding. `backend` is where the KLT ran.
+/// tracking, detection, RANSAC, stereo), not PNG decoding. `backend` is where the front end ran.
+/// On the GPU, `gpu` splits the frame's GPU step (medians over frames).
 #[derive(serde::Serialize)]
 struct TrackReport {
     sequence: String,
@@ -44,6 +45,26 @@ struct TrackReport {
     ms_per_frame_median: f64,
     ms_per_frame_p95: f64,
     ms_per_frame_mean: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    gpu: Option<GpuReport>,
+}
+
+/// Medians of the GPU step's host-side split, ms; `submits_per_frame` is the mean.
+#[derive(serde::Serialize)]
+struct GpuReport {
+    adapter: String,
+    upload_ms_median: f64,
+    gpu_wait_ms_median: f64,
+    readback_ms_median: f64,
+    submits_per_frame: f64,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
@@ -73,6 +94,7 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
     let mut params = cfg.tracker_params();
     params.stereo &= cam1.is_some() && !seq.stereo_pairs.is_empty();
     let mut tracker = Tracker::new(params, &cam0.calib, cam1.map(|c| &c.calib));
+    let adapter = backend.as_ref().map(|g| g.info.name.clone());
     let backend = match backend {
         Some(g) => {
             tracker = tracker.with_gpu(g);
@@ -107,6 +129,7 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
         .expect("static template"),
     );
     let mut ff = FrameFeatures::default();
+    let (mut gpu_split, mut submits): ([Vec<f64>; 3], usize) = Default::default();
     let (mut ms, mut feats, mut stereo, mut ratios) =
         (Vec::with_capacity(n), 0usize, 0usize, Vec::new());
     for &(l, r) in &frames[..n] {
@@ -126,6 +149,12 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
             )
             .with_context(|| format!("{}", row.path.display()))?;
         ms.push(start.elapsed().as_secs_f64() * 1e3);
+        if let Some(t) = tracker.last_gpu_timing() {
+            gpu_split[0].push(t.upload.as_secs_f64() * 1e3);
+            gpu_split[1].push(t.gpu.as_secs_f64() * 1e3);
+            gpu_split[2].push(t.readback.as_secs_f64() * 1e3);
+            submits += t.submits as usize;
+        }
         let n0 = ff.obs.iter().filter(|o| o.cam == 0).count();
         feats += n0;
         stereo += ff.obs.len() - n0;
@@ -161,6 +190,13 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
         ms_per_frame_median: pct(0.5),
         ms_per_frame_p95: pct(0.95),
         ms_per_frame_mean: ms.iter().sum::<f64>() / n as f64,
+        gpu: adapter.map(|adapter| GpuReport {
+            adapter,
+            upload_ms_median: median(&mut gpu_split[0]),
+            gpu_wait_ms_median: median(&mut gpu_split[1]),
+            readback_ms_median: median(&mut gpu_split[2]),
+            submits_per_frame: submits as f64 / n as f64,
+        }),
     };
     if a.json {
         print_json(&report)

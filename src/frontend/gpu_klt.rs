@@ -8,7 +8,7 @@ use wgpu::util::DeviceExt as _;
 
 use super::klt::KltParams;
 use super::pyramid::Pyramid;
-use crate::gpu::{GpuContext, GpuError};
+use crate::gpu::{GpuContext, GpuError, GrowBuffer, read_back};
 
 /// One tracking request: track `p` from pyramid `src` (index into the slice given to
 /// [`GpuKlt::track`]) into pyramid `dst`, starting from `guess`; with `back`, also track the
@@ -29,26 +29,31 @@ pub struct KltResult {
     pub back: Option<(f32, f32)>,
 }
 
+/// A padded pyramid level as the shaders see it (byte offset into the image buffer).
 #[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct GpuLevel {
-    offset: u32,
-    w: u32,
-    h: u32,
-    stride: u32,
+#[derive(Clone, Copy, Pod, Zeroable, Debug, PartialEq)]
+pub(crate) struct GpuLevel {
+    pub offset: u32,
+    pub w: u32,
+    pub h: u32,
+    pub stride: u32,
 }
+
+/// No seed: the job starts at its own point.
+pub(crate) const NO_SEED: u32 = u32::MAX;
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
-struct GpuJob {
-    src: u32,
-    dst: u32,
-    px: f32,
-    py: f32,
-    gx: f32,
-    gy: f32,
-    back: u32,
-    pad: u32,
+pub(crate) struct GpuJob {
+    pub src: u32,
+    pub dst: u32,
+    pub px: f32,
+    pub py: f32,
+    pub gx: f32,
+    pub gy: f32,
+    pub back: u32,
+    /// [`NO_SEED`], or the job whose back-checked forward result is this job's start (and guess).
+    pub seed: u32,
 }
 
 #[repr(C)]
@@ -60,12 +65,13 @@ struct GpuParams {
     n_jobs: u32,
     eps: f32,
     min_eig: f32,
-    pad: [f32; 2],
+    fb2: f32,
+    pad: f32,
 }
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
-struct GpuOut {
+pub(crate) struct GpuOut {
     x: f32,
     y: f32,
     bx: f32,
@@ -74,73 +80,126 @@ struct GpuOut {
     pad: [u32; 3],
 }
 
-/// A growable GPU buffer.
-struct Slot {
-    buf: wgpu::Buffer,
-    size: u64,
-}
-
-/// The GPU tracker: pipeline and reusable buffers.
-pub struct GpuKlt {
-    pipeline: wgpu::ComputePipeline,
-    pipeline_back: wgpu::ComputePipeline,
-    bind_back: Option<wgpu::BindGroup>,
-    img: Option<Slot>,
-    levels: Option<Slot>,
-    jobs: Option<Slot>,
-    out: Option<Slot>,
-    staging: Option<Slot>,
-    params: wgpu::Buffer,
-    bind: Option<wgpu::BindGroup>,
-    // Host scratch, reused.
-    bytes: Vec<u8>,
-    level_info: Vec<GpuLevel>,
-    job_data: Vec<GpuJob>,
-}
-
-fn ensure(
-    ctx: &GpuContext,
-    slot: &mut Option<Slot>,
-    size: u64,
-    usage: wgpu::BufferUsages,
-    label: &str,
-) -> bool {
-    let size = size.max(16).next_multiple_of(16);
-    if slot.as_ref().is_some_and(|s| s.size >= size) {
-        return false;
+impl GpuOut {
+    pub(crate) fn result(&self) -> KltResult {
+        KltResult {
+            fwd: (self.ok & 1 != 0).then_some((self.x, self.y)),
+            back: (self.ok & 2 != 0).then_some((self.bx, self.by)),
+        }
     }
-    let buf = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some(label),
-        size,
-        usage,
-        mapped_at_creation: false,
-    });
-    *slot = Some(Slot { buf, size });
-    true
 }
 
-impl GpuKlt {
-    pub fn new(ctx: &GpuContext) -> Self {
-        let module = ctx
+/// Bytes per result in the output buffer.
+pub(crate) const OUT_BYTES: u64 = std::mem::size_of::<GpuOut>() as u64;
+
+/// The KLT shader's pipelines with one explicit bind-group layout (images, level table, jobs,
+/// parameters, results), shared by the standalone [`GpuKlt`] and the resident front end.
+pub(crate) struct KltKernel {
+    layout: wgpu::BindGroupLayout,
+    forward: wgpu::ComputePipeline,
+    back: wgpu::ComputePipeline,
+    chained: wgpu::ComputePipeline,
+    chained_back: wgpu::ComputePipeline,
+    params: wgpu::Buffer,
+}
+
+/// Bind-group layout entries for compute buffers: `(binding, kind)`.
+pub(crate) fn layout_entries(kinds: &[wgpu::BufferBindingType]) -> Vec<wgpu::BindGroupLayoutEntry> {
+    kinds
+        .iter()
+        .enumerate()
+        .map(|(i, &ty)| wgpu::BindGroupLayoutEntry {
+            binding: i as u32,
+            visibility: wgpu::ShaderStages::COMPUTE,
+            ty: wgpu::BindingType::Buffer {
+                ty,
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        })
+        .collect()
+}
+
+/// Compute pipelines for `entries` of one WGSL module, all with `layout`.
+pub(crate) fn pipelines<const N: usize>(
+    ctx: &GpuContext,
+    label: &str,
+    source: &'static str,
+    layout: &wgpu::BindGroupLayout,
+    entries: [&str; N],
+) -> [wgpu::ComputePipeline; N] {
+    let module = ctx
+        .device
+        .create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(label),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
+    let pl = ctx
+        .device
+        .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(label),
+            bind_group_layouts: &[Some(layout)],
+            immediate_size: 0,
+        });
+    entries.map(|entry| {
+        ctx.device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(entry),
+                layout: Some(&pl),
+                module: &module,
+                entry_point: Some(entry),
+                compilation_options: Default::default(),
+                cache: None,
+            })
+    })
+}
+
+/// A bind group over whole buffers, in binding order.
+pub(crate) fn bind_group(
+    ctx: &GpuContext,
+    label: &str,
+    layout: &wgpu::BindGroupLayout,
+    buffers: &[wgpu::BindingResource<'_>],
+) -> wgpu::BindGroup {
+    let entries: Vec<_> = buffers
+        .iter()
+        .enumerate()
+        .map(|(i, r)| wgpu::BindGroupEntry {
+            binding: i as u32,
+            resource: r.clone(),
+        })
+        .collect();
+    ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some(label),
+        layout,
+        entries: &entries,
+    })
+}
+
+impl KltKernel {
+    pub(crate) fn new(ctx: &GpuContext) -> Self {
+        use wgpu::BufferBindingType as B;
+        let ro = B::Storage { read_only: true };
+        let layout = ctx
             .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some("frontend_klt"),
-                source: wgpu::ShaderSource::Wgsl(
-                    include_str!("../../shaders/frontend_klt.wgsl").into(),
-                ),
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some("klt"),
+                entries: &layout_entries(&[
+                    ro,
+                    ro,
+                    ro,
+                    B::Uniform,
+                    B::Storage { read_only: false },
+                ]),
             });
-        let make = |entry: &str| {
-            ctx.device
-                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(entry),
-                    layout: None,
-                    module: &module,
-                    entry_point: Some(entry),
-                    compilation_options: Default::default(),
-                    cache: None,
-                })
-        };
-        let (pipeline, pipeline_back) = (make("main"), make("main_back"));
+        let [forward, back, chained, chained_back] = pipelines(
+            ctx,
+            "frontend_klt",
+            include_str!("../../shaders/frontend_klt.wgsl"),
+            &layout,
+            ["main", "main_back", "main_chained", "main_chained_back"],
+        );
         let params = ctx
             .device
             .create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -148,16 +207,121 @@ impl GpuKlt {
                 contents: bytemuck::bytes_of(&GpuParams::zeroed()),
                 usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             });
-        GpuKlt {
-            pipeline,
-            pipeline_back,
-            bind_back: None,
-            img: None,
-            levels: None,
-            jobs: None,
-            out: None,
-            staging: None,
+        KltKernel {
+            layout,
+            forward,
+            back,
+            chained,
+            chained_back,
             params,
+        }
+    }
+
+    /// The bind group for these buffers.
+    pub(crate) fn bind(
+        &self,
+        ctx: &GpuContext,
+        img: &wgpu::Buffer,
+        levels: &wgpu::Buffer,
+        jobs: &wgpu::Buffer,
+        out: &wgpu::Buffer,
+    ) -> wgpu::BindGroup {
+        bind_group(
+            ctx,
+            "klt",
+            &self.layout,
+            &[
+                img.as_entire_binding(),
+                levels.as_entire_binding(),
+                jobs.as_entire_binding(),
+                self.params.as_entire_binding(),
+                out.as_entire_binding(),
+            ],
+        )
+    }
+
+    /// Queues the parameters for the next submit; `fb_threshold_px` gates chained jobs' seeds.
+    pub(crate) fn write_params(
+        &self,
+        ctx: &GpuContext,
+        params: &KltParams,
+        top: usize,
+        n_jobs: usize,
+        fb_threshold_px: f32,
+    ) {
+        let win = params.window.clamp(3, super::klt::MAX_WINDOW) | 1;
+        let gp = GpuParams {
+            win: win as u32,
+            top: top as u32,
+            max_iter: params.max_iterations as u32,
+            n_jobs: n_jobs as u32,
+            eps: params.epsilon,
+            min_eig: params.min_eigen,
+            fb2: fb_threshold_px * fb_threshold_px,
+            pad: 0.0,
+        };
+        ctx.queue
+            .write_buffer(&self.params, 0, bytemuck::bytes_of(&gp));
+    }
+
+    /// Records the dispatches: plain jobs forward (and back when any asks), then chained jobs
+    /// (and theirs). Storage writes of one dispatch are visible to the next in the same pass.
+    pub(crate) fn encode(
+        &self,
+        pass: &mut wgpu::ComputePass<'_>,
+        bind: &wgpu::BindGroup,
+        n_jobs: usize,
+        back: bool,
+        chained: bool,
+    ) {
+        if n_jobs == 0 {
+            return;
+        }
+        let groups = (n_jobs as u32).div_ceil(64);
+        pass.set_bind_group(0, bind, &[]);
+        let mut run = |p: &wgpu::ComputePipeline| {
+            pass.set_pipeline(p);
+            pass.dispatch_workgroups(groups, 1, 1);
+        };
+        run(&self.forward);
+        if back {
+            run(&self.back);
+        }
+        if chained {
+            run(&self.chained);
+            if back {
+                run(&self.chained_back);
+            }
+        }
+    }
+}
+
+/// The standalone GPU tracker over CPU-built pyramids: kernel and reusable buffers.
+pub struct GpuKlt {
+    kernel: KltKernel,
+    img: GrowBuffer,
+    levels: GrowBuffer,
+    jobs: GrowBuffer,
+    out: GrowBuffer,
+    staging: GrowBuffer,
+    bind: Option<wgpu::BindGroup>,
+    // Host scratch, reused.
+    bytes: Vec<u8>,
+    level_info: Vec<GpuLevel>,
+    job_data: Vec<GpuJob>,
+}
+
+impl GpuKlt {
+    pub fn new(ctx: &GpuContext) -> Self {
+        use wgpu::BufferUsages as U;
+        let storage = U::STORAGE | U::COPY_DST;
+        GpuKlt {
+            kernel: KltKernel::new(ctx),
+            img: GrowBuffer::new("klt images", storage),
+            levels: GrowBuffer::new("klt levels", storage),
+            jobs: GrowBuffer::new("klt jobs", storage),
+            out: GrowBuffer::new("klt out", U::STORAGE | U::COPY_SRC),
+            staging: GrowBuffer::new("klt staging", U::MAP_READ | U::COPY_DST),
             bind: None,
             bytes: Vec::new(),
             level_info: Vec::new(),
@@ -178,7 +342,6 @@ impl GpuKlt {
         if jobs.is_empty() {
             return Ok(());
         }
-        let win = params.window.clamp(3, super::klt::MAX_WINDOW) | 1;
         let n_levels = pyramids.iter().map(|p| p.levels.len()).min().unwrap_or(1);
         let top = params.levels.min(n_levels - 1);
         // Images and level table.
@@ -210,102 +373,34 @@ impl GpuKlt {
             gx: j.guess.0,
             gy: j.guess.1,
             back: j.back as u32,
-            pad: 0,
+            seed: NO_SEED,
         }));
-        let storage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST;
-        let out_bytes = (jobs.len() * std::mem::size_of::<GpuOut>()) as u64;
-        let mut grown = false;
-        grown |= ensure(
+        let out_bytes = jobs.len() as u64 * OUT_BYTES;
+        let mut grown = self.img.ensure(ctx, self.bytes.len() as u64);
+        grown |= self.levels.ensure(
             ctx,
-            &mut self.img,
-            self.bytes.len() as u64,
-            storage,
-            "klt images",
+            std::mem::size_of_val(self.level_info.as_slice()) as u64,
         );
-        grown |= ensure(
-            ctx,
-            &mut self.levels,
-            (self.level_info.len() * 16) as u64,
-            storage,
-            "klt levels",
-        );
-        grown |= ensure(
-            ctx,
-            &mut self.jobs,
-            std::mem::size_of_val(self.job_data.as_slice()) as u64,
-            storage,
-            "klt jobs",
-        );
-        grown |= ensure(
-            ctx,
-            &mut self.out,
-            out_bytes,
-            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            "klt out",
-        );
-        ensure(
-            ctx,
-            &mut self.staging,
-            out_bytes,
-            wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            "klt staging",
-        );
-        let (img, levels, job_buf, out_buf) = (
-            &self.img.as_ref().expect("ensured").buf,
-            &self.levels.as_ref().expect("ensured").buf,
-            &self.jobs.as_ref().expect("ensured").buf,
-            &self.out.as_ref().expect("ensured").buf,
-        );
+        grown |= self
+            .jobs
+            .ensure(ctx, std::mem::size_of_val(self.job_data.as_slice()) as u64);
+        grown |= self.out.ensure(ctx, out_bytes);
+        self.staging.ensure(ctx, out_bytes);
         if grown || self.bind.is_none() {
-            let entries = [
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: img.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: levels.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: job_buf.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: self.params.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 4,
-                    resource: out_buf.as_entire_binding(),
-                },
-            ];
-            // Pipelines with derived layouts need a bind group each.
-            let group = |p: &wgpu::ComputePipeline| {
-                ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                    label: Some("klt"),
-                    layout: &p.get_bind_group_layout(0),
-                    entries: &entries,
-                })
-            };
-            self.bind = Some(group(&self.pipeline));
-            self.bind_back = Some(group(&self.pipeline_back));
+            self.bind = Some(self.kernel.bind(
+                ctx,
+                self.img.get(),
+                self.levels.get(),
+                self.jobs.get(),
+                self.out.get(),
+            ));
         }
-        ctx.queue.write_buffer(img, 0, &self.bytes);
+        ctx.queue.write_buffer(self.img.get(), 0, &self.bytes);
         ctx.queue
-            .write_buffer(levels, 0, bytemuck::cast_slice(&self.level_info));
+            .write_buffer(self.levels.get(), 0, bytemuck::cast_slice(&self.level_info));
         ctx.queue
-            .write_buffer(job_buf, 0, bytemuck::cast_slice(&self.job_data));
-        let gp = GpuParams {
-            win: win as u32,
-            top: top as u32,
-            max_iter: params.max_iterations as u32,
-            n_jobs: jobs.len() as u32,
-            eps: params.epsilon,
-            min_eig: params.min_eigen,
-            pad: [0.0; 2],
-        };
-        ctx.queue
-            .write_buffer(&self.params, 0, bytemuck::bytes_of(&gp));
+            .write_buffer(self.jobs.get(), 0, bytemuck::cast_slice(&self.job_data));
+        self.kernel.write_params(ctx, params, top, jobs.len(), 0.0);
         let mut enc = ctx
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("klt") });
@@ -314,59 +409,40 @@ impl GpuKlt {
                 label: Some("klt"),
                 timestamp_writes: None,
             });
-            let groups = (jobs.len() as u32).div_ceil(64);
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, self.bind.as_ref(), &[]);
-            pass.dispatch_workgroups(groups, 1, 1);
-            if jobs.iter().any(|j| j.back) {
-                // Storage writes of one dispatch are visible to the next in the same pass.
-                pass.set_pipeline(&self.pipeline_back);
-                pass.set_bind_group(0, self.bind_back.as_ref(), &[]);
-                pass.dispatch_workgroups(groups, 1, 1);
-            }
+            let bind = self.bind.as_ref().expect("bound above");
+            let back = jobs.iter().any(|j| j.back);
+            self.kernel.encode(&mut pass, bind, jobs.len(), back, false);
         }
-        let staging = &self.staging.as_ref().expect("ensured").buf;
-        enc.copy_buffer_to_buffer(out_buf, 0, staging, 0, out_bytes);
+        enc.copy_buffer_to_buffer(self.out.get(), 0, self.staging.get(), 0, out_bytes);
         ctx.queue.submit([enc.finish()]);
-        let slice = staging.slice(..out_bytes);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        ctx.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| GpuError::Readback(e.to_string()))?;
-        rx.recv()
-            .map_err(|e| GpuError::Readback(e.to_string()))?
-            .map_err(|e| GpuError::Readback(e.to_string()))?;
-        {
-            let data = slice
-                .get_mapped_range()
-                .map_err(|e| GpuError::Readback(e.to_string()))?;
-            let res: &[GpuOut] = bytemuck::cast_slice(&data);
-            out.extend(res.iter().map(|r| KltResult {
-                fwd: (r.ok & 1 != 0).then_some((r.x, r.y)),
-                back: (r.ok & 2 != 0).then_some((r.bx, r.by)),
-            }));
-        }
-        staging.unmap();
+        read_back(ctx, self.staging.get(), out_bytes, |data| {
+            let res: &[GpuOut] = bytemuck::cast_slice(data);
+            out.extend(res.iter().map(GpuOut::result));
+        })?;
         Ok(())
     }
 }
 
 #[cfg(test)]
-mod tests {
-    /// The shader parses and validates on any machine, with or without a GPU.
-    #[test]
-    fn shader_validates() {
-        let src = include_str!("../../shaders/frontend_klt.wgsl");
+pub(crate) mod tests {
+    /// Parses and validates a shader with naga (no GPU needed).
+    pub(crate) fn validate(name: &str, src: &str) {
         let module = naga::front::wgsl::parse_str(src)
-            .unwrap_or_else(|e| panic!("{}", e.emit_to_string(src)));
+            .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(src)));
         naga::valid::Validator::new(
             naga::valid::ValidationFlags::all(),
             naga::valid::Capabilities::empty(),
         )
         .validate(&module)
-        .expect("frontend_klt.wgsl validates");
+        .unwrap_or_else(|e| panic!("{name} does not validate: {e:?}"));
+    }
+
+    /// The shader parses and validates on any machine, with or without a GPU.
+    #[test]
+    fn shader_validates() {
+        validate(
+            "frontend_klt.wgsl",
+            include_str!("../../shaders/frontend_klt.wgsl"),
+        );
     }
 }

@@ -80,6 +80,25 @@ impl Pyramid {
     }
 }
 
+impl Pyramid {
+    /// Replaces the levels with padded `w x h` buffers made elsewhere (the GPU twin reads its
+    /// levels back into a CPU pyramid this way); each buffer holds at least
+    /// `(w + 2 PAD) * (h + 2 PAD)` bytes, extra bytes are ignored.
+    pub(crate) fn load_padded<'a>(
+        &mut self,
+        levels: impl ExactSizeIterator<Item = (usize, usize, &'a [u8])>,
+    ) {
+        self.levels.resize_with(levels.len(), Level::default);
+        for (l, (w, h, bytes)) in self.levels.iter_mut().zip(levels) {
+            let n = (w + 2 * PAD) * (h + 2 * PAD);
+            l.w = w;
+            l.h = h;
+            l.img.clear();
+            l.img.extend_from_slice(&bytes[..n]);
+        }
+    }
+}
+
 /// `dst` = Gaussian-blurred (1 4 6 4 1)^2 / 256 and decimated `src`, size ((w+1)/2, (h+1)/2).
 /// The padded source supplies the border (replicated edge).
 fn pyr_down(src: &Level, dst: &mut Level, scratch: &mut Vec<u16>) {

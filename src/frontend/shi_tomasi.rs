@@ -91,6 +91,62 @@ impl Detector {
                 }
             }
         }
+        self.select(w, h, existing, wanted, p, out);
+    }
+
+    /// The same detection from precomputed 3x3 local maxima `(response, x, y)` inside the
+    /// border, in any order (the GPU's NMS survivors): the mask around `existing`, the quality
+    /// threshold and the grid-balanced selection run here. One difference from
+    /// [`Detector::detect`]: the threshold is relative to the best *local maximum* that is free,
+    /// not the best free pixel. They differ only when the best free pixel sits on the mask's
+    /// edge below a stronger masked neighbour; the threshold is then a little lower and may
+    /// admit a few of the weakest candidates.
+    pub fn select_from(
+        &mut self,
+        w: usize,
+        h: usize,
+        local_maxima: &[(f32, u32, u32)],
+        existing: &[(f32, f32)],
+        wanted: usize,
+        p: &DetectParams,
+        out: &mut Vec<(f32, f32)>,
+    ) {
+        if wanted == 0 || w == 0 || h == 0 {
+            return;
+        }
+        self.free_mask(w, h, existing, p.min_distance);
+        let free = &self.free;
+        let is_free = |x: u32, y: u32| {
+            (x as usize) < w && (y as usize) < h && free[y as usize * w + x as usize] != 0
+        };
+        let max = local_maxima
+            .iter()
+            .filter(|c| is_free(c.1, c.2))
+            .fold(0.0f32, |m, c| m.max(c.0));
+        if max <= 0.0 {
+            return;
+        }
+        let thresh = p.quality_level * max;
+        self.candidates.clear();
+        self.candidates.extend(
+            local_maxima
+                .iter()
+                .filter(|c| c.0 > thresh && is_free(c.1, c.2)),
+        );
+        self.select(w, h, existing, wanted, p, out);
+    }
+
+    /// Takes candidates strongest first, as many as `wanted`, keeping `min_distance` from each
+    /// other and from `existing`, the first pass with a per-cell quota.
+    fn select(
+        &mut self,
+        w: usize,
+        h: usize,
+        existing: &[(f32, f32)],
+        wanted: usize,
+        p: &DetectParams,
+        out: &mut Vec<(f32, f32)>,
+    ) {
         // Strongest first; ties broken by position for determinism.
         self.candidates
             .sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.2.cmp(&b.2)).then(a.1.cmp(&b.1)));

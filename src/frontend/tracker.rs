@@ -9,7 +9,8 @@
 use nalgebra::{Matrix3, Vector2};
 use rayon::prelude::*;
 
-use super::gpu_klt::{GpuKlt, KltJob, KltResult};
+use super::gpu_frame::{GpuFrameInput, GpuFrameOutput, GpuFrontend, GpuTiming};
+use super::gpu_klt::KltResult;
 use super::klt::{self, KltParams};
 use super::pyramid::Pyramid;
 use super::ransac::{fundamental_inliers, sampson_sq};
@@ -119,53 +120,43 @@ pub struct Tracker {
     new_pts: Vec<(f32, f32)>,
     inliers: Vec<bool>,
     right_pts: Vec<Option<(f32, f32)>>,
-    /// The GPU's KLT when the tracker runs with the GPU backend.
+    right_new: Vec<Option<(f32, f32)>>,
+    /// For each tracked entry of `next`, its index in `feats` (the GPU's stereo results are
+    /// per previous feature).
+    next_src: Vec<usize>,
+    /// The GPU front end when the tracker runs with the GPU backend.
     gpu: Option<Box<GpuTracking>>,
 }
 
-/// KLT on the GPU: the device, the kernel and reused job lists.
+/// The front end on the GPU: the device, the resident stages and their last results.
 pub struct GpuTracking {
     ctx: GpuContext,
-    klt: GpuKlt,
-    jobs: Vec<KltJob>,
-    results: Vec<KltResult>,
+    front: GpuFrontend,
+    out: GpuFrameOutput,
+    warned_overflow: bool,
 }
 
-/// Tracks `pts` from `a` into `b` with a forward-backward check (on the GPU when given, in one
-/// submit; else on all CPU cores); `out[i]` is the tracked point or None.
+/// Whether the back-tracked point of `r` lands within the threshold of `p`: the tracked point.
+fn back_checked(p: (f32, f32), r: &KltResult, max_d2: f32) -> Option<(f32, f32)> {
+    match (r.fwd, r.back) {
+        (Some(q), Some(b)) if (b.0 - p.0).powi(2) + (b.1 - p.1).powi(2) <= max_d2 => Some(q),
+        _ => None,
+    }
+}
+
+/// Tracks `pts` from `a` into `b` with a forward-backward check on all CPU cores; `out[i]` is
+/// the tracked point or None.
 fn track_with_back_check(
     a: &Pyramid,
     b: &Pyramid,
     pts: &[(f32, f32)],
     params: &TrackerParams,
-    gpu: Option<&mut GpuTracking>,
     out: &mut Vec<Option<(f32, f32)>>,
-) -> Result<(), FrontendError> {
+) {
     let max_d2 = params.fb_threshold_px * params.fb_threshold_px;
     let close =
         |p: (f32, f32), back: (f32, f32)| (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2) <= max_d2;
     out.clear();
-    if let Some(g) = gpu {
-        g.jobs.clear();
-        g.jobs.extend(pts.iter().map(|&p| KltJob {
-            src: 0,
-            dst: 1,
-            p,
-            guess: p,
-            back: true,
-        }));
-        g.klt
-            .track(&g.ctx, &[a, b], &g.jobs, &params.klt, &mut g.results)?;
-        out.extend(
-            pts.iter()
-                .zip(&g.results)
-                .map(|(&p, r)| match (r.fwd, r.back) {
-                    (Some(q), Some(back)) if close(p, back) => Some(q),
-                    _ => None,
-                }),
-        );
-        return Ok(());
-    }
     out.resize(pts.len(), None);
     pts.par_iter()
         .zip(out.par_iter_mut())
@@ -180,7 +171,6 @@ fn track_with_back_check(
                 *slot = Some(q);
             }
         });
-    Ok(())
 }
 
 /// Features of one frame, column-wise.
@@ -253,21 +243,29 @@ impl Tracker {
             new_pts: Vec::new(),
             inliers: Vec::new(),
             right_pts: Vec::new(),
+            right_new: Vec::new(),
+            next_src: Vec::new(),
             gpu: None,
         }
     }
 
-    /// The same tracker with its Lucas-Kanade on the GPU (pyramids, corners, RANSAC and
-    /// bookkeeping stay on the CPU).
+    /// The same tracker on the GPU: pyramids, corner response and NMS, temporal tracking and the
+    /// tracked features' stereo matches in one submit per frame; RANSAC, corner selection, the new
+    /// corners' stereo matches and the bookkeeping stay on the CPU.
     pub fn with_gpu(mut self, ctx: GpuContext) -> Self {
-        let klt = GpuKlt::new(&ctx);
+        let front = GpuFrontend::new(&ctx);
         self.gpu = Some(Box::new(GpuTracking {
             ctx,
-            klt,
-            jobs: Vec::new(),
-            results: Vec::new(),
+            front,
+            out: GpuFrameOutput::default(),
+            warned_overflow: false,
         }));
         self
+    }
+
+    /// Where the last frame's GPU time went (None on the CPU backend).
+    pub fn last_gpu_timing(&self) -> Option<GpuTiming> {
+        self.gpu.as_ref().map(|g| g.out.timing)
     }
 
     /// Whether tracking runs on the GPU.
@@ -315,12 +313,50 @@ impl Tracker {
         let levels = self.params.klt.levels + 1;
         std::mem::swap(&mut self.prev, &mut self.cur);
         let stereo = self.params.stereo && right.is_some() && self.cams.len() > 1;
-        {
+        let (w1, h1) = self
+            .cams
+            .get(1)
+            .map_or((w, h), |c| (c.width as usize, c.height as usize));
+        let params = self.params;
+        let max_d2 = params.fb_threshold_px * params.fb_threshold_px;
+        if let Some(g) = self.gpu.as_deref_mut() {
+            // 1. (GPU) Pyramids, corners, temporal tracking and its stereo matches.
+            let input = GpuFrameInput {
+                left,
+                left_size: (w, h),
+                right: right.filter(|_| stereo).map(|r| (r, (w1, h1))),
+                track: &self.feats.pts,
+                levels,
+                detect_border: Some(params.detect.border),
+                read_pyramids: stereo,
+            };
+            g.front.frame(
+                &g.ctx,
+                &input,
+                &params.klt,
+                params.fb_threshold_px,
+                &mut g.out,
+                &mut self.cur,
+                &mut self.right,
+            )?;
+            if g.out.maxima_found > g.out.local_maxima.len() && !g.warned_overflow {
+                tracing::warn!(
+                    "GPU corner list overflowed ({} local maxima, {} kept); detection is no longer deterministic",
+                    g.out.maxima_found,
+                    g.out.local_maxima.len()
+                );
+                g.warned_overflow = true;
+            }
+            self.tracked.clear();
+            self.tracked.extend(
+                self.feats
+                    .pts
+                    .iter()
+                    .zip(&g.out.temporal)
+                    .map(|(&p, r)| back_checked(p, r, max_d2)),
+            );
+        } else {
             let (cur, rp) = (&mut self.cur, &mut self.right);
-            let (w1, h1) = self
-                .cams
-                .get(1)
-                .map_or((w, h), |c| (c.width as usize, c.height as usize));
             rayon::join(
                 || cur.build(left, w, h, levels),
                 || {
@@ -329,20 +365,18 @@ impl Tracker {
                     }
                 },
             );
+            // 1. Temporal tracking with forward-backward check.
+            track_with_back_check(
+                &self.prev,
+                &self.cur,
+                &self.feats.pts,
+                &params,
+                &mut self.tracked,
+            );
         }
         let previous = self.feats.pts.len();
         let focal0 = self.focal();
 
-        // 1. Temporal tracking with forward-backward check.
-        let params = self.params;
-        track_with_back_check(
-            &self.prev,
-            &self.cur,
-            &self.feats.pts,
-            &params,
-            self.gpu.as_deref_mut(),
-            &mut self.tracked,
-        )?;
         // 2. RANSAC on the survivors (previous and current undistorted coordinates).
         self.keep.clear();
         self.kept_prev.clear();
@@ -376,6 +410,7 @@ impl Tracker {
         out.obs.clear();
         let next = &mut self.next;
         next.clear();
+        self.next_src.clear();
         for (k, &i) in self.keep.iter().enumerate() {
             if !self.inliers[k] {
                 continue;
@@ -388,19 +423,32 @@ impl Tracker {
                 (0.0, 0.0)
             };
             next.push(self.feats.ids[i], q, n, self.feats.lens[i] + 1, v);
+            self.next_src.push(i);
         }
         let tracked = next.ids.len();
 
         // 3. New corners where there is room.
         if next.pts.len() < params.max_features {
             self.new_pts.clear();
-            self.detector.detect(
-                &self.cur.levels[0],
-                &next.pts,
-                params.max_features - next.pts.len(),
-                &params.detect,
-                &mut self.new_pts,
-            );
+            let wanted = params.max_features - next.pts.len();
+            match self.gpu.as_deref() {
+                Some(g) => self.detector.select_from(
+                    w,
+                    h,
+                    &g.out.local_maxima,
+                    &next.pts,
+                    wanted,
+                    &params.detect,
+                    &mut self.new_pts,
+                ),
+                None => self.detector.detect(
+                    &self.cur.levels[0],
+                    &next.pts,
+                    wanted,
+                    &params.detect,
+                    &mut self.new_pts,
+                ),
+            }
             for &p in &self.new_pts {
                 if let Some(n) = undistort(&self.cams, 0, p) {
                     next.push(self.next_id, p, n, 1, (0.0, 0.0));
@@ -424,14 +472,34 @@ impl Tracker {
 
         // 4. Stereo: cam0 -> cam1 with back-check and epipolar gating.
         if stereo {
-            track_with_back_check(
-                &self.cur,
-                &self.right,
-                &next.pts,
-                &params,
-                self.gpu.as_deref_mut(),
-                &mut self.right_pts,
-            )?;
+            match self.gpu.as_deref() {
+                Some(g) => {
+                    // Tracked features: matched on the GPU in the frame's submit. New corners:
+                    // here, over the read-back pyramids.
+                    self.right_pts.clear();
+                    self.right_pts.extend(
+                        self.next_src
+                            .iter()
+                            .zip(&next.pts)
+                            .map(|(&i, &p)| back_checked(p, &g.out.stereo[i], max_d2)),
+                    );
+                    track_with_back_check(
+                        &self.cur,
+                        &self.right,
+                        &next.pts[tracked..],
+                        &params,
+                        &mut self.right_new,
+                    );
+                    self.right_pts.extend_from_slice(&self.right_new);
+                }
+                None => track_with_back_check(
+                    &self.cur,
+                    &self.right,
+                    &next.pts,
+                    &params,
+                    &mut self.right_pts,
+                ),
+            }
             let e = self.essential_01.expect("stereo has an epipolar matrix");
             let thr = (params.epipolar_threshold_px / focal0).powi(2);
             for i in 0..next.pts.len() {
