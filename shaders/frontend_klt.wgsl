@@ -5,8 +5,9 @@
 //
 // A job either starts at its own point or is chained: it starts where another job's forward
 // result landed, if that job passed its forward-backward check (stereo matching of the features
-// just tracked, in the same submit). Plain jobs run in `main` and `main_back`, chained ones in
-// `main_chained` and `main_chained_back`, each a dispatch of its own.
+// just tracked, in the same submit). `main` and `main_back` run either the plain or the chained
+// jobs, as `params.chained` says; each phase is a dispatch of its own (two pipelines, not four:
+// lavapipe takes seconds to compile each).
 
 struct Level {
     offset: u32, // byte offset of the padded buffer in `img`
@@ -34,7 +35,7 @@ struct Params {
     eps: f32,
     min_eig: f32,
     fb2: f32, // a seed's back-tracked point must land within sqrt(fb2) px of its start
-    pad1: f32,
+    chained: u32, // this dispatch runs the chained jobs (else the plain ones)
 };
 
 struct Out {
@@ -53,16 +54,23 @@ struct Out {
 @group(0) @binding(2) var<storage, read> jobs: array<Job>;
 @group(0) @binding(3) var<uniform> params: Params;
 @group(0) @binding(4) var<storage, read_write> results: array<Out>;
+// Per-job template storage (values, gradients, interpolated patch), SCRATCH floats per job.
+// Not private arrays: drivers that lower dynamically indexed private arrays to selects
+// (llvmpipe) took minutes to compile them and ran them slowly; real GPUs spill them to the
+// same kind of memory anyway.
+@group(0) @binding(5) var<storage, read_write> scratch: array<f32>;
 
 const PAD: i32 = 16;
 const NO_SEED: u32 = 0xffffffffu;
 const LANES: u32 = 8u;
 const MAX_WIN: u32 = 31u;
 
-var<private> tv: array<f32, 961>;
-var<private> tgx: array<f32, 961>;
-var<private> tgy: array<f32, 961>;
-var<private> tpatch: array<f32, 1089>;
+const TV: u32 = 0u;
+const TGX: u32 = 961u;
+const TGY: u32 = 1922u;
+const TPATCH: u32 = 2883u;
+const SCRATCH: u32 = 3972u; // 3 * 31 * 31 + 33 * 33
+var<private> base: u32;
 
 fn pixel(l: Level, x: i32, y: i32) -> f32 {
     let i = l.offset + u32((y + PAD) * i32(l.stride) + x + PAD);
@@ -103,26 +111,26 @@ fn sample_template(l: Level, c: vec2<f32>, win: u32) -> vec4<f32> {
     let side = win + 2u;
     for (var r = 0u; r < side; r++) {
         for (var q = 0u; q < side; q++) {
-            tpatch[r * side + q] = bilinear(l, k.x0 - 1 + i32(q), k.y0 - 1 + i32(r), k.w);
+            scratch[base + TPATCH + r * side + q] = bilinear(l, k.x0 - 1 + i32(q), k.y0 - 1 + i32(r), k.w);
         }
     }
     var a = vec3<f32>(0.0, 0.0, 0.0);
     for (var r = 0u; r < win; r++) {
         for (var q = 0u; q < win; q++) {
-            let m0 = tpatch[r * side + q];
-            let m1 = tpatch[r * side + q + 1u];
-            let m2 = tpatch[r * side + q + 2u];
-            let c0 = tpatch[(r + 1u) * side + q];
-            let c1 = tpatch[(r + 1u) * side + q + 1u];
-            let c2 = tpatch[(r + 1u) * side + q + 2u];
-            let q0 = tpatch[(r + 2u) * side + q];
-            let q1 = tpatch[(r + 2u) * side + q + 1u];
-            let q2 = tpatch[(r + 2u) * side + q + 2u];
+            let m0 = scratch[base + TPATCH + r * side + q];
+            let m1 = scratch[base + TPATCH + r * side + q + 1u];
+            let m2 = scratch[base + TPATCH + r * side + q + 2u];
+            let c0 = scratch[base + TPATCH + (r + 1u) * side + q];
+            let c1 = scratch[base + TPATCH + (r + 1u) * side + q + 1u];
+            let c2 = scratch[base + TPATCH + (r + 1u) * side + q + 2u];
+            let q0 = scratch[base + TPATCH + (r + 2u) * side + q];
+            let q1 = scratch[base + TPATCH + (r + 2u) * side + q + 1u];
+            let q2 = scratch[base + TPATCH + (r + 2u) * side + q + 2u];
             let gx = (1.0 / 32.0) * (3.0 * (m2 - m0) + 10.0 * (c2 - c0) + 3.0 * (q2 - q0));
             let gy = (1.0 / 32.0) * (3.0 * (q0 - m0) + 10.0 * (q1 - m1) + 3.0 * (q2 - m2));
-            tv[r * win + q] = c1;
-            tgx[r * win + q] = gx;
-            tgy[r * win + q] = gy;
+            scratch[base + TV + r * win + q] = c1;
+            scratch[base + TGX + r * win + q] = gx;
+            scratch[base + TGY + r * win + q] = gy;
             a += vec3<f32>(gx * gx, gx * gy, gy * gy);
         }
     }
@@ -138,8 +146,8 @@ fn mismatch(l: Level, p: vec2<f32>, win: u32) -> vec3<f32> {
     var b = vec2<f32>(0.0, 0.0);
     for (var r = 0u; r < win; r++) {
         for (var q = 0u; q < win; q++) {
-            let d = bilinear(l, k.x0 + i32(q), k.y0 + i32(r), k.w) - tv[r * win + q];
-            b += d * vec2<f32>(tgx[r * win + q], tgy[r * win + q]);
+            let d = bilinear(l, k.x0 + i32(q), k.y0 + i32(r), k.w) - scratch[base + TV + r * win + q];
+            b += d * vec2<f32>(scratch[base + TGX + r * win + q], scratch[base + TGY + r * win + q]);
         }
     }
     return vec3<f32>(b, 1.0);
@@ -223,6 +231,7 @@ fn forward(j: u32, chained: bool) {
     if ((job.seed != NO_SEED) != chained) {
         return;
     }
+    base = j * SCRATCH;
     var out = Out(0.0, 0.0, 0.0, 0.0, 0u, 0u, 0u, 0u);
     let o = origin(job);
     if (o.z != 0.0) {
@@ -255,6 +264,7 @@ fn backward(j: u32, chained: bool) {
     if (job.back == 0u || out.ok == 0u) {
         return;
     }
+    base = j * SCRATCH;
     let o = origin(job);
     let r = track(job.dst, job.src, vec2<f32>(out.x, out.y), o.xy);
     if (r.z != 0.0) {
@@ -267,20 +277,10 @@ fn backward(j: u32, chained: bool) {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    forward(gid.x, false);
+    forward(gid.x, params.chained != 0u);
 }
 
 @compute @workgroup_size(64)
 fn main_back(@builtin(global_invocation_id) gid: vec3<u32>) {
-    backward(gid.x, false);
-}
-
-@compute @workgroup_size(64)
-fn main_chained(@builtin(global_invocation_id) gid: vec3<u32>) {
-    forward(gid.x, true);
-}
-
-@compute @workgroup_size(64)
-fn main_chained_back(@builtin(global_invocation_id) gid: vec3<u32>) {
-    backward(gid.x, true);
+    backward(gid.x, params.chained != 0u);
 }

@@ -72,9 +72,11 @@ fn gpu_pyramids_and_corners_match_cpu() {
             levels: 4,
             detect_border: Some(dp.border),
             read_pyramids: true,
+            klt: &params,
+            fb_threshold_px: 0.5,
         };
         front
-            .frame(&ctx, &input, &params, 0.5, &mut out, &mut gl, &mut gr)
+            .frame(&ctx, &input, &mut out, &mut gl, &mut gr)
             .unwrap();
         assert_eq!(out.timing.submits, 1);
         let (mut cl, mut cr) = (Pyramid::default(), Pyramid::default());
@@ -99,7 +101,7 @@ fn gpu_pyramids_and_corners_match_cpu() {
         for _ in 0..2 {
             let (mut a, mut b) = (Vec::new(), Vec::new());
             cpu_det.detect(&cl.levels[0], &existing, 150, &dp, &mut a);
-            gpu_det.select_from(cw, ch, &out.local_maxima, &existing, 150, &dp, &mut b);
+            gpu_det.select_from((cw, ch), &out.local_maxima, &existing, 150, &dp, &mut b);
             total += a.len().max(b.len());
             same += a.iter().filter(|p| b.contains(p)).count();
             existing = a.iter().step_by(3).copied().collect();

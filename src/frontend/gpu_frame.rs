@@ -12,7 +12,9 @@
 use std::time::{Duration, Instant};
 
 use super::gpu_corners::{self, CornerKernel};
-use super::gpu_klt::{GpuJob, GpuLevel, GpuOut, KltKernel, KltResult, NO_SEED, OUT_BYTES};
+use super::gpu_klt::{
+    GpuJob, GpuLevel, GpuOut, KltBind, KltKernel, KltResult, NO_SEED, OUT_BYTES, SCRATCH_BYTES,
+};
 use super::gpu_pyramid::{self, MAX_LEVELS, PyramidKernel};
 use super::klt::KltParams;
 use super::pyramid::Pyramid;
@@ -34,6 +36,10 @@ pub struct GpuFrameInput<'a> {
     pub detect_border: Option<usize>,
     /// Copy both new pyramids back (for CPU work on them and for tests).
     pub read_pyramids: bool,
+    pub klt: &'a KltParams,
+    /// A stereo job starts only from a temporal result whose back-tracked point lands this close
+    /// to its start, px (the tracker's forward-backward threshold).
+    pub fb_threshold_px: f32,
 }
 
 /// Where one frame's time went, host side.
@@ -129,10 +135,11 @@ pub struct GpuFrontend {
     level_buf: GrowBuffer,
     jobs: GrowBuffer,
     out: GrowBuffer,
+    scratch: GrowBuffer,
     response: GrowBuffer,
     cands: GrowBuffer,
     staging: GrowBuffer,
-    klt_bind: Option<wgpu::BindGroup>,
+    klt_bind: Option<KltBind>,
     corner_bind: Option<wgpu::BindGroup>,
     layout: Option<Layout>,
     /// The left slot written last, and whether it holds a frame of the current layout.
@@ -162,6 +169,7 @@ impl GpuFrontend {
             level_buf: GrowBuffer::new("front levels", storage),
             jobs: GrowBuffer::new("front jobs", storage),
             out: GrowBuffer::new("front klt out", U::STORAGE | U::COPY_SRC),
+            scratch: GrowBuffer::new("front klt scratch", U::STORAGE),
             response: GrowBuffer::new("front response", U::STORAGE),
             cands: GrowBuffer::new("front corners", U::STORAGE | U::COPY_SRC | U::COPY_DST),
             staging: GrowBuffer::new("front staging", U::MAP_READ | U::COPY_DST),
@@ -186,13 +194,12 @@ impl GpuFrontend {
         &mut self,
         ctx: &GpuContext,
         input: &GpuFrameInput<'_>,
-        klt: &KltParams,
-        fb_threshold_px: f32,
         out: &mut GpuFrameOutput,
         left_pyr: &mut Pyramid,
         right_pyr: &mut Pyramid,
     ) -> Result<(), GpuError> {
         let t0 = Instant::now();
+        let (klt, fb_threshold_px) = (input.klt, input.fb_threshold_px);
         let (w, h) = input.left_size;
         check_image("left", input.left, w, h)?;
         if let Some((r, (rw, rh))) = input.right {
@@ -274,6 +281,7 @@ impl GpuFrontend {
             .jobs
             .ensure(ctx, (n_jobs * std::mem::size_of::<GpuJob>()) as u64);
         grown |= self.out.ensure(ctx, out_bytes);
+        grown |= self.scratch.ensure(ctx, n_jobs as u64 * SCRATCH_BYTES);
         grown |= self.response.ensure(ctx, (w * h * 4) as u64);
         grown |= self.cands.ensure(ctx, cand_bytes);
         self.staging.ensure(ctx, read);
@@ -284,6 +292,7 @@ impl GpuFrontend {
                 self.level_buf.get(),
                 self.jobs.get(),
                 self.out.get(),
+                self.scratch.get(),
             ));
             self.corner_bind = Some(self.corners.bind(
                 ctx,

@@ -4,7 +4,6 @@
 //! then reused.
 
 use bytemuck::{Pod, Zeroable};
-use wgpu::util::DeviceExt as _;
 
 use super::klt::KltParams;
 use super::pyramid::Pyramid;
@@ -66,7 +65,7 @@ struct GpuParams {
     eps: f32,
     min_eig: f32,
     fb2: f32,
-    pad: f32,
+    chained: u32,
 }
 
 #[repr(C)]
@@ -89,19 +88,27 @@ impl GpuOut {
     }
 }
 
+/// Template scratch per job, bytes (the shader's `SCRATCH` floats).
+pub(crate) const SCRATCH_BYTES: u64 = 3972 * 4;
+
 /// Bytes per result in the output buffer.
 pub(crate) const OUT_BYTES: u64 = std::mem::size_of::<GpuOut>() as u64;
 
+/// Uniform slots are this far apart (WebGPU's minimum uniform offset alignment).
+const PARAMS_STRIDE: u64 = 256;
+
 /// The KLT shader's pipelines with one explicit bind-group layout (images, level table, jobs,
-/// parameters, results), shared by the standalone [`GpuKlt`] and the resident front end.
+/// parameters, results), shared by the standalone [`GpuKlt`] and the resident front end. The
+/// parameters have two slots, plain and chained phase, each with its bind group.
 pub(crate) struct KltKernel {
     layout: wgpu::BindGroupLayout,
     forward: wgpu::ComputePipeline,
     back: wgpu::ComputePipeline,
-    chained: wgpu::ComputePipeline,
-    chained_back: wgpu::ComputePipeline,
     params: wgpu::Buffer,
 }
+
+/// Bind groups of the two phases.
+pub(crate) struct KltBind([wgpu::BindGroup; 2]);
 
 /// Bind-group layout entries for compute buffers: `(binding, kind)`.
 pub(crate) fn layout_entries(kinds: &[wgpu::BufferBindingType]) -> Vec<wgpu::BindGroupLayoutEntry> {
@@ -191,28 +198,26 @@ impl KltKernel {
                     ro,
                     B::Uniform,
                     B::Storage { read_only: false },
+                    B::Storage { read_only: false },
                 ]),
             });
-        let [forward, back, chained, chained_back] = pipelines(
+        let [forward, back] = pipelines(
             ctx,
             "frontend_klt",
             include_str!("../../shaders/frontend_klt.wgsl"),
             &layout,
-            ["main", "main_back", "main_chained", "main_chained_back"],
+            ["main", "main_back"],
         );
-        let params = ctx
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("klt params"),
-                contents: bytemuck::bytes_of(&GpuParams::zeroed()),
-                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            });
+        let params = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("klt params"),
+            size: 2 * PARAMS_STRIDE,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
         KltKernel {
             layout,
             forward,
             back,
-            chained,
-            chained_back,
             params,
         }
     }
@@ -225,19 +230,27 @@ impl KltKernel {
         levels: &wgpu::Buffer,
         jobs: &wgpu::Buffer,
         out: &wgpu::Buffer,
-    ) -> wgpu::BindGroup {
-        bind_group(
-            ctx,
-            "klt",
-            &self.layout,
-            &[
-                img.as_entire_binding(),
-                levels.as_entire_binding(),
-                jobs.as_entire_binding(),
-                self.params.as_entire_binding(),
-                out.as_entire_binding(),
-            ],
-        )
+        scratch: &wgpu::Buffer,
+    ) -> KltBind {
+        KltBind([0, 1].map(|k| {
+            bind_group(
+                ctx,
+                "klt",
+                &self.layout,
+                &[
+                    img.as_entire_binding(),
+                    levels.as_entire_binding(),
+                    jobs.as_entire_binding(),
+                    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &self.params,
+                        offset: k * PARAMS_STRIDE,
+                        size: wgpu::BufferSize::new(std::mem::size_of::<GpuParams>() as u64),
+                    }),
+                    out.as_entire_binding(),
+                    scratch.as_entire_binding(),
+                ],
+            )
+        }))
     }
 
     /// Queues the parameters for the next submit; `fb_threshold_px` gates chained jobs' seeds.
@@ -250,18 +263,23 @@ impl KltKernel {
         fb_threshold_px: f32,
     ) {
         let win = params.window.clamp(3, super::klt::MAX_WINDOW) | 1;
-        let gp = GpuParams {
-            win: win as u32,
-            top: top as u32,
-            max_iter: params.max_iterations as u32,
-            n_jobs: n_jobs as u32,
-            eps: params.epsilon,
-            min_eig: params.min_eigen,
-            fb2: fb_threshold_px * fb_threshold_px,
-            pad: 0.0,
-        };
-        ctx.queue
-            .write_buffer(&self.params, 0, bytemuck::bytes_of(&gp));
+        let mut bytes = [0u8; 2 * PARAMS_STRIDE as usize];
+        for chained in 0..2 {
+            let gp = GpuParams {
+                win: win as u32,
+                top: top as u32,
+                max_iter: params.max_iterations as u32,
+                n_jobs: n_jobs as u32,
+                eps: params.epsilon,
+                min_eig: params.min_eigen,
+                fb2: fb_threshold_px * fb_threshold_px,
+                chained,
+            };
+            let at = chained as usize * PARAMS_STRIDE as usize;
+            bytes[at..at + std::mem::size_of::<GpuParams>()]
+                .copy_from_slice(bytemuck::bytes_of(&gp));
+        }
+        ctx.queue.write_buffer(&self.params, 0, &bytes);
     }
 
     /// Records the dispatches: plain jobs forward (and back when any asks), then chained jobs
@@ -269,7 +287,7 @@ impl KltKernel {
     pub(crate) fn encode(
         &self,
         pass: &mut wgpu::ComputePass<'_>,
-        bind: &wgpu::BindGroup,
+        bind: &KltBind,
         n_jobs: usize,
         back: bool,
         chained: bool,
@@ -278,19 +296,13 @@ impl KltKernel {
             return;
         }
         let groups = (n_jobs as u32).div_ceil(64);
-        pass.set_bind_group(0, bind, &[]);
-        let mut run = |p: &wgpu::ComputePipeline| {
-            pass.set_pipeline(p);
+        for phase in 0..1 + chained as usize {
+            pass.set_bind_group(0, &bind.0[phase], &[]);
+            pass.set_pipeline(&self.forward);
             pass.dispatch_workgroups(groups, 1, 1);
-        };
-        run(&self.forward);
-        if back {
-            run(&self.back);
-        }
-        if chained {
-            run(&self.chained);
             if back {
-                run(&self.chained_back);
+                pass.set_pipeline(&self.back);
+                pass.dispatch_workgroups(groups, 1, 1);
             }
         }
     }
@@ -303,8 +315,9 @@ pub struct GpuKlt {
     levels: GrowBuffer,
     jobs: GrowBuffer,
     out: GrowBuffer,
+    scratch: GrowBuffer,
     staging: GrowBuffer,
-    bind: Option<wgpu::BindGroup>,
+    bind: Option<KltBind>,
     // Host scratch, reused.
     bytes: Vec<u8>,
     level_info: Vec<GpuLevel>,
@@ -321,6 +334,7 @@ impl GpuKlt {
             levels: GrowBuffer::new("klt levels", storage),
             jobs: GrowBuffer::new("klt jobs", storage),
             out: GrowBuffer::new("klt out", U::STORAGE | U::COPY_SRC),
+            scratch: GrowBuffer::new("klt scratch", U::STORAGE),
             staging: GrowBuffer::new("klt staging", U::MAP_READ | U::COPY_DST),
             bind: None,
             bytes: Vec::new(),
@@ -385,6 +399,7 @@ impl GpuKlt {
             .jobs
             .ensure(ctx, std::mem::size_of_val(self.job_data.as_slice()) as u64);
         grown |= self.out.ensure(ctx, out_bytes);
+        grown |= self.scratch.ensure(ctx, jobs.len() as u64 * SCRATCH_BYTES);
         self.staging.ensure(ctx, out_bytes);
         if grown || self.bind.is_none() {
             self.bind = Some(self.kernel.bind(
@@ -393,6 +408,7 @@ impl GpuKlt {
                 self.levels.get(),
                 self.jobs.get(),
                 self.out.get(),
+                self.scratch.get(),
             ));
         }
         ctx.queue.write_buffer(self.img.get(), 0, &self.bytes);

@@ -103,8 +103,7 @@ impl Detector {
     /// admit a few of the weakest candidates.
     pub fn select_from(
         &mut self,
-        w: usize,
-        h: usize,
+        (w, h): (usize, usize),
         local_maxima: &[(f32, u32, u32)],
         existing: &[(f32, f32)],
         wanted: usize,

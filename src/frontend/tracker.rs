@@ -329,16 +329,11 @@ impl Tracker {
                 levels,
                 detect_border: Some(params.detect.border),
                 read_pyramids: stereo,
+                klt: &params.klt,
+                fb_threshold_px: params.fb_threshold_px,
             };
-            g.front.frame(
-                &g.ctx,
-                &input,
-                &params.klt,
-                params.fb_threshold_px,
-                &mut g.out,
-                &mut self.cur,
-                &mut self.right,
-            )?;
+            g.front
+                .frame(&g.ctx, &input, &mut g.out, &mut self.cur, &mut self.right)?;
             if g.out.maxima_found > g.out.local_maxima.len() && !g.warned_overflow {
                 tracing::warn!(
                     "GPU corner list overflowed ({} local maxima, {} kept); detection is no longer deterministic",
@@ -433,8 +428,7 @@ impl Tracker {
             let wanted = params.max_features - next.pts.len();
             match self.gpu.as_deref() {
                 Some(g) => self.detector.select_from(
-                    w,
-                    h,
+                    (w, h),
                     &g.out.local_maxima,
                     &next.pts,
                     wanted,
