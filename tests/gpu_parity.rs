@@ -258,5 +258,7 @@ fn gpu_tracker_matches_cpu_tracker() {
         "3",
         "--json",
     ]);
-    assert_eq!(common::json(&o)["backend"], "gpu");
+    let j = common::json(&o);
+    assert_eq!(j["backend"], "gpu");
+    assert_eq!(j["gpu"]["submits_per_frame"], 1.0);
 }

@@ -150,10 +150,11 @@ pub struct GpuFrontend {
     job_data: Vec<GpuJob>,
 }
 
-/// Candidate list length for a `w x h` image: one local maximum per 16 pixels, far more than
-/// textured 752x480 frames give (about 10k of 361k pixels).
+/// Candidate list length for a `w x h` image: one local maximum per 8 pixels, about twice what
+/// textured EuRoC frames give (17.4k of 361k pixels); a 3x3 maximum is rarer than one per 4
+/// pixels except on plateaus.
 fn capacity(w: usize, h: usize) -> usize {
-    (w * h / 16).max(1024)
+    (w * h / 8).max(1024)
 }
 
 impl GpuFrontend {

@@ -305,3 +305,54 @@ impl Detector {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frontend::pyramid::Pyramid;
+
+    /// Selecting from the 3x3 local maxima (what the GPU hands over) gives the corners
+    /// `detect` finds, with and without features to keep away from.
+    #[test]
+    fn select_from_local_maxima_matches_detect() {
+        let (w, h) = (160, 120);
+        let img: Vec<u8> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as u32, (i / w) as u32);
+                ((x * 7 ^ y * 13).wrapping_mul(2654435761) >> 24) as u8 / 2
+                    + ((x / 9 + y / 7) % 2 * 100) as u8
+            })
+            .collect();
+        let mut p = Pyramid::default();
+        p.build(&img, w, h, 1);
+        let dp = DetectParams {
+            min_distance: 10.0,
+            ..Default::default()
+        };
+        let mut existing = Vec::new();
+        for _ in 0..2 {
+            let mut cpu = Detector::default();
+            let mut a = Vec::new();
+            cpu.detect(&p.levels[0], &existing, 60, &dp, &mut a);
+            let r = &cpu.response;
+            let b = dp.border.max(2);
+            let mut maxima = Vec::new();
+            for y in b..h - b {
+                for x in b..w - b {
+                    let v = r[y * w + x];
+                    let is_max =
+                        (y - 1..=y + 1).all(|yy| (x - 1..=x + 1).all(|xx| r[yy * w + xx] <= v));
+                    if v > 0.0 && is_max {
+                        maxima.push((v, x as u32, y as u32));
+                    }
+                }
+            }
+            maxima.reverse(); // order must not matter
+            let mut out = Vec::new();
+            Detector::default().select_from((w, h), &maxima, &existing, 60, &dp, &mut out);
+            assert!(a.len() > 20, "{} corners", a.len());
+            assert_eq!(a, out);
+            existing = a.iter().step_by(2).copied().collect();
+        }
+    }
+}
