@@ -262,3 +262,40 @@ fn gpu_tracker_matches_cpu_tracker() {
     assert_eq!(j["backend"], "gpu");
     assert_eq!(j["gpu"]["submits_per_frame"], 1.0);
 }
+
+/// Wrong image sizes and pyramid depths are typed errors, not panics.
+#[test]
+fn gpu_frontend_refuses_bad_input() {
+    use rpeod::gpu::GpuError;
+    let Some(ctx) = common::gpu() else { return };
+    let mut front = GpuFrontend::new(&ctx);
+    let (mut out, mut a, mut b) = (
+        GpuFrameOutput::default(),
+        Pyramid::default(),
+        Pyramid::default(),
+    );
+    let img = vec![0u8; 64 * 48];
+    let params = KltParams::default();
+    let input = |size, levels| GpuFrameInput {
+        left: &img,
+        left_size: size,
+        right: None,
+        track: &[],
+        levels,
+        detect_border: Some(8),
+        read_pyramids: false,
+        klt: &params,
+        fb_threshold_px: 0.5,
+    };
+    for (size, levels) in [((64, 47), 4), ((0, 0), 4), ((64, 48), 0), ((64, 48), 9)] {
+        let r = front.frame(&ctx, &input(size, levels), &mut out, &mut a, &mut b);
+        assert!(
+            matches!(r, Err(GpuError::Input(_))),
+            "{size:?} {levels}: {r:?}"
+        );
+    }
+    // A tiny but valid frame works (levels down to 1x1 px).
+    front
+        .frame(&ctx, &input((64, 48), 8), &mut out, &mut a, &mut b)
+        .unwrap();
+}
