@@ -319,7 +319,7 @@ mod tests {
         let img: Vec<u8> = (0..w * h)
             .map(|i| {
                 let (x, y) = ((i % w) as u32, (i / w) as u32);
-                ((x * 7 ^ y * 13).wrapping_mul(2654435761) >> 24) as u8 / 2
+                (((x * 7) ^ (y * 13)).wrapping_mul(2654435761) >> 24) as u8 / 2
                     + ((x / 9 + y / 7) % 2 * 100) as u8
             })
             .collect();
