@@ -47,7 +47,8 @@ pub enum Backend {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FrontendConfig {
-    /// Where KLT runs: `cpu`, `gpu` (wgpu) or `auto` (GPU when an adapter opens).
+    /// Where the front end runs: `cpu`, `gpu` (wgpu: pyramids, corner response + NMS, KLT) or
+    /// `auto` (GPU when an adapter opens).
     pub backend: Backend,
     /// Features kept per camera.
     pub max_features: usize,
