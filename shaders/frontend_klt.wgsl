@@ -1,7 +1,13 @@
 // Pyramidal Lucas-Kanade, one invocation per tracking job: the GPU twin of
 // src/frontend/klt.rs (same window corner, same tpatch gradients, same stopping rules), so the
-// CPU and GPU paths agree to float rounding. Images are the CPU pyramid's padded 8-bit levels,
-// four pixels per u32.
+// CPU and GPU paths agree to float rounding. Images are padded 8-bit pyramid levels (the CPU's
+// layout, uploaded or built by frontend_pyramid.wgsl), four pixels per u32.
+//
+// A job either starts at its own point or is chained: it starts where another job's forward
+// result landed, if that job passed its forward-backward check (stereo matching of the features
+// just tracked, in the same submit). `main` and `main_back` run either the plain or the chained
+// jobs, as `params.chained` says; each phase is a dispatch of its own (two pipelines, not four:
+// lavapipe takes seconds to compile each).
 
 struct Level {
     offset: u32, // byte offset of the padded buffer in `img`
@@ -18,7 +24,7 @@ struct Job {
     gx: f32,
     gy: f32,
     back: u32, // 1: also track the result back from dst to src, starting at p
-    pad: u32,
+    seed: u32, // NO_SEED, or the job whose checked forward result is this job's start
 };
 
 struct Params {
@@ -28,8 +34,8 @@ struct Params {
     n_jobs: u32,
     eps: f32,
     min_eig: f32,
-    pad0: f32,
-    pad1: f32,
+    fb2: f32, // a seed's back-tracked point must land within sqrt(fb2) px of its start
+    chained: u32, // this dispatch runs the chained jobs (else the plain ones)
 };
 
 struct Out {
@@ -48,15 +54,23 @@ struct Out {
 @group(0) @binding(2) var<storage, read> jobs: array<Job>;
 @group(0) @binding(3) var<uniform> params: Params;
 @group(0) @binding(4) var<storage, read_write> results: array<Out>;
+// Per-job template storage (values, gradients, interpolated patch), SCRATCH floats per job.
+// Not private arrays: drivers that lower dynamically indexed private arrays to selects
+// (llvmpipe) took minutes to compile them and ran them slowly; real GPUs spill them to the
+// same kind of memory anyway.
+@group(0) @binding(5) var<storage, read_write> scratch: array<f32>;
 
 const PAD: i32 = 16;
+const NO_SEED: u32 = 0xffffffffu;
 const LANES: u32 = 8u;
 const MAX_WIN: u32 = 31u;
 
-var<private> tv: array<f32, 961>;
-var<private> tgx: array<f32, 961>;
-var<private> tgy: array<f32, 961>;
-var<private> tpatch: array<f32, 1089>;
+const TV: u32 = 0u;
+const TGX: u32 = 961u;
+const TGY: u32 = 1922u;
+const TPATCH: u32 = 2883u;
+const SCRATCH: u32 = 3972u; // 3 * 31 * 31 + 33 * 33
+var<private> base: u32;
 
 fn pixel(l: Level, x: i32, y: i32) -> f32 {
     let i = l.offset + u32((y + PAD) * i32(l.stride) + x + PAD);
@@ -97,26 +111,26 @@ fn sample_template(l: Level, c: vec2<f32>, win: u32) -> vec4<f32> {
     let side = win + 2u;
     for (var r = 0u; r < side; r++) {
         for (var q = 0u; q < side; q++) {
-            tpatch[r * side + q] = bilinear(l, k.x0 - 1 + i32(q), k.y0 - 1 + i32(r), k.w);
+            scratch[base + TPATCH + r * side + q] = bilinear(l, k.x0 - 1 + i32(q), k.y0 - 1 + i32(r), k.w);
         }
     }
     var a = vec3<f32>(0.0, 0.0, 0.0);
     for (var r = 0u; r < win; r++) {
         for (var q = 0u; q < win; q++) {
-            let m0 = tpatch[r * side + q];
-            let m1 = tpatch[r * side + q + 1u];
-            let m2 = tpatch[r * side + q + 2u];
-            let c0 = tpatch[(r + 1u) * side + q];
-            let c1 = tpatch[(r + 1u) * side + q + 1u];
-            let c2 = tpatch[(r + 1u) * side + q + 2u];
-            let q0 = tpatch[(r + 2u) * side + q];
-            let q1 = tpatch[(r + 2u) * side + q + 1u];
-            let q2 = tpatch[(r + 2u) * side + q + 2u];
+            let m0 = scratch[base + TPATCH + r * side + q];
+            let m1 = scratch[base + TPATCH + r * side + q + 1u];
+            let m2 = scratch[base + TPATCH + r * side + q + 2u];
+            let c0 = scratch[base + TPATCH + (r + 1u) * side + q];
+            let c1 = scratch[base + TPATCH + (r + 1u) * side + q + 1u];
+            let c2 = scratch[base + TPATCH + (r + 1u) * side + q + 2u];
+            let q0 = scratch[base + TPATCH + (r + 2u) * side + q];
+            let q1 = scratch[base + TPATCH + (r + 2u) * side + q + 1u];
+            let q2 = scratch[base + TPATCH + (r + 2u) * side + q + 2u];
             let gx = (1.0 / 32.0) * (3.0 * (m2 - m0) + 10.0 * (c2 - c0) + 3.0 * (q2 - q0));
             let gy = (1.0 / 32.0) * (3.0 * (q0 - m0) + 10.0 * (q1 - m1) + 3.0 * (q2 - m2));
-            tv[r * win + q] = c1;
-            tgx[r * win + q] = gx;
-            tgy[r * win + q] = gy;
+            scratch[base + TV + r * win + q] = c1;
+            scratch[base + TGX + r * win + q] = gx;
+            scratch[base + TGY + r * win + q] = gy;
             a += vec3<f32>(gx * gx, gx * gy, gy * gy);
         }
     }
@@ -132,8 +146,8 @@ fn mismatch(l: Level, p: vec2<f32>, win: u32) -> vec3<f32> {
     var b = vec2<f32>(0.0, 0.0);
     for (var r = 0u; r < win; r++) {
         for (var q = 0u; q < win; q++) {
-            let d = bilinear(l, k.x0 + i32(q), k.y0 + i32(r), k.w) - tv[r * win + q];
-            b += d * vec2<f32>(tgx[r * win + q], tgy[r * win + q]);
+            let d = bilinear(l, k.x0 + i32(q), k.y0 + i32(r), k.w) - scratch[base + TV + r * win + q];
+            b += d * vec2<f32>(scratch[base + TGX + r * win + q], scratch[base + TGY + r * win + q]);
         }
     }
     return vec3<f32>(b, 1.0);
@@ -196,44 +210,77 @@ fn track(src: u32, dst: u32, p: vec2<f32>, guess: vec2<f32>) -> vec3<f32> {
     return vec3<f32>(q, select(0.0, 1.0, inside && !failed));
 }
 
-// Pass 1: every job forward.
-@compute @workgroup_size(64)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let j = gid.x;
+// The start of job j: its own point, or its seed's checked forward result; (x, y, ok).
+fn origin(job: Job) -> vec3<f32> {
+    if (job.seed == NO_SEED) {
+        return vec3<f32>(job.px, job.py, 1.0);
+    }
+    let s = results[job.seed];
+    let sj = jobs[job.seed];
+    let d = vec2<f32>(s.bx - sj.px, s.by - sj.py);
+    let ok = s.ok == 3u && dot(d, d) <= params.fb2;
+    return vec3<f32>(s.x, s.y, select(0.0, 1.0, ok));
+}
+
+// Forward pass of job j (a no-op unless its kind is `chained`).
+fn forward(j: u32, chained: bool) {
     if (j >= params.n_jobs) {
         return;
     }
     let job = jobs[j];
+    if ((job.seed != NO_SEED) != chained) {
+        return;
+    }
+    base = j * SCRATCH;
     var out = Out(0.0, 0.0, 0.0, 0.0, 0u, 0u, 0u, 0u);
-    let r = track(job.src, job.dst, vec2<f32>(job.px, job.py), vec2<f32>(job.gx, job.gy));
-    if (r.z != 0.0) {
-        out.x = r.x;
-        out.y = r.y;
-        out.ok = 1u;
+    let o = origin(job);
+    if (o.z != 0.0) {
+        var guess = vec2<f32>(job.gx, job.gy);
+        if (chained) {
+            guess = o.xy;
+        }
+        let r = track(job.src, job.dst, o.xy, guess);
+        if (r.z != 0.0) {
+            out.x = r.x;
+            out.y = r.y;
+            out.ok = 1u;
+        }
     }
     results[j] = out;
 }
 
-// Pass 2 (a second dispatch in the same submit): the forward results tracked back, for the
-// jobs that ask for a forward-backward check. One track per invocation: llvmpipe miscompiled a
-// shader that ran both passes in one invocation (the second track stopped after one level).
-@compute @workgroup_size(64)
-fn main_back(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let j = gid.x;
+// Back-check of job j: its forward result tracked back, starting at its origin. One track per
+// invocation: llvmpipe miscompiled a shader that ran both passes in one invocation (the second
+// track stopped after one level).
+fn backward(j: u32, chained: bool) {
     if (j >= params.n_jobs) {
         return;
     }
     let job = jobs[j];
+    if ((job.seed != NO_SEED) != chained) {
+        return;
+    }
     var out = results[j];
     if (job.back == 0u || out.ok == 0u) {
         return;
     }
-    let p = vec2<f32>(job.px, job.py);
-    let r = track(job.dst, job.src, vec2<f32>(out.x, out.y), p);
+    base = j * SCRATCH;
+    let o = origin(job);
+    let r = track(job.dst, job.src, vec2<f32>(out.x, out.y), o.xy);
     if (r.z != 0.0) {
         out.bx = r.x;
         out.by = r.y;
         out.ok = 3u;
     }
     results[j] = out;
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    forward(gid.x, params.chained != 0u);
+}
+
+@compute @workgroup_size(64)
+fn main_back(@builtin(global_invocation_id) gid: vec3<u32>) {
+    backward(gid.x, params.chained != 0u);
 }

@@ -91,6 +91,61 @@ impl Detector {
                 }
             }
         }
+        self.select(w, h, existing, wanted, p, out);
+    }
+
+    /// The same detection from precomputed 3x3 local maxima `(response, x, y)` inside the
+    /// border, in any order (the GPU's NMS survivors): the mask around `existing`, the quality
+    /// threshold and the grid-balanced selection run here. One difference from
+    /// [`Detector::detect`]: the threshold is relative to the best *local maximum* that is free,
+    /// not the best free pixel. They differ only when the best free pixel sits on the mask's
+    /// edge below a stronger masked neighbour; the threshold is then a little lower and may
+    /// admit a few of the weakest candidates.
+    pub fn select_from(
+        &mut self,
+        (w, h): (usize, usize),
+        local_maxima: &[(f32, u32, u32)],
+        existing: &[(f32, f32)],
+        wanted: usize,
+        p: &DetectParams,
+        out: &mut Vec<(f32, f32)>,
+    ) {
+        if wanted == 0 || w == 0 || h == 0 {
+            return;
+        }
+        self.free_mask(w, h, existing, p.min_distance);
+        let free = &self.free;
+        let is_free = |x: u32, y: u32| {
+            (x as usize) < w && (y as usize) < h && free[y as usize * w + x as usize] != 0
+        };
+        let max = local_maxima
+            .iter()
+            .filter(|c| is_free(c.1, c.2))
+            .fold(0.0f32, |m, c| m.max(c.0));
+        if max <= 0.0 {
+            return;
+        }
+        let thresh = p.quality_level * max;
+        self.candidates.clear();
+        self.candidates.extend(
+            local_maxima
+                .iter()
+                .filter(|c| c.0 > thresh && is_free(c.1, c.2)),
+        );
+        self.select(w, h, existing, wanted, p, out);
+    }
+
+    /// Takes candidates strongest first, as many as `wanted`, keeping `min_distance` from each
+    /// other and from `existing`, the first pass with a per-cell quota.
+    fn select(
+        &mut self,
+        w: usize,
+        h: usize,
+        existing: &[(f32, f32)],
+        wanted: usize,
+        p: &DetectParams,
+        out: &mut Vec<(f32, f32)>,
+    ) {
         // Strongest first; ties broken by position for determinism.
         self.candidates
             .sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.2.cmp(&b.2)).then(a.1.cmp(&b.1)));
@@ -247,6 +302,57 @@ impl Detector {
                 let c = 0.5 * (sc[x - 1] + sc[x] + sc[x + 1]);
                 row[x] = a + c - ((a - c) * (a - c) + b * b).sqrt();
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frontend::pyramid::Pyramid;
+
+    /// Selecting from the 3x3 local maxima (what the GPU hands over) gives the corners
+    /// `detect` finds, with and without features to keep away from.
+    #[test]
+    fn select_from_local_maxima_matches_detect() {
+        let (w, h) = (160, 120);
+        let img: Vec<u8> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as u32, (i / w) as u32);
+                (((x * 7) ^ (y * 13)).wrapping_mul(2654435761) >> 24) as u8 / 2
+                    + ((x / 9 + y / 7) % 2 * 100) as u8
+            })
+            .collect();
+        let mut p = Pyramid::default();
+        p.build(&img, w, h, 1);
+        let dp = DetectParams {
+            min_distance: 10.0,
+            ..Default::default()
+        };
+        let mut existing = Vec::new();
+        for _ in 0..2 {
+            let mut cpu = Detector::default();
+            let mut a = Vec::new();
+            cpu.detect(&p.levels[0], &existing, 60, &dp, &mut a);
+            let r = &cpu.response;
+            let b = dp.border.max(2);
+            let mut maxima = Vec::new();
+            for y in b..h - b {
+                for x in b..w - b {
+                    let v = r[y * w + x];
+                    let is_max =
+                        (y - 1..=y + 1).all(|yy| (x - 1..=x + 1).all(|xx| r[yy * w + xx] <= v));
+                    if v > 0.0 && is_max {
+                        maxima.push((v, x as u32, y as u32));
+                    }
+                }
+            }
+            maxima.reverse(); // order must not matter
+            let mut out = Vec::new();
+            Detector::default().select_from((w, h), &maxima, &existing, 60, &dp, &mut out);
+            assert!(a.len() > 20, "{} corners", a.len());
+            assert_eq!(a, out);
+            existing = a.iter().step_by(2).copied().collect();
         }
     }
 }
