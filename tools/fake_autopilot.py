@@ -209,9 +209,9 @@ def main():
                 hint = i
                 res["pos_err_max"] = max(res["pos_err_max"], d)
                 res.setdefault("pos_errs", []).append(d)
-                res["att_err_max_deg"] = max(
-                    res["att_err_max_deg"], math.degrees(q_angle(q_al, gt_q[i]))
-                )
+                att = math.degrees(q_angle(q_al, gt_q[i]))
+                res["att_err_max_deg"] = max(res["att_err_max_deg"], att)
+                res.setdefault("att_errs", []).append(att)
                 res["pos_err_samples"] += 1
                 if last_gt_t is not None and gt[i][0] > last_gt_t:
                     res["gt_progress"] += 1
@@ -237,6 +237,14 @@ def main():
                     or (m.target_system, m.target_component) != (1, 1)):
                 res["setpoint_bad"] += 1
             sp = (m.x, m.y, m.z)
+            # Setpoints are in rpeod's frame: move them with the same alignment as ODOMETRY.
+            sx, sy, sz, syaw = m.x, m.y, m.z, m.yaw
+            if align is not None:
+                dyaw, o0, g0 = align
+                c, sn = math.cos(dyaw), math.sin(dyaw)
+                dx, dy, dz = m.x - o0[0], m.y - o0[1], m.z - o0[2]
+                sx, sy, sz = g0[0] + c * dx - sn * dy, g0[1] + sn * dx + c * dy, g0[2] + dz
+                syaw = m.yaw + dyaw
             if prev_sp == sp:
                 res["setpoint_holds"] += 1
                 if res["setpoint_following"] > 0:
@@ -246,14 +254,14 @@ def main():
             if target and last_gt_t is not None:
                 k = min(bisect.bisect_left(target_t, last_gt_t), len(target) - 1)
                 tn, te, td = target[k][2], target[k][1], -target[k][3]
-                horiz = math.hypot(m.x - tn, m.y - te)
-                dz = -(m.z - td)
+                horiz = math.hypot(sx - tn, sy - te)
+                dz = -(sz - td)
                 err = abs(horiz - a.standoff) + abs(dz - a.height)
                 res["setpoint_dist_err"].append(round(err, 3))
                 if abs(horiz - a.standoff) < 0.5 and abs(dz - a.height) < 0.4:
                     res["setpoint_following"] += 1
-                    want = math.atan2(te - m.y, tn - m.x)
-                    e = abs((m.yaw - want + math.pi) % (2 * math.pi) - math.pi)
+                    want = math.atan2(te - sy, tn - sx)
+                    e = abs((syaw - want + math.pi) % (2 * math.pi) - math.pi)
                     res["setpoint_yaw_err_max_deg"] = max(res["setpoint_yaw_err_max_deg"], math.degrees(e))
         elif typ == "COMMAND_LONG":
             res["commands"].append({"t": t_rx, "command": m.command, "param1": m.param1,
@@ -269,6 +277,8 @@ def main():
     del res["setpoint_times"]
     pe = sorted(res.pop("pos_errs", [])) or [float("nan")]
     res["pos_err_median"] = pe[len(pe) // 2]
+    ae = sorted(res.pop("att_errs", [])) or [float("nan")]
+    res["att_err_median_deg"] = ae[len(ae) // 2]
     res["reset_counter_values"] = sorted(set(res.pop("reset_counters")))
     q = res.pop("quality")
     res["quality_min"] = min(q) if q else None

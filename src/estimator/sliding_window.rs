@@ -452,12 +452,12 @@ impl SlidingWindow {
         };
         let mut resumed_velocity = false;
         if let Some((last, trusted)) = self.resume.take() {
-            // Keep the last yaw: rotate the gravity-only attitude about world z.
-            let yaw_of = |q: &UnitQuaternion<f64>| {
-                let x = q * Vector3::x();
-                x.y.atan2(x.x)
-            };
-            let dyaw = yaw_of(&last.rotation) - yaw_of(&rotation);
+            // Keep the last yaw: the rotation about world z that takes the new (gravity-only)
+            // attitude closest to the last one. Read off `R_last R_new^T`, which is a yaw when
+            // the tilts agree; any body axis may point up (EuRoC's IMU has x up).
+            let rel = (last.rotation * rotation.inverse()).to_rotation_matrix();
+            let m = rel.matrix();
+            let dyaw = m[(1, 0)].atan2(m[(0, 0)]);
             state.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), dyaw) * rotation;
             state.position = last.position;
             if trusted && !at_rest {
