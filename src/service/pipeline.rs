@@ -156,6 +156,9 @@ struct Shared {
     latest: Mutex<Option<Estimate>>,
     /// Recent body poses `T_w_b` by sensor time, for localising detections.
     poses: Mutex<VecDeque<(TimestampNs, Isometry3<f64>)>>,
+    /// The front end's stereo-triangulated features of recent frames (the target's range when
+    /// there is no depth stream).
+    stereo_points: Mutex<VecDeque<(TimestampNs, Vec<crate::target::StereoPoint>)>>,
     target: Mutex<TargetTrack>,
     timesync: Mutex<TimeSync>,
     /// The autopilot's (system, component), once its HEARTBEAT was heard.
@@ -302,13 +305,22 @@ pub fn run_with(
             })?;
         let depth = DepthStream::open(&root)?;
         if depth.is_none() {
-            tracing::warn!(
-                "{}: no depth0 stream; detections cannot be localised (stereo triangulation is not implemented)",
-                root.display()
-            );
+            if stereo {
+                tracing::info!(
+                    "{}: no depth0 stream; the target's range comes from stereo matches in its box",
+                    root.display()
+                );
+            } else {
+                tracing::warn!(
+                    "{}: no depth0 stream and no stereo; detections cannot be localised",
+                    root.display()
+                );
+            }
         }
         Some((d, depth))
     };
+    // The front end triangulates stereo ranges only when a detector needs them (no depth0).
+    let detector_wants_stereo = detector.as_ref().is_some_and(|(_, d)| d.is_none());
     let link = if cfg.mavlink.url.is_empty() {
         tracing::info!("no [mavlink] url: estimates are not sent anywhere");
         None
@@ -339,6 +351,7 @@ pub fn run_with(
         estimator_work: Latencies::default(),
         latest: Mutex::new(None),
         poses: Mutex::new(VecDeque::new()),
+        stereo_points: Mutex::new(VecDeque::new()),
         target: Mutex::new(TargetTrack::new(TrackParams::from_config(&cfg.target))),
         timesync: Mutex::new(TimeSync::new()),
         autopilot: Mutex::new(None),
@@ -429,8 +442,14 @@ pub fn run_with(
         let mut params = cfg.frontend.tracker_params();
         params.stereo = stereo;
         let cam0 = cam0.clone();
+        // cam1 -> cam0, for the stereo ranges of the target.
+        let t_c0_c1 = cam1
+            .as_ref()
+            .map(|c1| cam0.t_b_s.inverse() * c1.t_b_s)
+            .filter(|_| detector_wants_stereo);
         threads.push(spawn("frontend", move || {
             let mut tracker = Tracker::new(params, &cam0, cam1.as_ref());
+            let mut stereo_depths = crate::target::StereoDepths::default();
             if let Some(g) = gpu {
                 tracker = tracker.with_gpu(g);
             }
@@ -452,6 +471,17 @@ pub fn run_with(
                 match r {
                     Ok(()) => {
                         Counters::add(&shared.counters.frames_tracked, 1);
+                        if let Some(t_c0_c1) = &t_c0_c1 {
+                            let mut q = lock(&shared.stereo_points);
+                            // Reuse the oldest buffer once the history is full.
+                            let mut buf = if q.len() >= 8 {
+                                q.pop_front().map(|e| e.1).unwrap_or_default()
+                            } else {
+                                Vec::new()
+                            };
+                            stereo_depths.compute(&out, t_c0_c1, &mut buf);
+                            q.push_back((out.t_ns, buf));
+                        }
                         let s = Stamped {
                             v: out.clone(),
                             arrival: m.arrival,
@@ -596,21 +626,35 @@ pub fn run_with(
                     continue;
                 };
                 Counters::add(&shared.counters.detections, 1);
-                let Some(depth) = &depth else { continue };
                 let b = BoxPx::from(best);
-                let z = match depth.load(t, 2_000_000) {
-                    Ok(Some(img)) => crate::target::median_depth(
-                        &img,
-                        &b,
-                        tc.depth_window,
-                        tc.min_depth_m,
-                        tc.max_depth_m,
-                    ),
-                    Ok(None) => None,
-                    Err(e) => {
-                        tracing::warn!("depth: {e}");
-                        None
-                    }
+                let z = match depth.as_ref().map(|d| d.load(t, 2_000_000)) {
+                    None => lock(&shared.stereo_points)
+                        .iter()
+                        .find(|e| e.0 == t)
+                        .and_then(|e| {
+                            crate::target::median_stereo_depth(
+                                &e.1,
+                                &b,
+                                tc.depth_window.max(0.6),
+                                tc.min_depth_m,
+                                tc.max_depth_m,
+                                2,
+                            )
+                        }),
+                    Some(r) => match r {
+                        Ok(Some(img)) => crate::target::median_depth(
+                            &img,
+                            &b,
+                            tc.depth_window,
+                            tc.min_depth_m,
+                            tc.max_depth_m,
+                        ),
+                        Ok(None) => None,
+                        Err(e) => {
+                            tracing::warn!("depth: {e}");
+                            None
+                        }
+                    },
                 };
                 let Some(z) = z else { continue };
                 let Some(t_w_b) = shared.pose_at(t) else {

@@ -5,6 +5,8 @@
 //!   central region);
 //! - [`locate`]: box centre + range -> camera optical frame (through [`crate::geometry::Camera`])
 //!   -> world through `T_w_b * T_b_c`;
+//! - [`stereo`]: without a depth stream, the median depth of the front end's stereo matches
+//!   inside the box (triangulated with the calibrated extrinsics);
 //! - [`track`]: a constant-velocity Kalman filter in the world frame with gating and a lost
 //!   timeout.
 //!
@@ -12,10 +14,12 @@
 
 pub mod depth;
 pub mod locate;
+pub mod stereo;
 pub mod track;
 
 pub use depth::{DepthStream, median_depth};
 pub use locate::{BoxPx, localise};
+pub use stereo::{StereoDepths, StereoPoint, median_stereo_depth};
 pub use track::{TargetTrack, TrackParams};
 
 /// Why a target input could not be read.
