@@ -1,13 +1,18 @@
 //! Target localisation on simulated data with known geometry: a box around the target's
-//! projection plus the simulator's depth0 lands on the target's ground truth.
+//! projection plus the simulator's depth0 lands on the target's ground truth, and so does the
+//! stereo fallback (the front end's stereo matches inside the box) used without depth0.
 
 mod common;
 
 use nalgebra::{Point3, Vector3};
+use rpeod::dataset::euroc::load_image;
 use rpeod::dataset::{EurocSequence, ReadOptions};
+use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
 use rpeod::geometry::Camera;
 use rpeod::sim::{SimOptions, simulate};
-use rpeod::target::{BoxPx, DepthStream, localise, median_depth};
+use rpeod::target::{
+    BoxPx, DepthStream, StereoDepths, localise, median_depth, median_stereo_depth,
+};
 
 #[test]
 fn depth_and_pose_put_the_box_on_the_target() {
@@ -44,6 +49,9 @@ fn depth_and_pose_put_the_box_on_the_target() {
                 (t.parse().unwrap(), Vector3::new(f[0], f[1], f[2]))
             })
             .collect();
+    let cam1 = &seq.cam1.as_ref().unwrap().calib;
+    let t_c0_c1 = calib.t_b_s.inverse() * cam1.t_b_s;
+    let mut stereo_checked = 0;
     let mut checked = 0;
     for (t, p_w) in &target {
         let t_w_b = gt.iter().find(|s| s.t_ns == *t).unwrap().pose;
@@ -72,9 +80,42 @@ fn depth_and_pose_put_the_box_on_the_target() {
         );
         assert!(err < 0.02, "localised {err:.3} m from the target");
         checked += 1;
+
+        // Without depth: a tracker's stereo matches on this frame pair.
+        let pair = seq
+            .stereo_pairs
+            .iter()
+            .find(|p| seq.cam0.as_ref().unwrap().frames[p.left].t_ns == *t)
+            .expect("a stereo pair at the target's time");
+        let left = load_image(
+            &seq.cam0.as_ref().unwrap().frames[pair.left].path,
+            Some(calib),
+        )
+        .unwrap();
+        let right = load_image(
+            &seq.cam1.as_ref().unwrap().frames[pair.right].path,
+            Some(cam1),
+        )
+        .unwrap();
+        let mut tracker = Tracker::new(TrackerParams::default(), calib, Some(cam1));
+        let mut ff = FrameFeatures::default();
+        tracker
+            .process(*t, left.as_raw(), Some(right.as_raw().as_slice()), &mut ff)
+            .unwrap();
+        let mut points = Vec::new();
+        StereoDepths::default().compute(&ff, &t_c0_c1, &mut points);
+        if let Some(zs) = median_stereo_depth(&points, &b, 0.6, 0.2, 30.0, 2) {
+            println!("    stereo range {zs:.3} m from {} points", points.len());
+            assert!((zs - p_c.z).abs() < 0.1, "stereo range {zs} vs {}", p_c.z);
+            stereo_checked += 1;
+        }
     }
     assert!(
         checked >= 3,
         "the target should be in view in the first frames"
+    );
+    assert!(
+        stereo_checked >= 2,
+        "stereo ranged the target {stereo_checked} times"
     );
 }
