@@ -5,7 +5,10 @@
 //! `[dtheta, dp, dv, dbg, dba]` (`dtheta = Log(R0^T R)`, the rest differences): its Hessian
 //! `H` is fixed, so the prior keeps the first-estimate Jacobians it was built with (the
 //! consistency that FEJ is about, applied to the prior; the window's other factors are
-//! relinearised every iteration, as VINS-Fusion does).
+//! relinearised every iteration, as VINS-Fusion does). The derivative of `dx` by the window's
+//! update is taken as the identity: exact at `x0` for every block, and for the rotation block off
+//! by `Jr^-1(dtheta) - I = O(|dtheta|)`, a fraction of a percent for the few milliradians a
+//! frame moves while it stays in the window (VINS-Fusion makes the same approximation).
 
 use nalgebra::{DMatrix, DVector, SMatrix, SVector, SymmetricEigen};
 
