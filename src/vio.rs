@@ -13,7 +13,7 @@ use crate::dataset::player::{Event, Player, PlayerOptions};
 use crate::dataset::{DatasetError, EurocSequence, Trajectory};
 use crate::estimator::{EstimatorError, EstimatorOutput, EstimatorParams, Rig, SlidingWindow};
 use crate::frontend::{FrameFeatures, FrontendError, Tracker, TrackerParams};
-use crate::imu::{ImuPropagator, PreintegrationParams, PropagatedState};
+use crate::imu::{ImuPropagator, PreintegrationParams};
 use crate::types::{ImuSample, TimestampNs};
 
 #[derive(Debug, thiserror::Error)]
@@ -40,14 +40,138 @@ pub struct FrameTimes {
     pub iterations: usize,
 }
 
-/// The odometry stage.
-pub struct Vio {
-    tracker: Tracker,
+/// The estimator side of the odometry: the sliding window, frames waiting for their closing
+/// IMU sample, and IMU-rate propagation from the latest estimate. [`Vio`] puts the front end in
+/// front of it; the service's estimator thread drives it directly (`service::VioOdometry`).
+pub struct VioCore {
     estimator: SlidingWindow,
-    features: FrameFeatures,
-    pending: Option<(FrameFeatures, f64)>,
+    pending: Option<FrameFeatures>,
+    pending_spare: FrameFeatures,
     propagator: Option<ImuPropagator>,
     gravity: nalgebra::Vector3<f64>,
+    last: Option<EstimatorOutput>,
+}
+
+impl VioCore {
+    pub fn new(params: EstimatorParams, rig: Rig, imu: PreintegrationParams) -> Self {
+        VioCore {
+            estimator: SlidingWindow::new(params, rig, imu),
+            pending: None,
+            pending_spare: FrameFeatures::default(),
+            propagator: None,
+            gravity: imu.gravity,
+            last: None,
+        }
+    }
+
+    pub fn estimator(&self) -> &SlidingWindow {
+        &self.estimator
+    }
+
+    pub fn estimator_mut(&mut self) -> &mut SlidingWindow {
+        &mut self.estimator
+    }
+
+    /// One IMU sample: the estimate of a waiting frame this sample completes, and the IMU-rate
+    /// propagated estimate (`optimised = false`; none until the first frame estimate).
+    pub fn push_imu(
+        &mut self,
+        s: &ImuSample,
+    ) -> Result<(Option<EstimatorOutput>, Option<EstimatorOutput>), EstimatorError> {
+        self.estimator.push_imu(s);
+        let mut frame = None;
+        if self
+            .pending
+            .as_ref()
+            .is_some_and(|f| self.estimator.imu_covers(f.t_ns))
+        {
+            let f = self.pending.take().expect("checked");
+            frame = self.optimise(&f);
+            self.pending_spare = f;
+        }
+        let propagated = match (&mut self.propagator, self.last) {
+            (Some(p), Some(last)) => p.push(s).ok().flatten().map(|p| EstimatorOutput {
+                t_ns: p.t_ns,
+                state: p.state,
+                angular_velocity: p.angular_velocity,
+                resets: self.estimator.resets(),
+                optimised: false,
+                ..last
+            }),
+            _ => None,
+        };
+        Ok((frame.transpose()?, propagated))
+    }
+
+    /// One front-end frame: its estimate now when the IMU covers it, else after the IMU sample
+    /// that does (from [`VioCore::push_imu`]).
+    pub fn push_frame(
+        &mut self,
+        ff: &FrameFeatures,
+    ) -> Result<Option<EstimatorOutput>, EstimatorError> {
+        if self.estimator.imu_covers(ff.t_ns) {
+            return self.optimise(ff).transpose();
+        }
+        if self.pending.is_some() {
+            tracing::debug!("vio: a frame waiting for IMU was replaced by a newer one");
+        }
+        let mut f = self
+            .pending
+            .take()
+            .unwrap_or(std::mem::take(&mut self.pending_spare));
+        f.clone_from(ff);
+        self.pending = Some(f);
+        Ok(None)
+    }
+
+    /// Whether a frame is waiting for IMU.
+    pub fn has_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    fn optimise(&mut self, f: &FrameFeatures) -> Option<Result<EstimatorOutput, EstimatorError>> {
+        let o = match self.estimator.push_frame(f) {
+            Ok(Some(o)) => o,
+            Ok(None) => return None,
+            Err(e) => return Some(Err(e)),
+        };
+        match &mut self.propagator {
+            Some(p) => {
+                let _ = p.reset(o.t_ns, o.state, o.bias);
+            }
+            None => {
+                self.propagator = ImuPropagator::new(o.t_ns, o.state, o.bias, self.gravity).ok();
+            }
+        }
+        self.last = Some(o);
+        Some(Ok(o))
+    }
+}
+
+/// The IMU noise model of a sequence: its `imu0/sensor.yaml`, else EuRoC's ADIS16448 figures
+/// (with a warning).
+pub fn imu_params(seq: &EurocSequence) -> PreintegrationParams {
+    let calib = seq
+        .imu
+        .as_ref()
+        .and_then(|i| i.calib.clone())
+        .unwrap_or_else(|| {
+            tracing::warn!(
+                "{}: no imu0/sensor.yaml; using EuRoC's ADIS16448 noise figures",
+                seq.name
+            );
+            crate::calib::ImuCalibration::euroc_default()
+        });
+    PreintegrationParams::from_calibration(&calib)
+}
+
+/// The odometry stage: front end + [`VioCore`], synchronous.
+pub struct Vio {
+    tracker: Tracker,
+    core: VioCore,
+    features: FrameFeatures,
+    /// Time and front-end time of the frame waiting in the core.
+    pending: (TimestampNs, f64),
     last_times: FrameTimes,
 }
 
@@ -61,19 +185,12 @@ impl Vio {
     ) -> Self {
         let mut tp = tracker_params;
         tp.stereo &= cam1.is_some();
-        let tracker = Tracker::new(tp, cam0, cam1.filter(|_| tp.stereo));
-        let rig = Rig {
-            t_b_c0: cam0.t_b_s,
-            t_b_c1: cam1.filter(|_| tp.stereo).map(|c| c.t_b_s),
-            focal_px: 0.5 * (cam0.intrinsics.fx + cam0.intrinsics.fy),
-        };
+        let cam1 = cam1.filter(|_| tp.stereo);
         Vio {
-            tracker,
-            estimator: SlidingWindow::new(estimator_params, rig, imu),
+            tracker: Tracker::new(tp, cam0, cam1),
+            core: VioCore::new(estimator_params, Rig::from_calibration(cam0, cam1), imu),
             features: FrameFeatures::default(),
-            pending: None,
-            propagator: None,
-            gravity: imu.gravity,
+            pending: (0, 0.0),
             last_times: FrameTimes::default(),
         }
     }
@@ -84,11 +201,11 @@ impl Vio {
     }
 
     pub fn estimator(&self) -> &SlidingWindow {
-        &self.estimator
+        self.core.estimator()
     }
 
     pub fn estimator_mut(&mut self) -> &mut SlidingWindow {
-        &mut self.estimator
+        self.core.estimator_mut()
     }
 
     /// Timings of the last frame the estimator processed.
@@ -97,28 +214,17 @@ impl Vio {
     }
 
     /// Feeds one IMU sample: returns the estimate of a pending frame this sample completes, and
-    /// the IMU-rate propagated state.
+    /// the IMU-rate propagated estimate.
     pub fn push_imu(
         &mut self,
         s: &ImuSample,
-    ) -> Result<(Option<EstimatorOutput>, Option<PropagatedState>), VioError> {
-        self.estimator.push_imu(s);
-        let mut out = None;
-        if let Some((_, _)) = &self.pending
-            && self
-                .estimator
-                .imu_covers(self.pending.as_ref().expect("some").0.t_ns)
-        {
-            let (ff, frontend_ms) = self.pending.take().expect("checked");
-            out = self.estimate(&ff, frontend_ms)?;
-            // Keep the buffer for reuse.
-            self.features = ff;
+    ) -> Result<(Option<EstimatorOutput>, Option<EstimatorOutput>), VioError> {
+        let had_pending = self.core.has_pending();
+        let (frame, propagated) = self.core.push_imu(s)?;
+        if had_pending && !self.core.has_pending() {
+            self.record_times(self.pending.0, self.pending.1);
         }
-        let prop = match &mut self.propagator {
-            Some(p) => p.push(s).ok().flatten(),
-            None => None,
-        };
-        Ok((out, prop))
+        Ok((frame, propagated))
     }
 
     /// Feeds one camera frame (8-bit images, cam1 for stereo). Returns the estimate now when
@@ -130,49 +236,28 @@ impl Vio {
         right: Option<&[u8]>,
     ) -> Result<Option<EstimatorOutput>, VioError> {
         let start = Instant::now();
-        let mut ff = std::mem::take(&mut self.features);
-        self.tracker.process(t_ns, left, right, &mut ff)?;
+        self.tracker
+            .process(t_ns, left, right, &mut self.features)?;
         let frontend_ms = start.elapsed().as_secs_f64() * 1e3;
-        if self.estimator.imu_covers(t_ns) {
-            let out = self.estimate(&ff, frontend_ms)?;
-            self.features = ff;
-            Ok(out)
+        let out = self.core.push_frame(&self.features)?;
+        if self.core.has_pending() {
+            self.pending = (t_ns, frontend_ms);
         } else {
-            if self.pending.is_some() {
-                tracing::warn!("vio: a frame waited for IMU and was replaced by a newer one");
-            }
-            self.pending = Some((ff, frontend_ms));
-            Ok(None)
+            self.record_times(t_ns, frontend_ms);
         }
+        Ok(out)
     }
 
-    fn estimate(
-        &mut self,
-        ff: &FrameFeatures,
-        frontend_ms: f64,
-    ) -> Result<Option<EstimatorOutput>, VioError> {
-        let out = self.estimator.push_frame(ff)?;
-        let t = self.estimator.timing();
+    fn record_times(&mut self, t_ns: TimestampNs, frontend_ms: f64) {
+        let t = self.core.estimator().timing();
         self.last_times = FrameTimes {
-            t_ns: ff.t_ns,
+            t_ns,
             frontend_ms,
             solve_ms: t.solve_ms,
             marginalise_ms: t.marginalise_ms,
             total_ms: frontend_ms + t.solve_ms + t.marginalise_ms,
             iterations: t.iterations,
         };
-        if let Some(o) = &out {
-            match &mut self.propagator {
-                Some(p) => {
-                    let _ = p.reset(o.t_ns, o.state, o.bias);
-                }
-                None => {
-                    self.propagator =
-                        ImuPropagator::new(o.t_ns, o.state, o.bias, self.gravity).ok();
-                }
-            }
-        }
-        Ok(out)
     }
 }
 
@@ -208,28 +293,17 @@ pub fn run_sequence(
         .cam0
         .as_ref()
         .ok_or_else(|| VioError::Sequence(seq.name.clone(), "no cam0"))?;
-    let imu = seq
-        .imu
-        .as_ref()
-        .ok_or_else(|| VioError::Sequence(seq.name.clone(), "no imu0 (the estimator needs it)"))?;
-    let imu_calib = imu.calib.clone().unwrap_or_else(|| {
-        tracing::warn!(
-            "{}: no imu0/sensor.yaml; using EuRoC's ADIS16448 noise figures",
-            seq.name
-        );
-        crate::calib::ImuCalibration::euroc_default()
-    });
+    if seq.imu.is_none() {
+        return Err(VioError::Sequence(
+            seq.name.clone(),
+            "no imu0 (the estimator needs it)",
+        ));
+    }
     let stereo = opts.tracker.stereo && !opts.estimator.mono && !seq.stereo_pairs.is_empty();
     let mut tp = opts.tracker;
     tp.stereo = stereo;
     let cam1 = seq.cam1.as_ref().map(|c| &c.calib).filter(|_| stereo);
-    let mut vio = Vio::new(
-        tp,
-        opts.estimator,
-        &cam0.calib,
-        cam1,
-        PreintegrationParams::from_calibration(&imu_calib),
-    );
+    let mut vio = Vio::new(tp, opts.estimator, &cam0.calib, cam1, imu_params(seq));
     let player = Player::new(
         seq,
         PlayerOptions {

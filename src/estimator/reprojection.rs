@@ -250,6 +250,25 @@ mod tests {
         (c0, c1)
     }
 
+    /// Anchor rotation and position, observing rotation and position, the anchor bearing.
+    type Poses = (
+        UnitQuaternion<f64>,
+        Vector3<f64>,
+        UnitQuaternion<f64>,
+        Vector3<f64>,
+        Vector3<f64>,
+    );
+
+    fn poses() -> Poses {
+        (
+            UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7),
+            Vector3::new(1.0, 2.0, 1.5),
+            UnitQuaternion::from_euler_angles(0.05, -0.1, 0.9),
+            Vector3::new(1.3, 2.2, 1.4),
+            Vector3::new(0.1, -0.05, 1.0),
+        )
+    }
+
     fn perturb(
         q: &UnitQuaternion<f64>,
         p: &Vector3<f64>,
@@ -264,11 +283,7 @@ mod tests {
     #[test]
     fn jacobians_match_central_differences() {
         let (c0, c1) = extrinsics();
-        let qa = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7);
-        let pa = Vector3::new(1.0, 2.0, 1.5);
-        let qj = UnitQuaternion::from_euler_angles(0.05, -0.1, 0.9);
-        let pj = Vector3::new(1.3, 2.2, 1.4);
-        let bearing = Vector3::new(0.1, -0.05, 1.0);
+        let (qa, pa, qj, pj, bearing) = poses();
         let rho = 0.25;
         let obs = Vector2::new(0.02, 0.03);
         let s = 300.0;
@@ -339,11 +354,7 @@ mod tests {
     #[test]
     fn precomputed_path_equals_the_reference() {
         let (c0, c1) = extrinsics();
-        let qa = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7);
-        let pa = Vector3::new(1.0, 2.0, 1.5);
-        let qj = UnitQuaternion::from_euler_angles(0.05, -0.1, 0.9);
-        let pj = Vector3::new(1.3, 2.2, 1.4);
-        let bearing = Vector3::new(0.1, -0.05, 1.0);
+        let (qa, pa, qj, pj, bearing) = poses();
         let obs = Vector2::new(0.02, 0.03);
         let e0 = CameraExtrinsics::new(&c0);
         let ra = qa.to_rotation_matrix().into_inner();
@@ -376,11 +387,7 @@ mod tests {
     #[test]
     fn exact_observation_has_zero_residual() {
         let (c0, c1) = extrinsics();
-        let qa = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.7);
-        let pa = Vector3::new(1.0, 2.0, 1.5);
-        let qj = UnitQuaternion::from_euler_angles(0.05, -0.1, 0.9);
-        let pj = Vector3::new(1.3, 2.2, 1.4);
-        let bearing = Vector3::new(0.1, -0.05, 1.0);
+        let (qa, pa, qj, pj, bearing) = poses();
         let a = BodyPose {
             rotation: &qa,
             position: &pa,

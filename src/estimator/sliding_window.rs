@@ -27,6 +27,7 @@ use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_blocks}
 use super::reprojection::{AnchoredPoint, BodyPose, CameraExtrinsics, huber_cost, huber_weight};
 use super::static_init::{StillnessParams, static_init};
 use crate::frontend::FrameFeatures;
+use crate::geometry::rays::closest_point_scales;
 use crate::geometry::so3;
 use crate::imu::{ImuBias, ImuError, NavState, Preintegration, PreintegrationParams};
 use crate::types::{ImuSample, TimestampNs};
@@ -51,6 +52,28 @@ pub struct Rig {
     pub t_b_c1: Option<Isometry3<f64>>,
     /// Mean focal length of cam0, px (residuals are whitened with `focal / pixel_sigma`).
     pub focal_px: f64,
+}
+
+impl Rig {
+    /// From the calibration: cam1 only for a stereo rig; residuals scaled by cam0's mean focal.
+    pub fn from_calibration(
+        cam0: &crate::calib::CameraCalibration,
+        cam1: Option<&crate::calib::CameraCalibration>,
+    ) -> Self {
+        Rig {
+            t_b_c0: cam0.t_b_s,
+            t_b_c1: cam1.map(|c| c.t_b_s),
+            focal_px: 0.5 * (cam0.intrinsics.fx + cam0.intrinsics.fy),
+        }
+    }
+
+    /// `T_b_c` of camera `cam` (0 or 1; cam0 stands in on a monocular rig).
+    pub fn t_b_c(&self, cam: u8) -> Isometry3<f64> {
+        match (cam, self.t_b_c1) {
+            (1, Some(t)) => t,
+            _ => self.t_b_c0,
+        }
+    }
 }
 
 /// Why the estimator last reset (for logs and counters).
@@ -557,18 +580,10 @@ impl SlidingWindow {
         self.frames.binary_search_by_key(&seq, |f| f.seq).ok()
     }
 
-    fn t_b_c(&self, cam: u8) -> Isometry3<f64> {
-        if cam == 0 {
-            self.rig.t_b_c0
-        } else {
-            self.rig.t_b_c1.unwrap_or(self.rig.t_b_c0)
-        }
-    }
-
     /// Camera centre and bearing (world frame) of an observation.
     fn ray(&self, slot: usize, cam: u8, xy: &Vector2<f64>) -> (Vector3<f64>, Vector3<f64>) {
         let f = &self.frames[slot];
-        let t_w_c = f.state.pose() * self.t_b_c(cam);
+        let t_w_c = f.state.pose() * self.rig.t_b_c(cam);
         let d = t_w_c.rotation * Vector3::new(xy.x, xy.y, 1.0);
         (t_w_c.translation.vector, d)
     }
@@ -597,7 +612,7 @@ impl SlidingWindow {
                 if !stereo_pair && cos > min_cos {
                     continue;
                 }
-                if let Some(depth) = triangulate_depth(&ca, &da, &cb, &db)
+                if let Some((depth, _)) = closest_point_scales(&ca, &da, &cb, &db)
                     && best.is_none_or(|(c, _)| cos < c)
                 {
                     best = Some((cos, depth));
@@ -723,7 +738,7 @@ impl SlidingWindow {
                 .transpose()
         }));
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
-        let cam1 = CameraExtrinsics::new(&self.rig.t_b_c1.unwrap_or(self.rig.t_b_c0));
+        let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         let oldest = self.frames[0].seq;
         for (k, l) in self.landmarks.iter().enumerate() {
             if !l.ready() {
@@ -974,11 +989,7 @@ impl SlidingWindow {
                     return true;
                 };
                 let fj = &frames[j];
-                let t_b_ck = if o.cam == 0 {
-                    rig.t_b_c0
-                } else {
-                    rig.t_b_c1.unwrap_or(rig.t_b_c0)
-                };
+                let t_b_ck = rig.t_b_c(o.cam);
                 let target = (j != a).then_some(BodyPose {
                     rotation: &fj.state.rotation,
                     position: &fj.state.position,
@@ -1202,24 +1213,4 @@ fn information(pre: &Preintegration) -> Matrix15 {
         Some(ch) => ch.inverse(),
         None => Matrix15::identity(),
     }
-}
-
-/// Depth along `da` (which has z = 1 in its camera, so "depth" is its scale) of the point
-/// closest to both rays `ca + s da` and `cb + t db`; `None` when parallel or behind.
-fn triangulate_depth(
-    ca: &Vector3<f64>,
-    da: &Vector3<f64>,
-    cb: &Vector3<f64>,
-    db: &Vector3<f64>,
-) -> Option<f64> {
-    let w = ca - cb;
-    let (a, b, c) = (da.dot(da), da.dot(db), db.dot(db));
-    let (d, e) = (da.dot(&w), db.dot(&w));
-    let den = a * c - b * b;
-    if den.abs() < 1e-12 * a * c {
-        return None;
-    }
-    let s = (b * e - c * d) / den;
-    let t = (a * e - b * d) / den;
-    (s > 0.0 && t > 0.0).then_some(s)
 }

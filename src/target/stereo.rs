@@ -10,6 +10,7 @@ use nalgebra::{Isometry3, Vector3};
 
 use super::BoxPx;
 use crate::frontend::FrameFeatures;
+use crate::geometry::rays::closest_point_scales;
 
 /// One stereo-triangulated feature: cam0 pixel and cam0 depth.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -23,19 +24,13 @@ pub struct StereoPoint {
 /// through `(x1, y1)`; `t_c0_c1` maps cam1 into cam0. `None` when the rays are parallel or the
 /// point lies behind either camera.
 pub fn triangulate(x0: f64, y0: f64, x1: f64, y1: f64, t_c0_c1: &Isometry3<f64>) -> Option<f64> {
-    let d0 = Vector3::new(x0, y0, 1.0);
-    let d1 = t_c0_c1.rotation * Vector3::new(x1, y1, 1.0);
-    let c1 = t_c0_c1.translation.vector;
-    // Minimise |s d0 - (c1 + t d1)|.
-    let (a, b, c) = (d0.dot(&d0), d0.dot(&d1), d1.dot(&d1));
-    let (d, e) = (d0.dot(&c1), d1.dot(&c1));
-    let den = a * c - b * b;
-    if den.abs() < 1e-12 * a * c {
-        return None;
-    }
-    let s = (c * d - b * e) / den;
-    let t = (b * d - a * e) / den;
-    (s > 0.0 && t > 0.0).then_some(s)
+    closest_point_scales(
+        &Vector3::zeros(),
+        &Vector3::new(x0, y0, 1.0),
+        &t_c0_c1.translation.vector,
+        &(t_c0_c1.rotation * Vector3::new(x1, y1, 1.0)),
+    )
+    .map(|(s, _)| s)
 }
 
 /// Reused state: the cam1 matches of a frame by feature id.
