@@ -291,6 +291,9 @@ pub struct FrontendConfig {
     pub epipolar_threshold_px: f64,
     /// Match features into cam1.
     pub stereo: bool,
+    /// Drift correction: tracks are refined against each feature's anchor patch (affine);
+    /// a correction larger than this renews the anchor, pixels; 0 disables it.
+    pub anchor_max_px: f32,
 }
 
 impl Default for FrontendConfig {
@@ -309,6 +312,7 @@ impl Default for FrontendConfig {
             ransac_threshold_px: 1.0,
             ransac_iterations: 100,
             epipolar_threshold_px: 2.0,
+            anchor_max_px: 1.0,
             stereo: true,
         }
     }
@@ -338,6 +342,7 @@ impl FrontendConfig {
             ransac_iterations: self.ransac_iterations,
             epipolar_threshold_px: self.epipolar_threshold_px,
             stereo: self.stereo,
+            anchor_max_px: self.anchor_max_px,
         }
     }
 }
@@ -501,6 +506,12 @@ impl Config {
             return bad(
                 "frontend.ransac_threshold_px",
                 "must be >= 0 and epipolar_threshold_px > 0",
+            );
+        }
+        if !(f.anchor_max_px.is_finite() && f.anchor_max_px >= 0.0) {
+            return bad(
+                "frontend.anchor_max_px",
+                "must be >= 0 (0 disables drift correction)",
             );
         }
         if let Some((key, msg)) = self.estimator.invalid() {

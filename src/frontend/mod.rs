@@ -1,6 +1,7 @@
 //! The visual front end: Shi-Tomasi corners tracked by pyramidal Lucas-Kanade, stereo matching,
 //! RANSAC outlier rejection, and the feature manager that gives the estimator stable ids.
 
+pub mod affine;
 pub mod gpu_corners;
 pub mod gpu_frame;
 pub mod gpu_klt;

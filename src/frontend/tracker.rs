@@ -9,10 +9,11 @@
 use nalgebra::{Matrix3, Vector2};
 use rayon::prelude::*;
 
+use super::affine;
 use super::gpu_frame::{GpuFrameInput, GpuFrameOutput, GpuFrontend, GpuTiming};
 use super::gpu_klt::KltResult;
 use super::klt::{self, KltParams};
-use super::pyramid::Pyramid;
+use super::pyramid::{Level, Pyramid};
 use super::ransac::{fundamental_inliers, sampson_sq};
 use super::shi_tomasi::{DetectParams, Detector};
 use crate::calib::CameraCalibration;
@@ -50,6 +51,10 @@ pub struct TrackerParams {
     pub epipolar_threshold_px: f64,
     /// Match features into cam1.
     pub stereo: bool,
+    /// Drift correction (see [`affine`]): each frame-to-frame track is refined by aligning
+    /// the feature's anchor patch with an affine warp; when that fails or moves the feature
+    /// farther than this, px, the anchor is renewed from the current frame. 0 disables it.
+    pub anchor_max_px: f32,
 }
 
 impl Default for TrackerParams {
@@ -63,6 +68,7 @@ impl Default for TrackerParams {
             ransac_iterations: 100,
             epipolar_threshold_px: 2.0,
             stereo: true,
+            anchor_max_px: 1.0,
         }
     }
 }
@@ -126,6 +132,11 @@ pub struct Tracker {
     next_src: Vec<usize>,
     /// The GPU front end when the tracker runs with the GPU backend.
     gpu: Option<Box<GpuTracking>>,
+    anchors: AnchorStore,
+    aligned: Vec<Option<affine::Aligned>>,
+    /// Per previous feature: how far the drift correction moved its tracked position.
+    shift: Vec<(f32, f32)>,
+    carried: Vec<bool>,
 }
 
 /// The front end on the GPU: the device, the resident stages and their last results.
@@ -181,6 +192,58 @@ struct FeatureSet {
     norm: Vec<(f64, f64)>,
     lens: Vec<u32>,
     vel: Vec<(f64, f64)>,
+    /// Anchor patch slot in [`AnchorStore`] (or [`NO_ANCHOR`]) and the anchor's current warp.
+    slots: Vec<u32>,
+    warps: Vec<[f32; 4]>,
+}
+
+const NO_ANCHOR: u32 = u32::MAX;
+const IDENTITY: [f32; 4] = [1.0, 0.0, 0.0, 1.0];
+
+/// The features' anchor patches in fixed-size slots of one buffer, so that the steady state
+/// allocates nothing: freed slots are reused.
+#[derive(Debug, Default)]
+struct AnchorStore {
+    data: Vec<f32>,
+    free: Vec<u32>,
+}
+
+impl AnchorStore {
+    fn alloc(&mut self) -> u32 {
+        self.free.pop().unwrap_or_else(|| {
+            let slot = (self.data.len() / affine::ANCHOR_LEN) as u32;
+            self.data.resize(self.data.len() + affine::ANCHOR_LEN, 0.0);
+            slot
+        })
+    }
+
+    fn release(&mut self, slot: u32) {
+        if slot != NO_ANCHOR {
+            self.free.push(slot);
+        }
+    }
+
+    fn get(&self, slot: u32) -> &[f32] {
+        let i = slot as usize * affine::ANCHOR_LEN;
+        &self.data[i..i + affine::ANCHOR_LEN]
+    }
+
+    /// Samples a new anchor of `l` at `p` into `slot` (allocated when [`NO_ANCHOR`]); returns
+    /// the slot, or [`NO_ANCHOR`] (slot released) when the patch cannot be used.
+    fn renew(&mut self, slot: u32, l: &Level, p: (f32, f32)) -> u32 {
+        let slot = if slot == NO_ANCHOR {
+            self.alloc()
+        } else {
+            slot
+        };
+        let i = slot as usize * affine::ANCHOR_LEN;
+        if affine::sample_anchor(l, p, &mut self.data[i..i + affine::ANCHOR_LEN]) {
+            slot
+        } else {
+            self.release(slot);
+            NO_ANCHOR
+        }
+    }
 }
 
 impl FeatureSet {
@@ -190,14 +253,28 @@ impl FeatureSet {
         self.norm.clear();
         self.lens.clear();
         self.vel.clear();
+        self.slots.clear();
+        self.warps.clear();
     }
 
-    fn push(&mut self, id: u64, p: (f32, f32), n: (f64, f64), len: u32, v: (f64, f64)) {
+    #[allow(clippy::too_many_arguments)]
+    fn push(
+        &mut self,
+        id: u64,
+        p: (f32, f32),
+        n: (f64, f64),
+        len: u32,
+        v: (f64, f64),
+        slot: u32,
+        warp: [f32; 4],
+    ) {
         self.ids.push(id);
         self.pts.push(p);
         self.norm.push(n);
         self.lens.push(len);
         self.vel.push(v);
+        self.slots.push(slot);
+        self.warps.push(warp);
     }
 }
 
@@ -246,6 +323,10 @@ impl Tracker {
             right_new: Vec::new(),
             next_src: Vec::new(),
             gpu: None,
+            anchors: AnchorStore::default(),
+            aligned: Vec::new(),
+            shift: Vec::new(),
+            carried: Vec::new(),
         }
     }
 
@@ -271,6 +352,44 @@ impl Tracker {
     /// Whether tracking runs on the GPU.
     pub fn uses_gpu(&self) -> bool {
         self.gpu.is_some()
+    }
+
+    /// Refines every tracked feature by aligning its anchor patch with the current frame (in
+    /// parallel); a feature whose alignment fails or moves farther than `anchor_max_px` keeps
+    /// its frame-to-frame position and takes a new anchor there (the template update).
+    fn correct_drift(&mut self) {
+        let (store, l0) = (&self.anchors, &self.cur.levels[0]);
+        let max_d2 = self.params.anchor_max_px.powi(2);
+        let ap = affine::AffineParams::default();
+        self.aligned.clear();
+        self.aligned.resize(self.tracked.len(), None);
+        self.tracked
+            .par_iter()
+            .zip(self.feats.slots.par_iter().zip(self.feats.warps.par_iter()))
+            .zip(self.aligned.par_iter_mut())
+            .for_each(|((q, (&slot, &warp)), out)| {
+                if let (Some(q), true) = (q, slot != NO_ANCHOR) {
+                    *out = affine::align(store.get(slot), l0, *q, warp, &ap).filter(|r| {
+                        (r.centre.0 - q.0).powi(2) + (r.centre.1 - q.1).powi(2) <= max_d2
+                    });
+                }
+            });
+        for i in 0..self.tracked.len() {
+            let Some(q) = self.tracked[i] else { continue };
+            match self.aligned[i] {
+                Some(r) => {
+                    self.shift[i] = (r.centre.0 - q.0, r.centre.1 - q.1);
+                    self.tracked[i] = Some(r.centre);
+                    self.feats.warps[i] = r.warp;
+                }
+                None => {
+                    self.feats.slots[i] =
+                        self.anchors
+                            .renew(self.feats.slots[i], &self.cur.levels[0], q);
+                    self.feats.warps[i] = IDENTITY;
+                }
+            }
+        }
     }
 
     fn focal(&self) -> f64 {
@@ -328,7 +447,7 @@ impl Tracker {
                 track: &self.feats.pts,
                 levels,
                 detect_border: Some(params.detect.border),
-                read_pyramids: stereo,
+                read_pyramids: stereo || params.anchor_max_px > 0.0,
                 klt: &params.klt,
                 fb_threshold_px: params.fb_threshold_px,
             };
@@ -371,6 +490,11 @@ impl Tracker {
         }
         let previous = self.feats.pts.len();
         let focal0 = self.focal();
+        self.shift.clear();
+        self.shift.resize(previous, (0.0, 0.0));
+        if params.anchor_max_px > 0.0 {
+            self.correct_drift();
+        }
 
         // 2. RANSAC on the survivors (previous and current undistorted coordinates).
         self.keep.clear();
@@ -417,10 +541,29 @@ impl Tracker {
             } else {
                 (0.0, 0.0)
             };
-            next.push(self.feats.ids[i], q, n, self.feats.lens[i] + 1, v);
+            next.push(
+                self.feats.ids[i],
+                q,
+                n,
+                self.feats.lens[i] + 1,
+                v,
+                self.feats.slots[i],
+                self.feats.warps[i],
+            );
             self.next_src.push(i);
         }
         let tracked = next.ids.len();
+        // Anchors of the features that were lost go back to the store.
+        self.carried.clear();
+        self.carried.resize(self.feats.ids.len(), false);
+        for &i in &self.next_src {
+            self.carried[i] = true;
+        }
+        for (i, &c) in self.carried.iter().enumerate() {
+            if !c {
+                self.anchors.release(self.feats.slots[i]);
+            }
+        }
 
         // 3. New corners where there is room.
         if next.pts.len() < params.max_features {
@@ -445,7 +588,12 @@ impl Tracker {
             }
             for &p in &self.new_pts {
                 if let Some(n) = undistort(&self.cams, 0, p) {
-                    next.push(self.next_id, p, n, 1, (0.0, 0.0));
+                    let slot = if params.anchor_max_px > 0.0 {
+                        self.anchors.renew(NO_ANCHOR, &self.cur.levels[0], p)
+                    } else {
+                        NO_ANCHOR
+                    };
+                    next.push(self.next_id, p, n, 1, (0.0, 0.0), slot, IDENTITY);
                     self.next_id += 1;
                 }
             }
@@ -471,12 +619,15 @@ impl Tracker {
                     // Tracked features: matched on the GPU in the frame's submit. New corners:
                     // here, over the read-back pyramids.
                     self.right_pts.clear();
-                    self.right_pts.extend(
-                        self.next_src
-                            .iter()
-                            .zip(&next.pts)
-                            .map(|(&i, &p)| back_checked(p, &g.out.stereo[i], max_d2)),
-                    );
+                    self.right_pts
+                        .extend(self.next_src.iter().zip(&next.pts).map(|(&i, &p)| {
+                            // The GPU matched the frame-to-frame position; the drift
+                            // correction's shift carries over to cam1 (the stereo map
+                            // is locally a translation at this scale).
+                            let d = self.shift[i];
+                            back_checked((p.0 - d.0, p.1 - d.1), &g.out.stereo[i], max_d2)
+                                .map(|q| (q.0 + d.0, q.1 + d.1))
+                        }));
                     track_with_back_check(
                         &self.cur,
                         &self.right,

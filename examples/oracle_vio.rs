@@ -1,0 +1,155 @@
+//! What the estimator would reach with drift-free tracks: on a simulated sequence written with
+//! `--depth`, the front end runs as usual (which features exist, when they are lost), but each
+//! observation is replaced by the true projection of the feature's first sighting (lifted with
+//! the rendered depth and the true pose), plus white noise of NOISE_PX. Comparing the ATE with
+//! `rpeod euroc` on the same folder separates front-end errors from estimator errors.
+//! Run: `cargo run --release --example oracle_vio -- DIR NOISE_PX [WINDOW]` (prints ATE; writes
+//! DIR-less `oracle.tum` in the working directory).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use nalgebra::{Point3, Vector2, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use rpeod::dataset::{EurocSequence, Event, Player, PlayerOptions, Trajectory};
+use rpeod::estimator::{EstimatorParams, Rig};
+use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+use rpeod::geometry::camera::Camera;
+use rpeod::target::DepthStream;
+use rpeod::vio::{VioCore, imu_params};
+
+fn depth_at(d: &rpeod::target::depth::DepthImage, u: f64, v: f64) -> Option<f64> {
+    let (x0, y0) = (u.floor() as i64, v.floor() as i64);
+    if x0 < 0 || y0 < 0 || x0 + 1 >= d.width() as i64 || y0 + 1 >= d.height() as i64 {
+        return None;
+    }
+    let g = |x: i64, y: i64| d.get_pixel(x as u32, y as u32).0[0] as f64 * 1e-3;
+    let q = [g(x0, y0), g(x0 + 1, y0), g(x0, y0 + 1), g(x0 + 1, y0 + 1)];
+    let (lo, hi) = q
+        .iter()
+        .fold((f64::MAX, 0.0f64), |a, &z| (a.0.min(z), a.1.max(z)));
+    if lo <= 0.0 || hi - lo > 0.02 * lo {
+        return None;
+    }
+    let (fx, fy) = (u - x0 as f64, v - y0 as f64);
+    Some(
+        q[0] * (1.0 - fx) * (1.0 - fy)
+            + q[1] * fx * (1.0 - fy)
+            + q[2] * (1.0 - fx) * fy
+            + q[3] * fx * fy,
+    )
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    anyhow::ensure!(
+        args.len() >= 3,
+        "usage: oracle_vio SEQ_DIR NOISE_PX [WINDOW]"
+    );
+    let dir = PathBuf::from(&args[1]);
+    let noise_px: f64 = args[2].parse()?;
+    let seq = EurocSequence::open(&dir, &Default::default())?;
+    let depth = DepthStream::open(&dir)?.context("the sequence has no mav0/depth0")?;
+    let cals = [
+        seq.cam0.as_ref().context("no cam0")?.calib.clone(),
+        seq.cam1.as_ref().context("no cam1")?.calib.clone(),
+    ];
+    let cams = [
+        Camera::from_calibration(&cals[0]),
+        Camera::from_calibration(&cals[1]),
+    ];
+    let gt = seq.groundtruth_trajectory();
+    let pose = |t: i64| {
+        let k = gt.stamps_ns.partition_point(|&s| s < t);
+        [k.checked_sub(1), Some(k)]
+            .into_iter()
+            .flatten()
+            .filter(|&i| i < gt.len() && (gt.stamps_ns[i] - t).abs() < 1_000_000)
+            .map(|i| gt.poses[i])
+            .next()
+    };
+    let mut params = EstimatorParams::default();
+    if let Some(w) = args.get(3) {
+        params.window_size = w.parse()?;
+    }
+    let mut tracker = Tracker::new(TrackerParams::default(), &cals[0], Some(&cals[1]));
+    let mut core = VioCore::new(
+        params,
+        Rig::from_calibration(&cals[0], Some(&cals[1])),
+        imu_params(&seq),
+    );
+    let player = Player::new(
+        &seq,
+        PlayerOptions {
+            speed: 0.0,
+            stereo: true,
+            load_images: true,
+        },
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let normal = Normal::new(0.0, noise_px.max(1e-12))?;
+    let mut world: HashMap<u64, Option<Vector3<f64>>> = HashMap::new();
+    let (mut ff, mut oracle) = (FrameFeatures::default(), FrameFeatures::default());
+    let mut traj = Trajectory::default();
+    for ev in player {
+        match ev? {
+            Event::Imu(s) => {
+                if let (Some(o), _) = core.push_imu(&s)? {
+                    traj.push(o.t_ns, o.state.pose());
+                }
+            }
+            Event::Frame(f) => {
+                let right = f.cam1.as_ref().map(|i| i.as_raw().as_slice());
+                tracker.process(f.t_ns, f.cam0.as_raw(), right, &mut ff)?;
+                let t_w_b = pose(f.t_ns).context("no ground truth at a frame")?;
+                let d = depth.load(f.t_ns, 1_000_000)?;
+                oracle.t_ns = ff.t_ns;
+                oracle.tracked = ff.tracked;
+                oracle.previous = ff.previous;
+                oracle.obs.clear();
+                for o in &ff.obs {
+                    let p_w = *world.entry(o.id).or_insert_with(|| {
+                        if o.cam != 0 {
+                            return None;
+                        }
+                        let (u, v) = (o.u as f64, o.v as f64);
+                        let z = depth_at(d.as_ref()?, u, v)?;
+                        let ray = cams[0].unproject(&Vector2::new(u, v))?;
+                        let p_c = Point3::from(ray * (z / ray.z));
+                        Some((t_w_b * cals[0].t_b_s * p_c).coords)
+                    });
+                    let Some(p_w) = p_w else { continue };
+                    let c = o.cam as usize;
+                    let p = (t_w_b * cals[c].t_b_s).inverse() * Point3::from(p_w);
+                    let Some(uv) = cams[c].project(&p.coords) else {
+                        continue;
+                    };
+                    let uv = if noise_px > 0.0 {
+                        uv + Vector2::new(normal.sample(&mut rng), normal.sample(&mut rng))
+                    } else {
+                        uv
+                    };
+                    let Some(n) = cams[c].undistort_normalized(&uv) else {
+                        continue;
+                    };
+                    let mut q = *o;
+                    (q.u, q.v, q.x, q.y) = (uv.x as f32, uv.y as f32, n.x, n.y);
+                    oracle.obs.push(q);
+                }
+                if let Some(o) = core.push_frame(&oracle)? {
+                    traj.push(o.t_ns, o.state.pose());
+                }
+            }
+        }
+    }
+    rpeod::dataset::trajectory::write_tum(std::path::Path::new("oracle.tum"), &traj)?;
+    println!(
+        "wrote oracle.tum ({} poses, {} resets)",
+        traj.len(),
+        core.estimator().resets()
+    );
+    Ok(())
+}
