@@ -34,6 +34,12 @@ pub fn flu_to_frd(v: &Vector3<f64>) -> Vector3<f64> {
     Vector3::new(v.x, -v.y, -v.z)
 }
 
+/// FRD body vector (PX4's IMU readings: specific force, angular rate) -> FLU. The same sign
+/// flips as [`flu_to_frd`]: a 180 degree turn about x is its own inverse.
+pub fn frd_to_flu(v: &Vector3<f64>) -> Vector3<f64> {
+    Vector3::new(v.x, -v.y, -v.z)
+}
+
 /// Attitude `R_enu_flu` -> `R_ned_frd`, normalised.
 pub fn attitude_to_ned_frd(q_enu_flu: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
     let r = r_ned_enu() * q_enu_flu.to_rotation_matrix() * r_flu_frd();

@@ -174,6 +174,23 @@ pub fn arm(arm: bool, target: (u8, u8), confirmation: u8) -> MavMessage {
     )
 }
 
+/// `MAV_CMD_SET_MESSAGE_INTERVAL` (511): stream message `message_id` (param1) every
+/// `interval_us` microseconds (param2; MAVLink's -1 = stop, 0 = the default rate); param7 = 0
+/// sends it to the requester's link. `confirmation` counts retransmissions (0 first).
+pub fn set_message_interval(
+    message_id: u32,
+    interval_us: f32,
+    target: (u8, u8),
+    confirmation: u8,
+) -> MavMessage {
+    command_long(
+        MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+        [message_id as f32, interval_us, 0.0, 0.0, 0.0, 0.0, 0.0],
+        target,
+        confirmation,
+    )
+}
+
 /// SET_POSITION_TARGET_LOCAL_NED, position + yaw (type_mask 2552) in `MAV_FRAME_LOCAL_NED`.
 /// `position_ned` in m, `yaw_ned` in rad (0 = north, positive clockwise seen from above).
 pub fn position_target(
@@ -217,7 +234,7 @@ mod tests {
     use std::f64::consts::FRAC_PI_2;
 
     fn euroc_mount() -> Isometry3<f64> {
-        crate::config::MavlinkConfig::default().mounting().unwrap()
+        crate::config::Config::default().mounting().unwrap()
     }
 
     fn output(
@@ -350,6 +367,15 @@ mod tests {
         assert_eq!(s.type_mask.bits(), 2552);
         assert_eq!(s.coordinate_frame, MavFrame::MAV_FRAME_LOCAL_NED);
         assert_eq!((s.x, s.y, s.z, s.yaw), (1.0, 2.0, -3.0, 0.5));
+        let MavMessage::COMMAND_LONG(c) = set_message_interval(105, 5000.0, (1, 1), 3) else {
+            panic!()
+        };
+        assert_eq!(c.command as u32, 511);
+        assert_eq!((c.param1, c.param2, c.param7), (105.0, 5000.0, 0.0));
+        assert_eq!(
+            (c.target_system, c.target_component, c.confirmation),
+            (1, 1, 3)
+        );
         let MavMessage::TIMESYNC(t) = timesync_reply(77, 99, (1, 1)) else {
             panic!()
         };

@@ -6,7 +6,10 @@
 //! - [`timesync`]: answering PX4's TIMESYNC and estimating the offset to its clock;
 //! - [`connection`]: [`Link`], the opened connection with our own header and a receive that
 //!   never fails on bad bytes;
-//! - [`follow`]: the follow controller and the OFFBOARD / arm request state machine.
+//! - [`follow`]: the follow controller and the OFFBOARD / arm request state machine;
+//! - [`highres_imu`]: PX4's HIGHRES_IMU turned into our IMU samples (FRD -> FLU, the
+//!   autopilot's clock -> ours through the TIMESYNC offset, bad samples counted and skipped);
+//! - [`message_interval`]: MAV_CMD_SET_MESSAGE_INTERVAL, resent until acknowledged.
 //!
 //! Our clock is [`clock::monotonic_ns`] (CLOCK_MONOTONIC): TIMESYNC's `tc1` and ODOMETRY's
 //! `time_usec` both use it, so PX4 can map our stamps onto its own clock.
@@ -15,6 +18,8 @@ pub mod clock;
 pub mod connection;
 pub mod follow;
 pub mod frames;
+pub mod highres_imu;
+pub mod message_interval;
 pub mod messages;
 pub mod timesync;
 
