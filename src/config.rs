@@ -39,7 +39,7 @@ pub struct Config {
     pub service: ServiceConfig,
 }
 
-/// Where `rpeod run` gets its camera frames and IMU samples.
+/// Where `rpeod run` gets its camera frames (and, with `imu = "euroc"`, its IMU samples).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SourceKind {
@@ -47,13 +47,32 @@ pub enum SourceKind {
     Euroc,
 }
 
+/// Where `rpeod run` gets its IMU samples.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImuSourceKind {
+    /// The replayed folder's `imu0`, on the recording's clock with its frames (the default).
+    #[default]
+    Euroc,
+    /// PX4's `HIGHRES_IMU` on the `[mavlink]` link, mapped onto our clock through TIMESYNC; the
+    /// frames are then live too (stamped on our clock as they are delivered).
+    Mavlink,
+}
+
 /// `[source]`: the sensors of `rpeod run`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SourceConfig {
+    /// The camera source (and the IMU's too with `imu = "euroc"`).
     pub kind: SourceKind,
     /// The ASL folder (with `mav0/`) replayed by `kind = "euroc"`; empty = none configured.
     pub path: PathBuf,
+    /// Where the IMU comes from.
+    pub imu: ImuSourceKind,
+    /// With `imu = "mavlink"`: the CLOCK_MONOTONIC time (ns) at which the replay's first cam0
+    /// frame is due; 0 = when the service starts. A simulated autopilot replaying the same
+    /// sequence's IMU is given the same instant, so both sensors see one timeline.
+    pub replay_start_mono_ns: i64,
     /// Replay speed relative to the recording (1.0 = real time); must be > 0 for a service.
     pub speed: f64,
     /// Frames waiting for the front end; when full the oldest is dropped (and counted).
@@ -67,6 +86,8 @@ impl Default for SourceConfig {
         SourceConfig {
             kind: SourceKind::Euroc,
             path: PathBuf::new(),
+            imu: ImuSourceKind::Euroc,
+            replay_start_mono_ns: 0,
             speed: 1.0,
             frame_queue: 4,
             imu_queue: 4000,
@@ -93,10 +114,25 @@ pub struct MavlinkConfig {
     pub odometry_max_hz: f64,
     /// Our TIMESYNC requests per second, Hz (0 = never ask, only answer).
     pub timesync_hz: f64,
-    /// `T_flu_imu`: the vehicle body (x forward, y left, z up) from the IMU, row-major 4x4.
-    /// The default is EuRoC's and the simulator's IMU (x up, y right, z forward).
-    pub t_flu_imu: [f64; 16],
+    /// `T_flu_imu`: the vehicle body (x forward, y left, z up) from the estimator's IMU frame,
+    /// row-major 4x4. Unset: EuRoC's and the simulator's IMU (x up, y right, z forward) with
+    /// `source.imu = "euroc"`, the identity with `"mavlink"` (PX4's IMU arrives in its FRD body
+    /// frame, which ingest turns into FLU, so the estimator's body already is the FLU body).
+    pub t_flu_imu: Option<[f64; 16]>,
+    /// HIGHRES_IMU rate asked of the autopilot (MAV_CMD_SET_MESSAGE_INTERVAL) when
+    /// `source.imu = "mavlink"`, Hz.
+    pub highres_imu_hz: f64,
 }
+
+/// `T_flu_imu` of EuRoC's (and the simulator's) IMU: x up, y right, z forward.
+pub const EUROC_T_FLU_IMU: [f64; 16] = [
+    0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+];
+
+/// The identity, as a row-major 4x4.
+const IDENTITY_4X4: [f64; 16] = [
+    1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+];
 
 impl Default for MavlinkConfig {
     fn default() -> Self {
@@ -108,17 +144,23 @@ impl Default for MavlinkConfig {
             heartbeat_hz: 1.0,
             odometry_max_hz: 50.0,
             timesync_hz: 1.0,
-            t_flu_imu: [
-                0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0,
-            ],
+            t_flu_imu: None,
+            highres_imu_hz: 200.0,
         }
     }
 }
 
 impl MavlinkConfig {
-    /// The mounting as an isometry (validated by [`Config::load`]).
-    pub fn mounting(&self) -> Result<nalgebra::Isometry3<f64>, crate::calib::RigidError> {
-        crate::calib::isometry_from_row_major(&self.t_flu_imu)
+    /// The mounting `T_flu_imu` for IMU samples from `imu` (validated by [`Config::load`]).
+    pub fn mounting(
+        &self,
+        imu: ImuSourceKind,
+    ) -> Result<nalgebra::Isometry3<f64>, crate::calib::RigidError> {
+        let m = self.t_flu_imu.unwrap_or(match imu {
+            ImuSourceKind::Euroc => EUROC_T_FLU_IMU,
+            ImuSourceKind::Mavlink => IDENTITY_4X4,
+        });
+        crate::calib::isometry_from_row_major(&m)
     }
 }
 
@@ -560,10 +602,35 @@ impl Config {
         if !(m.timesync_hz.is_finite() && (0.0..=10.0).contains(&m.timesync_hz)) {
             return bad("mavlink.timesync_hz", "must be in [0, 10] Hz");
         }
-        if let Err(e) = m.mounting() {
+        match m.mounting(s.imu) {
+            Err(e) => {
+                return bad(
+                    "mavlink.t_flu_imu",
+                    &format!("is not a rigid transform: {e}"),
+                );
+            }
+            Ok(t) if s.imu == ImuSourceKind::Mavlink && !is_identity(&t) => {
+                return bad(
+                    "mavlink.t_flu_imu",
+                    "must be the identity (or unset) with source.imu = \"mavlink\": PX4's IMU is \
+                     turned from FRD into the FLU body at ingest, so the estimator's body is FLU",
+                );
+            }
+            Ok(_) => {}
+        }
+        if s.imu == ImuSourceKind::Mavlink && m.timesync_hz <= 0.0 {
             return bad(
-                "mavlink.t_flu_imu",
-                &format!("is not a rigid transform: {e}"),
+                "mavlink.timesync_hz",
+                "must be > 0 with source.imu = \"mavlink\": HIGHRES_IMU is put on our clock with the TIMESYNC offset",
+            );
+        }
+        if !(m.highres_imu_hz.is_finite() && m.highres_imu_hz > 0.0 && m.highres_imu_hz <= 1000.0) {
+            return bad("mavlink.highres_imu_hz", "must be in (0, 1000] Hz");
+        }
+        if s.replay_start_mono_ns < 0 {
+            return bad(
+                "source.replay_start_mono_ns",
+                "must be >= 0 (a CLOCK_MONOTONIC time in ns; 0 = at start)",
             );
         }
         let f = &self.follow;
@@ -654,6 +721,11 @@ impl Config {
         Ok(())
     }
 
+    /// The mounting `T_flu_imu` for the configured IMU source.
+    pub fn mounting(&self) -> Result<nalgebra::Isometry3<f64>, crate::calib::RigidError> {
+        self.mavlink.mounting(self.source.imu)
+    }
+
     /// Reader options taken from `[dataset]`.
     pub fn read_options(&self) -> crate::dataset::ReadOptions {
         crate::dataset::ReadOptions {
@@ -661,6 +733,11 @@ impl Config {
             skip_invalid_imu: self.dataset.skip_invalid_imu,
         }
     }
+}
+
+/// Whether a rigid transform is the identity (to 1e-9).
+fn is_identity(t: &nalgebra::Isometry3<f64>) -> bool {
+    t.translation.vector.norm() < 1e-9 && t.rotation.angle() < 1e-9
 }
 
 #[cfg(test)]
@@ -715,6 +792,18 @@ mod tests {
         assert!(e("[target]\ndepth_window = 0.0\n").contains("target.depth_window"));
         assert!(e("[source]\nspeed = 0.0\n").contains("source.speed"));
         assert!(e("[source]\nkind = \"v4l2\"\n").contains("v4l2"));
+        assert!(e("[source]\nimu = \"serial\"\n").contains("serial"));
+        // PX4's IMU is FLU after ingest: another mounting would rotate ODOMETRY wrongly.
+        let euroc = format!("{EUROC_T_FLU_IMU:?}");
+        let mounted = format!("[source]\nimu = \"mavlink\"\n[mavlink]\nt_flu_imu = {euroc}\n");
+        assert!(e(&mounted).contains("mavlink.t_flu_imu"), "{}", e(&mounted));
+        assert!(e("[mavlink]\nhighres_imu_hz = 0.0\n").contains("mavlink.highres_imu_hz"));
+        assert!(e("[source]\nreplay_start_mono_ns = -5\n").contains("source.replay_start_mono_ns"));
+        // Unset, the mounting follows the IMU source.
+        let c = Config::parse(p, "[source]\nimu = \"mavlink\"\n").unwrap();
+        assert!(is_identity(&c.mounting().unwrap()));
+        let d = Config::default().mounting().unwrap();
+        assert!((d * nalgebra::Vector3::z() - nalgebra::Vector3::x()).norm() < 1e-12);
         assert!(e("[service]\nwatchdog = 1\n").contains("watchdog"));
         let c = Config::parse(p, "[mavlink]\nurl = \"udpin:0.0.0.0:14540\"\n").unwrap();
         assert_eq!(c.mavlink.url, "udpin:0.0.0.0:14540");

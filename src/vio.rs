@@ -148,13 +148,24 @@ impl VioCore {
     }
 }
 
-/// The IMU noise model of a sequence: its `imu0/sensor.yaml`, else EuRoC's ADIS16448 figures
-/// (with a warning).
+/// The IMU noise model of a sequence: its `imu0/sensor.yaml` (read on its own when the folder
+/// has no `imu0/data.csv`, as a camera-only folder for the MAVLink IMU), else EuRoC's
+/// ADIS16448 figures (with a warning).
 pub fn imu_params(seq: &EurocSequence) -> PreintegrationParams {
     let calib = seq
         .imu
         .as_ref()
         .and_then(|i| i.calib.clone())
+        .or_else(|| {
+            let yaml = seq.root.join("mav0/imu0/sensor.yaml");
+            if seq.imu.is_some() || !yaml.is_file() {
+                return None;
+            }
+            crate::dataset::sensor_yaml::SensorYaml::read(&yaml)
+                .and_then(|y| y.imu())
+                .inspect_err(|e| tracing::warn!("{e}"))
+                .ok()
+        })
         .unwrap_or_else(|| {
             tracing::warn!(
                 "{}: no imu0/sensor.yaml; using EuRoC's ADIS16448 noise figures",

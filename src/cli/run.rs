@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use anyhow::Context as _;
-use rpeod::config::SourceKind;
+use rpeod::config::{ImuSourceKind, SourceKind};
 
 use super::{Context, print_json};
 
@@ -15,6 +15,11 @@ pub struct Args {
     /// Sensor source, `euroc:DIR` (replay of an ASL folder); overrides [source].
     #[arg(long, value_name = "euroc:DIR")]
     pub source: Option<String>,
+    /// Where the IMU comes from: `euroc` (the replayed folder's imu0) or `mavlink` (PX4's
+    /// HIGHRES_IMU on the --mavlink link; the folder's frames then replay live on our clock);
+    /// overrides [source] imu.
+    #[arg(long, value_name = "euroc|mavlink")]
+    pub imu: Option<String>,
     /// Replay speed (1.0 = real time); overrides [source] speed.
     #[arg(long, value_name = "X")]
     pub speed: Option<f64>,
@@ -44,6 +49,13 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
         );
         cfg.source.kind = SourceKind::Euroc;
         cfg.source.path = PathBuf::from(path);
+    }
+    if let Some(imu) = &a.imu {
+        cfg.source.imu = match imu.as_str() {
+            "euroc" => ImuSourceKind::Euroc,
+            "mavlink" => ImuSourceKind::Mavlink,
+            _ => anyhow::bail!("--imu {imu}: expected `euroc` or `mavlink`"),
+        };
     }
     if let Some(x) = a.speed {
         cfg.source.speed = x;

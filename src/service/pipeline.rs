@@ -5,7 +5,12 @@
 //!    │   └─newest frame (drop-oldest, 1)──► detector ──► target track ─────────────────────┘ (follow)
 //!    └────────IMU (bounded imu_queue, never dropped)──────────────────────► estimator
 //!  link rx ──► TIMESYNC answers, autopilot HEARTBEAT, COMMAND_ACK ──► link tx
+//!     └──HIGHRES_IMU ([source] imu = "mavlink"; FRD -> FLU, onto our clock)──► the IMU queue
 //! ```
+//!
+//! With `[source] imu = "mavlink"` the camera source replays only frames, stamped on our clock
+//! (`source::ReplayCamera`), the IMU comes from PX4's HIGHRES_IMU on the link (asked for with
+//! MAV_CMD_SET_MESSAGE_INTERVAL by link tx), and the run ends when the frames end.
 //!
 //! Back-pressure: ingest never waits on the front end (its queue drops the oldest frame and
 //! counts it) nor on the detector (it only ever sees the newest frame). IMU is never dropped:
@@ -32,9 +37,9 @@ use super::notify::{Notifier, watchdog_interval};
 use super::odometry::{GroundTruthOdometry, Odometry};
 use super::queue::drop_oldest;
 use super::signals;
-use super::source::{EurocReplay, Source};
+use super::source::{EurocReplay, ReplayCamera, Source};
 use super::stats::{Counters, Latencies, Percentiles};
-use crate::config::{Backend, Config};
+use crate::config::{Backend, Config, ImuSourceKind, OdometryKind};
 use crate::dataset::player::Frame;
 use crate::dataset::{DatasetError, EurocSequence, Event};
 use crate::detector::{Detector, DetectorError, DetectorOptions};
@@ -44,6 +49,8 @@ use crate::geometry::Camera;
 use crate::gpu::GpuContext;
 use crate::link::clock::monotonic_ns;
 use crate::link::follow::{FollowController, OffboardRequester, Request, setpoint_to_ned};
+use crate::link::highres_imu::{HIGHRES_IMU_ID, HighresImuIngest, MavlinkImuStats};
+use crate::link::message_interval::IntervalRequester;
 use crate::link::timesync::{TimeSync, TimesyncKind, classify};
 use crate::link::{Link, LinkError, messages};
 use crate::target::{BoxPx, DepthStream, TargetError, TargetTrack, TrackParams};
@@ -69,6 +76,18 @@ pub enum ServiceError {
     FollowWithoutModel,
     #[error("follow mode needs a MAVLink link: set [mavlink] url or pass --mavlink URL")]
     FollowWithoutLink,
+    #[error(
+        "[source] imu = \"mavlink\" reads PX4's HIGHRES_IMU from the autopilot link: set [mavlink] url or pass --mavlink URL"
+    )]
+    MavlinkImuWithoutLink,
+    #[error(
+        "[source] imu = \"mavlink\" is live: [source] speed must be 1.0 (got {0}); replay faster only with imu = \"euroc\""
+    )]
+    LiveSpeed(f64),
+    #[error(
+        "[service] odometry = \"ground-truth\" replays the recording's clock and cannot run with [source] imu = \"mavlink\" (our clock)"
+    )]
+    LiveGroundTruth,
     #[error("cannot load the detector model {}: {err}", path.display())]
     Detector { path: PathBuf, err: DetectorError },
     #[error(transparent)]
@@ -85,6 +104,8 @@ pub enum ServiceError {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct RunReport {
     pub estimator: &'static str,
+    /// `[source] imu`: "euroc" or "mavlink".
+    pub imu_source: &'static str,
     pub stop_reason: &'static str,
     pub elapsed_s: f64,
     /// From the stop request to every thread joined, s.
@@ -114,6 +135,9 @@ pub struct RunReport {
     pub timesync_offset_ns: Option<i64>,
     pub link_received: u64,
     pub link_errors: u64,
+    /// With `[source] imu = "mavlink"`: HIGHRES_IMU received, used, skipped by reason, and the
+    /// TIMESYNC offset applied.
+    pub imu_mavlink: Option<MavlinkImuStats>,
 }
 
 /// One estimate on its way to the link, with when its input arrived.
@@ -164,6 +188,10 @@ struct Shared {
     /// The autopilot's (system, component), once its HEARTBEAT was heard.
     autopilot: Mutex<Option<(u8, u8)>>,
     ingest_s: Mutex<Option<f64>>,
+    /// The MAVLink IMU ingest's counters (`[source] imu = "mavlink"`), else None.
+    imu_mavlink: Mutex<Option<MavlinkImuStats>>,
+    /// IMU samples forwarded while the queue was full (logged once per episode).
+    imu_queue_full: AtomicBool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -193,6 +221,22 @@ impl Shared {
             .min_by_key(|p| (p.0 - t).abs())
             .map(|p| p.1)
     }
+}
+
+/// The one IMU path of both sources: counts the sample and queues it for the estimator. IMU is
+/// never dropped: a full queue (the estimator `imu_queue` samples behind) makes the caller wait
+/// (logged once per episode); false when the pipeline stops meanwhile.
+fn forward_imu(tx: &Sender<Stamped<ImuSample>>, s: Stamped<ImuSample>, shared: &Shared) -> bool {
+    Counters::add(&shared.counters.imu_in, 1);
+    let full = tx.is_full();
+    if full && !shared.imu_queue_full.load(Ordering::Relaxed) {
+        tracing::error!(
+            "the estimator is {} IMU samples behind: IMU ingest waits",
+            tx.len()
+        );
+    }
+    shared.imu_queue_full.store(full, Ordering::Relaxed);
+    send_or_stop(tx, s, shared)
 }
 
 /// Sends on a bounded channel, waiting while it is full but giving up when the pipeline stops.
@@ -241,6 +285,7 @@ pub fn vio_odometry(
     let params = cfg.estimator;
     let stereo = cfg.frontend.stereo;
     move |seq| {
+        // The IMU noise model comes from the folder even when the IMU is PX4's.
         Ok(Box::new(super::VioOdometry::from_sequence(seq, params, stereo)?) as Box<dyn Odometry>)
     }
 }
@@ -268,6 +313,18 @@ pub fn run_with(
     if cfg.follow.enabled && cfg.mavlink.url.is_empty() {
         return Err(ServiceError::FollowWithoutLink);
     }
+    let live_imu = cfg.source.imu == ImuSourceKind::Mavlink;
+    if live_imu {
+        if cfg.mavlink.url.is_empty() {
+            return Err(ServiceError::MavlinkImuWithoutLink);
+        }
+        if cfg.source.speed != 1.0 {
+            return Err(ServiceError::LiveSpeed(cfg.source.speed));
+        }
+        if cfg.service.odometry == OdometryKind::GroundTruth {
+            return Err(ServiceError::LiveGroundTruth);
+        }
+    }
     if cfg.source.path.as_os_str().is_empty() {
         return Err(ServiceError::NoSource);
     }
@@ -279,7 +336,7 @@ pub fn run_with(
         .ok_or_else(|| ServiceError::MissingStream(root.clone(), "cam0"))?
         .calib
         .clone();
-    if seq.imu.is_none() {
+    if seq.imu.is_none() && !live_imu {
         return Err(ServiceError::MissingStream(root.clone(), "imu0"));
     }
     let stereo = cfg.frontend.stereo && seq.cam1.is_some() && !seq.stereo_pairs.is_empty();
@@ -338,7 +395,7 @@ pub fn run_with(
         );
         Some(Arc::new(l))
     };
-    let t_flu_imu = cfg.mavlink.mounting().expect("validated with the config");
+    let t_flu_imu = cfg.mounting().expect("validated with the config");
 
     let shared = Arc::new(Shared {
         stop: AtomicBool::new(false),
@@ -356,6 +413,8 @@ pub fn run_with(
         timesync: Mutex::new(TimeSync::new()),
         autopilot: Mutex::new(None),
         ingest_s: Mutex::new(None),
+        imu_mavlink: Mutex::new(live_imu.then(MavlinkImuStats::default)),
+        imu_queue_full: AtomicBool::new(false),
     });
 
     let (frame_tx, frame_rx) = drop_oldest::<Arc<Stamped<Frame>>>(cfg.source.frame_queue);
@@ -367,38 +426,49 @@ pub fn run_with(
     let (ack_tx, ack_rx) = bounded::<(MavCmd, MavResult)>(16);
     let mut threads = Vec::new();
 
-    // Ingest.
-    {
-        let shared = shared.clone();
-        let with_detector = detector.is_some();
-        let source: Box<dyn Source> = Box::new(EurocReplay {
+    // Ingest. With the MAVLink IMU the frames are live, on our clock: `depth_shift` maps their
+    // times back onto the recording's for the depth0 stream.
+    let (source, depth_shift): (Box<dyn Source>, TimestampNs) = if live_imu {
+        let start = match cfg.source.replay_start_mono_ns {
+            0 => monotonic_ns(),
+            t => t,
+        };
+        let cam = ReplayCamera::new(seq, stereo, start);
+        let shift = cam.shift_ns();
+        (Box::new(cam), shift)
+    } else {
+        let replay = EurocReplay {
             seq,
             speed: cfg.source.speed,
             stereo,
-        });
-        tracing::info!("source: {}", source.describe());
+        };
+        (Box::new(replay), 0)
+    };
+    tracing::info!("source: {}", source.describe());
+    tracing::info!(
+        "IMU: {}",
+        if live_imu {
+            "PX4's HIGHRES_IMU on the MAVLink link (FRD -> FLU body), on our clock via TIMESYNC"
+        } else {
+            "the replayed folder's imu0"
+        }
+    );
+    let live_imu_tx = live_imu.then(|| imu_tx.clone());
+    {
+        let shared = shared.clone();
+        let with_detector = detector.is_some();
         threads.push(spawn("ingest", move || {
             let t0 = Instant::now();
             let mut complete = true;
-            let mut warned_full = false;
-            source.run(&mut |ev| {
+            let stopped = || shared.stopped();
+            source.run(&stopped, &mut |ev| {
                 if shared.stopped() {
                     complete = false;
                     return false;
                 }
                 match ev {
                     Event::Imu(s) => {
-                        Counters::add(&shared.counters.imu_in, 1);
-                        // Logged once per episode, not per sample.
-                        let full = imu_tx.is_full();
-                        if full && !warned_full {
-                            tracing::error!(
-                                "the estimator is {} IMU samples behind: ingest waits",
-                                imu_tx.len()
-                            );
-                        }
-                        warned_full = full;
-                        if !send_or_stop(&imu_tx, Stamped::now(s), &shared) {
+                        if !forward_imu(&imu_tx, Stamped::now(s), &shared) {
                             complete = false;
                             return false;
                         }
@@ -540,7 +610,8 @@ pub fn run_with(
             let (mut imu_open, mut feat_open) = (true, true);
             let none_imu = never::<Stamped<ImuSample>>();
             let none_feat = never::<Stamped<FrameFeatures>>();
-            while (imu_open || feat_open) && !shared.stopped() {
+            // A live IMU never ends: the run ends with the frames. A replayed one is used up.
+            while (feat_open || (imu_open && !live_imu)) && !shared.stopped() {
                 if signals::take_reset_request() {
                     tracing::warn!("SIGUSR1: estimator reset requested");
                     odometry.request_reset();
@@ -627,7 +698,7 @@ pub fn run_with(
                 };
                 Counters::add(&shared.counters.detections, 1);
                 let b = BoxPx::from(best);
-                let z = match depth.as_ref().map(|d| d.load(t, 2_000_000)) {
+                let z = match depth.as_ref().map(|d| d.load(t - depth_shift, 2_000_000)) {
                     None => lock(&shared.stereo_points)
                         .iter()
                         .find(|e| e.0 == t)
@@ -685,14 +756,14 @@ pub fn run_with(
             let shared = shared.clone();
             let link = link.clone();
             threads.push(spawn("mavlink-rx", move || {
-                link_rx(&link, &shared, &ack_tx);
+                link_rx(&link, &shared, &ack_tx, live_imu_tx.as_ref());
             })?);
         }
         let shared = shared.clone();
         let link = link.clone();
         let cfg = cfg.clone();
         threads.push(spawn("mavlink-tx", move || {
-            link_tx(&link, &shared, &cfg, &t_flu_imu, est_rx, ack_rx);
+            link_tx(&link, &shared, &cfg, &t_flu_imu, est_rx, ack_rx, live_imu);
         })?);
     }
 
@@ -773,6 +844,7 @@ pub fn run_with(
     let sent = Counters::get(&c.odometry_sent);
     let report = RunReport {
         estimator: estimator_name,
+        imu_source: if live_imu { "mavlink" } else { "euroc" },
         stop_reason,
         elapsed_s: elapsed,
         stop_s,
@@ -799,6 +871,7 @@ pub fn run_with(
         timesync_offset_ns: lock(&shared.timesync).offset_ns(),
         link_received: Counters::get(&c.link_received),
         link_errors: Counters::get(&c.link_errors),
+        imu_mavlink: *lock(&shared.imu_mavlink),
     };
     tracing::info!("stopped in {:.3} s", stop_s);
     Ok(report)
@@ -821,8 +894,24 @@ fn status_line(shared: &Shared, dropped: u64, last: &mut (Instant, u64), healthy
     );
     let latest = *lock(&shared.latest);
     let tracking = latest.is_some_and(|e| lock(&shared.target).is_tracking(e.out.t_ns));
+    let imu = match *lock(&shared.imu_mavlink) {
+        None => String::new(),
+        Some(m) => format!(
+            "; HIGHRES_IMU rx {} used {} skipped {} (before timesync {}, non-finite {}, stale {}, out of order {}, bad time {}), offset in use {}",
+            m.received,
+            m.used,
+            m.skipped(),
+            m.before_timesync,
+            m.non_finite,
+            m.not_updated,
+            m.out_of_order,
+            m.bad_time,
+            m.offset_ns
+                .map_or("none".to_string(), |o| format!("{:.3} ms", o as f64 * 1e-6)),
+        ),
+    };
     format!(
-        "{} frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}); latency frame->odometry median {:.1} ms p99 {:.1} ms (queue {:.1}, front end {:.1}, estimator {:.2} ms), imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link rx {} bad {}",
+        "{} frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}); latency frame->odometry median {:.1} ms p99 {:.1} ms (queue {:.1}, front end {:.1}, estimator {:.2} ms), imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link rx {} bad {}{}",
         if healthy { "healthy" } else { "UNHEALTHY" },
         Counters::get(&c.frames_in),
         dropped,
@@ -848,12 +937,21 @@ fn status_line(shared: &Shared, dropped: u64, last: &mut (Instant, u64), healthy
             )),
         Counters::get(&c.link_received),
         Counters::get(&c.link_errors),
+        imu,
     )
 }
 
 /// Receiving: answers TIMESYNC requests at once (the answer's `tc1` should be as fresh as
-/// possible), takes answers to ours, notes the autopilot and forwards COMMAND_ACKs.
-fn link_rx(link: &Link, shared: &Shared, ack_tx: &Sender<(MavCmd, MavResult)>) {
+/// possible), takes answers to ours, notes the autopilot and forwards COMMAND_ACKs; with
+/// `imu` (the MAVLink IMU source) turns HIGHRES_IMU into samples on our clock with the current
+/// TIMESYNC offset and queues them like the replayed IMU (never dropped).
+fn link_rx(
+    link: &Link,
+    shared: &Shared,
+    ack_tx: &Sender<(MavCmd, MavResult)>,
+    imu: Option<&Sender<Stamped<ImuSample>>>,
+) {
+    let mut ingest = HighresImuIngest::new();
     let mut counters = crate::link::connection::LinkCounters::default();
     let mut seen = (0u64, 0u64);
     while !shared.stopped() {
@@ -887,6 +985,23 @@ fn link_rx(link: &Link, shared: &Shared, ack_tx: &Sender<(MavCmd, MavResult)>) {
             MavMessage::COMMAND_ACK(a) => {
                 let _ = ack_tx.try_send((a.command, a.result));
             }
+            MavMessage::HIGHRES_IMU(d) => {
+                let Some(tx) = imu else { continue };
+                let now = monotonic_ns();
+                let offset = lock(&shared.timesync).offset_ns();
+                let got = ingest.take(&d, offset, now);
+                *lock(&shared.imu_mavlink) = Some(ingest.stats());
+                if let Ok(s) = got {
+                    let s = Stamped {
+                        v: s,
+                        arrival: Instant::now(),
+                        mono_ns: now,
+                    };
+                    if !forward_imu(tx, s, shared) {
+                        break;
+                    }
+                }
+            }
             _ => {}
         }
     }
@@ -894,6 +1009,12 @@ fn link_rx(link: &Link, shared: &Shared, ack_tx: &Sender<(MavCmd, MavResult)>) {
 
 /// Sending: ODOMETRY for each estimate (IMU-rate ones thinned to `odometry_max_hz`), HEARTBEAT,
 /// our TIMESYNC requests, and in follow mode the setpoint stream and OFFBOARD requests.
+///
+/// `live_imu` (`[source] imu = "mavlink"`): estimates are on our clock, so ODOMETRY's
+/// `time_usec` is the estimate's own sensor time (not its input's arrival); HIGHRES_IMU is asked
+/// for with SET_MESSAGE_INTERVAL until acknowledged; and until the first TIMESYNC answer (no
+/// IMU is usable before it) our requests go out at 5 Hz.
+#[allow(clippy::too_many_arguments)]
 fn link_tx(
     link: &Link,
     shared: &Shared,
@@ -901,6 +1022,7 @@ fn link_tx(
     t_flu_imu: &Isometry3<f64>,
     est_rx: Receiver<Estimate>,
     ack_rx: Receiver<(MavCmd, MavResult)>,
+    live_imu: bool,
 ) {
     let m = &cfg.mavlink;
     let c = &shared.counters;
@@ -917,6 +1039,8 @@ fn link_tx(
         .enabled
         .then(|| FollowController::new(cfg.follow.clone()));
     let mut requester = OffboardRequester::new(&cfg.follow);
+    let mut interval =
+        live_imu.then(|| IntervalRequester::new(HIGHRES_IMU_ID, m.highres_imu_hz, 1.0));
     let mut last_sp_at: Option<Instant> = None;
     // True only when the message went out: on `udpin` nothing does before PX4 is heard, and
     // the OFFBOARD wait must count setpoints PX4 could see.
@@ -940,7 +1064,8 @@ fn link_tx(
                     let due = e.from_frame
                         || last_sent_t.is_none_or(|t| e.out.t_ns - t >= min_gap_ns || e.out.t_ns < t);
                     if due {
-                        let msg = messages::odometry(&e.out, t_flu_imu, (e.arrival_mono_ns / 1000) as u64);
+                        let stamp_ns = if live_imu { e.out.t_ns } else { e.arrival_mono_ns };
+                        let msg = messages::odometry(&e.out, t_flu_imu, (stamp_ns.max(0) / 1000) as u64);
                         if send(&msg) {
                             Counters::add(&c.odometry_sent, 1);
                             let ms = e.arrival.elapsed().as_secs_f64() * 1e3;
@@ -960,7 +1085,11 @@ fn link_tx(
             recv(ack_rx) -> a => {
                 if let Ok((cmd, res)) = a {
                     tracing::info!("COMMAND_ACK {cmd:?}: {res:?}");
-                    requester.ack(cmd, res, start.elapsed().as_secs_f64());
+                    let t_s = start.elapsed().as_secs_f64();
+                    requester.ack(cmd, res, t_s);
+                    if let Some(i) = interval.as_mut() {
+                        i.ack(cmd, res, t_s);
+                    }
                 }
             },
             recv(ticker) -> _ => {}
@@ -974,9 +1103,37 @@ fn link_tx(
         }
         if m.timesync_hz > 0.0 && now >= next_ts {
             let ts1 = monotonic_ns();
-            lock(&shared.timesync).sent(ts1);
+            let known = {
+                let mut ts = lock(&shared.timesync);
+                ts.sent(ts1);
+                ts.offset_ns().is_some()
+            };
             send(&messages::timesync_request(ts1));
-            next_ts = (next_ts + period(m.timesync_hz)).max(now);
+            let every = if live_imu && !known {
+                period(m.timesync_hz.max(5.0))
+            } else {
+                period(m.timesync_hz)
+            };
+            next_ts = (next_ts + every).max(now);
+        }
+        if let Some(i) = interval.as_mut() {
+            let t_s = start.elapsed().as_secs_f64();
+            if let Some(confirmation) = i.poll(t_s) {
+                let msg = messages::set_message_interval(
+                    i.message_id,
+                    i.interval_us,
+                    target(),
+                    confirmation,
+                );
+                if send(&msg) {
+                    tracing::info!(
+                        "asked the autopilot for HIGHRES_IMU every {} us (try {})",
+                        i.interval_us,
+                        confirmation + 1
+                    );
+                    i.sent(t_s);
+                }
+            }
         }
         let Some(fc) = follow.as_mut() else { continue };
         if now < next_sp {

@@ -16,7 +16,8 @@ pub struct VioOdometry {
 }
 
 impl VioOdometry {
-    /// From the sequence's calibration (cam1 only when stereo is on).
+    /// From the sequence's calibration (cam1 only when stereo is on) and IMU noise model
+    /// (`imu0/sensor.yaml`, which may come without `imu0/data.csv` when the IMU is PX4's).
     pub fn from_sequence(
         seq: &EurocSequence,
         params: EstimatorParams,
@@ -26,9 +27,6 @@ impl VioOdometry {
             .cam0
             .as_ref()
             .ok_or_else(|| ServiceError::MissingStream(seq.root.clone(), "cam0"))?;
-        if seq.imu.is_none() {
-            return Err(ServiceError::MissingStream(seq.root.clone(), "imu0"));
-        }
         let cam1 = seq
             .cam1
             .as_ref()
