@@ -442,3 +442,226 @@ fn a_slow_estimator_drops_frames_never_imu_and_never_blocks_ingest() {
         }
     }
 }
+
+/// A camera-only copy of `seq` for `rpeod run --imu mavlink`: cam0/cam1 with their extrinsics
+/// re-expressed in the FLU body the MAVLink IMU gives the estimator (`T_flu_c = T_flu_imu *
+/// T_imu_c`, the simulator's IMU being EuRoC's x up, y right, z forward), the images linked,
+/// and imu0/sensor.yaml (the noise model) without imu0/data.csv.
+fn camera_only_copy(seq: &Path, out: &Path) {
+    use rpeod::dataset::sensor_yaml::{SensorYaml, camera_yaml};
+    let t_flu_imu = rpeod::config::Config::default().mounting().unwrap();
+    for cam in ["cam0", "cam1"] {
+        let (src, dst) = (seq.join("mav0").join(cam), out.join("mav0").join(cam));
+        std::fs::create_dir_all(&dst).unwrap();
+        std::os::unix::fs::symlink(src.join("data"), dst.join("data")).unwrap();
+        std::fs::copy(src.join("data.csv"), dst.join("data.csv")).unwrap();
+        let mut c = SensorYaml::read(&src.join("sensor.yaml"))
+            .unwrap()
+            .camera()
+            .unwrap();
+        c.t_b_s = t_flu_imu * c.t_b_s;
+        std::fs::write(
+            dst.join("sensor.yaml"),
+            camera_yaml(
+                "extrinsics in the FLU body (PX4's IMU after FRD -> FLU)",
+                &c,
+            ),
+        )
+        .unwrap();
+    }
+    let imu = out.join("mav0/imu0");
+    std::fs::create_dir_all(&imu).unwrap();
+    std::fs::copy(seq.join("mav0/imu0/sensor.yaml"), imu.join("sensor.yaml")).unwrap();
+}
+
+/// The MAVLink IMU source end to end: the fake autopilot streams the simulated sequence's IMU
+/// as HIGHRES_IMU (FRD, on its own clock 5 s ahead of ours) once rpeod asks with
+/// SET_MESSAGE_INTERVAL (the first request goes unanswered: rpeod must retry), and injects three
+/// NaN samples; rpeod replays only the camera of the same sequence, live on CLOCK_MONOTONIC,
+/// maps the IMU onto its clock through TIMESYNC and must still track the ground truth, compared
+/// at ODOMETRY's own timestamps.
+#[test]
+fn mavlink_imu_against_a_fake_autopilot() {
+    let _serial = serial();
+    let Some(python) = python_with_pymavlink() else {
+        skip_or_panic("no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    let seconds = 12.0;
+    simulate(
+        &seq,
+        &SimOptions {
+            seconds,
+            rate_cam_hz: 10.0,
+            photos: common::shared("data/images"),
+            ..SimOptions::default()
+        },
+        &|_, _| {},
+    )
+    .unwrap();
+    let cam = dir.path().join("cam");
+    camera_only_copy(&seq, &cam);
+    assert!(!cam.join("mav0/imu0/data.csv").exists());
+
+    // One timeline for both sensors: the first frame is due 4 s from now on CLOCK_MONOTONIC
+    // (rpeod opens, the fake starts and TIMESYNC converges meanwhile).
+    let epoch = rpeod::link::clock::monotonic_ns() + 4_000_000_000;
+    let cfg = dir.path().join("config.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[source]\nimu = \"mavlink\"\nreplay_start_mono_ns = {epoch}\n\
+             [service]\nstatus_interval_s = 2.0\n"
+        ),
+    )
+    .unwrap();
+    let port = free_udp_port();
+    let log_path = dir.path().join("rpeod.log");
+    let mut rpeod = Command::new(env!("CARGO_BIN_EXE_rpeod"))
+        .args(["--config", cfg.to_str().unwrap(), "run"])
+        .args(["--source", &format!("euroc:{}", cam.display())])
+        .args(["--mavlink", &format!("udpin:127.0.0.1:{port}")])
+        .env_remove("RUST_LOG")
+        .env_remove("NOTIFY_SOCKET")
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    let fake = Command::new(&python)
+        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
+        .args(["--port", &port.to_string(), "--duration", "15"])
+        .args(["--sequence", seq.to_str().unwrap()])
+        .args(["--imu-epoch-mono-ns", &epoch.to_string()])
+        .args(["--ignore-interval-requests", "1", "--nan-imu", "3"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let fake = fake.wait_with_output().unwrap();
+    let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
+    assert!(
+        fake.status.success(),
+        "fake autopilot failed:\n{}\nrpeod log:\n{}",
+        common::stderr(&fake),
+        log()
+    );
+    // rpeod ends by itself with the camera (12 s after the epoch).
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = rpeod.try_wait().unwrap() {
+            break s;
+        }
+        if t.elapsed() > Duration::from_secs(10) {
+            let _ = rpeod.kill();
+            panic!("rpeod did not end with its camera:\n{}", log());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut out = String::new();
+    rpeod
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    let log = log();
+    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
+    assert!(!log.contains("panicked"), "{log}");
+    let j: serde_json::Value = serde_json::from_str(common::stdout(&fake).trim()).unwrap();
+    let r: serde_json::Value = serde_json::from_str(out.trim())
+        .unwrap_or_else(|e| panic!("rpeod's report is not JSON ({e}): {out}\n{log}"));
+    println!("fake autopilot: {j}");
+    println!("rpeod report: {r}");
+    for l in log
+        .lines()
+        .filter(|l| l.contains("status:") || l.contains("WARN") || l.contains("HIGHRES"))
+    {
+        println!("{l}");
+    }
+    assert_eq!(r["imu_source"], "mavlink");
+    assert_eq!(r["stop_reason"], "end of source");
+
+    // SET_MESSAGE_INTERVAL: HIGHRES_IMU (105) every 5000 us, resent once the first got no ACK.
+    let req = j["interval_requests"].as_array().unwrap();
+    assert!(req.len() >= 2, "retried after the lost request: {req:?}");
+    for (k, q) in req.iter().enumerate() {
+        assert_eq!((f(q, "param1"), f(q, "param2")), (105.0, 5000.0), "{q}");
+        assert_eq!(f(q, "confirmation"), k as f64, "{q}");
+    }
+    assert_eq!(req.len(), 2, "no resend after the ACK: {req:?}");
+    assert!(f(&req[1], "t") - f(&req[0], "t") >= 0.9);
+    assert_eq!(j["imu_stride"], 1, "200 Hz asked of a 200 Hz IMU");
+    assert!(log.contains("accepted message 105"), "{log}");
+
+    // Ingest: every NaN sample skipped and counted; the rest used, none out of order.
+    let m = &r["imu_mavlink"];
+    let sent = f(&j, "imu_sent");
+    assert_eq!(f(&j, "imu_nan_sent"), 3.0);
+    assert_eq!(f(m, "non_finite"), 3.0, "{m}");
+    assert_eq!(
+        f(m, "not_updated") + f(m, "out_of_order") + f(m, "bad_time"),
+        0.0,
+        "{m}"
+    );
+    assert!(
+        sent > 0.9 * 200.0 * (seconds - 1.5),
+        "{sent} HIGHRES_IMU sent"
+    );
+    // All but what was in flight when rpeod stopped and what came before its first TIMESYNC
+    // answer (none here: the stream starts after the request, which follows TIMESYNC).
+    assert!(
+        f(m, "used") >= sent - f(m, "before_timesync") - 20.0,
+        "{m} of {sent}"
+    );
+    assert_eq!(f(m, "used"), f(&r, "imu_in"), "one IMU path: {r}");
+    let offset = f(m, "offset_ns");
+    println!(
+        "TIMESYNC offset in use {offset} ns: {:.3} ms from the fake's 5 s",
+        (offset - 5e9) * 1e-6
+    );
+    assert!((offset - 5e9).abs() < 5e6, "offset {offset} ns");
+    assert!(f(&r, "frames_in") >= 115.0, "{r}");
+
+    // ODOMETRY against the ground truth at ODOMETRY's own time (after EKF2's initial yaw and
+    // position alignment in the fake).
+    assert!(f(&j, "odometry_time_matched") > 300.0, "{j}");
+    assert!(f(&j, "quality_min") >= 1.0, "quality {}", j["quality_min"]);
+    assert!(
+        f(&j, "pos_err_time_median") < 0.05 && f(&j, "pos_err_time_max") < 0.15,
+        "position error at ODOMETRY's time: median {} m, p90 {} m, max {} m",
+        j["pos_err_time_median"],
+        j["pos_err_time_p90"],
+        j["pos_err_time_max"]
+    );
+    assert!(
+        f(&j, "att_err_time_median_deg") < 2.0,
+        "attitude error median {} deg",
+        j["att_err_time_median_deg"]
+    );
+    assert!(f(&j, "gt_progress") > 200.0);
+}
+
+/// Configurations the MAVLink IMU cannot run with are refused at start, naming the key.
+#[test]
+fn mavlink_imu_combinations_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = format!("euroc:{}", dir.path().display());
+    let o = common::rpeod(&["run", "--source", &src, "--imu", "mavlink"]);
+    common::assert_clean_failure(&o, &["[mavlink] url", "--mavlink"]);
+    let o = common::rpeod(&[
+        "run",
+        "--source",
+        &src,
+        "--imu",
+        "mavlink",
+        "--mavlink",
+        "udpin:127.0.0.1:0",
+        "--speed",
+        "2",
+    ]);
+    common::assert_clean_failure(&o, &["speed must be 1.0"]);
+    let o = common::rpeod(&["run", "--source", &src, "--imu", "serial"]);
+    common::assert_clean_failure(&o, &["--imu serial"]);
+}

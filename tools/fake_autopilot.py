@@ -9,6 +9,17 @@ component 1):
 - records everything rpeod sends for `--duration` seconds and prints one JSON object of
   measurements; the Rust test (tests/service.rs) holds the pass/fail thresholds.
 
+With `--imu-epoch-mono-ns T` it is also rpeod's IMU (`rpeod run --imu mavlink`): on
+MAV_CMD_SET_MESSAGE_INTERVAL for HIGHRES_IMU (105) it streams the sequence's imu0/data.csv as
+HIGHRES_IMU at the requested interval, in PX4's FRD body frame, stamped on its own clock (the
+same `--clock-offset-s` clock as its TIMESYNC). Sample `t` of the recording is due at
+CLOCK_MONOTONIC `T + (t - t_cam0)`, `t_cam0` the first cam0 timestamp: the same timeline rpeod's
+replayed camera is given by `[source] replay_start_mono_ns = T`. `--ignore-interval-requests N`
+leaves the first N such commands unanswered (rpeod must retry); `--nan-imu K` injects K extra
+HIGHRES_IMU with NaN fields (rpeod must skip and count them). rpeod then stamps ODOMETRY with the
+estimate's time on its clock, so positions are also compared with the ground truth AT THAT TIME
+(`pos_err_time_*`), which the space-nearest comparison below cannot see.
+
 ODOMETRY positions are compared with the sequence's ground truth converted to NED/FRD by the
 nearest ground-truth sample (rpeod stamps ODOMETRY with its own clock, not the dataset's), after
 the initial alignment PX4's EKF2 would also make: the first ODOMETRY (the simulated vehicle hovers
@@ -94,6 +105,10 @@ def main():
     ap.add_argument("--clock-offset-s", type=float, default=5.0)
     ap.add_argument("--standoff", type=float, default=2.5)
     ap.add_argument("--height", type=float, default=1.0)
+    ap.add_argument("--imu-epoch-mono-ns", type=int, default=None,
+                    help="stream HIGHRES_IMU: CLOCK_MONOTONIC time of the first cam0 frame")
+    ap.add_argument("--ignore-interval-requests", type=int, default=0)
+    ap.add_argument("--nan-imu", type=int, default=0)
     a = ap.parse_args()
 
     gt = read_csv(os.path.join(a.sequence, "mav0/state_groundtruth_estimate0/data.csv"))
@@ -115,6 +130,32 @@ def main():
                 best, best_d = i, d
         return best, math.sqrt(best_d)
 
+    imu_mode = a.imu_epoch_mono_ns is not None
+    imu_rows, t_cam0 = [], 0
+    if imu_mode:
+        imu_rows = read_csv(os.path.join(a.sequence, "mav0/imu0/data.csv"))
+        with open(os.path.join(a.sequence, "mav0/cam0/data.csv")) as fh:
+            t_cam0 = next(int(line.split(",")[0]) for line in fh
+                          if line.strip() and not line.startswith("#"))
+    # The recording's nanoseconds as floats lose < 1 us at 1e9 s; read the integer stamps.
+    imu_t = []
+    if imu_mode:
+        with open(os.path.join(a.sequence, "mav0/imu0/data.csv")) as fh:
+            imu_t = [int(line.split(",")[0]) for line in fh if line.strip() and not line.startswith("#")]
+    gt_t = []
+    with open(os.path.join(a.sequence, "mav0/state_groundtruth_estimate0/data.csv")) as fh:
+        gt_t = [int(line.split(",")[0]) for line in fh if line.strip() and not line.startswith("#")]
+
+    def gt_at(t_ns):
+        """Ground truth (NED position, q_ned_frd) interpolated linearly to t_ns (nearest q)."""
+        k = bisect.bisect_left(gt_t, t_ns)
+        if k <= 0 or k >= len(gt_t):
+            return None
+        t0, t1 = gt_t[k - 1], gt_t[k]
+        w = (t_ns - t0) / (t1 - t0)
+        p = tuple(gt_ned[k - 1][i] + w * (gt_ned[k][i] - gt_ned[k - 1][i]) for i in range(3))
+        return p, gt_q[k if w >= 0.5 else k - 1]
+
     conn = mavutil.mavlink_connection(
         f"udpout:127.0.0.1:{a.port}", source_system=1, source_component=1, dialect="common"
     )
@@ -133,7 +174,16 @@ def main():
         "setpoint_yaw_err_max_deg": 0.0, "commands": [], "garbage_sent": 0,
         "sysid_compid": [], "header_ok": True, "replies_after_garbage": 0,
         "odometry_after_garbage": 0,
+        "imu_sent": 0, "imu_nan_sent": 0, "interval_requests": [], "imu_stride": None,
+        "odometry_time_matched": 0,
     }
+    imu_next = 0  # the next recorded IMU sample (samples happen whether or not they are sent)
+    imu_stride = None  # None until SET_MESSAGE_INTERVAL asked for HIGHRES_IMU
+    imu_first_sent = None
+    nan_left = a.nan_imu
+    ignored_left = a.ignore_interval_requests
+    align_t = None  # time-matched alignment: (dyaw, odometry origin, ground-truth origin)
+    time_errs, time_att_errs = [], []
     pending_ts = {}
     start = time.monotonic()
     next_hb = start
@@ -146,6 +196,29 @@ def main():
     prev_sp = None
     while time.monotonic() - start < a.duration:
         now = time.monotonic()
+        if imu_mode:
+            now_ns = time.monotonic_ns()
+            while imu_next < len(imu_rows) and a.imu_epoch_mono_ns + (imu_t[imu_next] - t_cam0) <= now_ns:
+                k = imu_next
+                imu_next += 1
+                if imu_stride is None or k % imu_stride:
+                    continue
+                r = imu_rows[k]
+                due = a.imu_epoch_mono_ns + (imu_t[k] - t_cam0)
+                t_us = (due + off_ns) // 1000
+                # The recording's IMU (x up, y right, z forward) in PX4's FRD body: (z, y, -x).
+                gx, gy, gz, ax, ay, az = r[1], r[2], r[3], r[4], r[5], r[6]
+                conn.mav.highres_imu_send(t_us, az, ay, -ax, gz, gy, -gx, 0.0, 0.0, 0.0,
+                                          0.0, 0.0, 0.0, 20.0, 0x3F | 0x1000)
+                res["imu_sent"] += 1
+                if imu_first_sent is None:
+                    imu_first_sent = now
+                if nan_left > 0 and now - imu_first_sent > 2.0 * (a.nan_imu - nan_left + 1):
+                    # A broken sample between two good ones (its time would be acceptable).
+                    conn.mav.highres_imu_send(t_us + 1, float("nan"), ay, -ax, gz, float("nan"), -gx,
+                                              0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 20.0, 0x3F)
+                    res["imu_nan_sent"] += 1
+                    nan_left -= 1
         if now >= next_hb:
             conn.mav.heartbeat_send(
                 mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
@@ -168,7 +241,7 @@ def main():
             buf[-1] ^= 0xFF
             conn.write(bytes(buf))
             res["garbage_sent"] += 1
-        m = conn.recv_match(blocking=True, timeout=0.01)
+        m = conn.recv_match(blocking=True, timeout=0.001 if imu_mode else 0.01)
         if m is None:
             continue
         t_rx = time.monotonic() - start
@@ -196,6 +269,21 @@ def main():
             res["reset_counters"].append(m.reset_counter)
             res["quality"].append(m.quality)
             q_odo = tuple(m.q)
+            if imu_mode:
+                # rpeod stamps ODOMETRY with the estimate's time on its clock (CLOCK_MONOTONIC).
+                g = gt_at(m.time_usec * 1000 - a.imu_epoch_mono_ns + t_cam0)
+                if g is not None:
+                    gp, gq = g
+                    if align_t is None:
+                        align_t = (yaw_of(gq) - yaw_of(q_odo), (m.x, m.y, m.z), gp)
+                    dyaw, o0, g0 = align_t
+                    c, sn = math.cos(dyaw), math.sin(dyaw)
+                    dx, dy, dz = m.x - o0[0], m.y - o0[1], m.z - o0[2]
+                    p = (g0[0] + c * dx - sn * dy, g0[1] + sn * dx + c * dy, g0[2] + dz)
+                    time_errs.append(math.dist(p, gp))
+                    q_al = qmul((math.cos(dyaw / 2), 0.0, 0.0, math.sin(dyaw / 2)), q_odo)
+                    time_att_errs.append(math.degrees(q_angle(q_al, gq)))
+                    res["odometry_time_matched"] += 1
             if align is None:
                 align = (yaw_of(gt_q[0]) - yaw_of(q_odo), (m.x, m.y, m.z), gt_ned[0])
                 res["align_yaw_deg"] = math.degrees(align[0])
@@ -264,6 +352,19 @@ def main():
                     e = abs((syaw - want + math.pi) % (2 * math.pi) - math.pi)
                     res["setpoint_yaw_err_max_deg"] = max(res["setpoint_yaw_err_max_deg"], math.degrees(e))
         elif typ == "COMMAND_LONG":
+            if m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+                res["interval_requests"].append({"t": t_rx, "param1": m.param1, "param2": m.param2,
+                                                 "confirmation": m.confirmation,
+                                                 "target": [m.target_system, m.target_component]})
+                if ignored_left > 0:
+                    ignored_left -= 1  # lost, as UDP may: rpeod must send it again
+                    continue
+                if imu_mode and int(m.param1) == 105 and m.param2 > 0 and len(imu_t) > 1:
+                    dt_us = (imu_t[-1] - imu_t[0]) / (len(imu_t) - 1) / 1000.0
+                    imu_stride = max(1, round(m.param2 / dt_us))
+                    res["imu_stride"] = imu_stride
+                conn.mav.command_ack_send(m.command, mav.MAV_RESULT_ACCEPTED, 0, 0, src[0], src[1])
+                continue
             res["commands"].append({"t": t_rx, "command": m.command, "param1": m.param1,
                                     "param2": m.param2, "target": [m.target_system, m.target_component]})
             conn.mav.command_ack_send(m.command, mav.MAV_RESULT_ACCEPTED, 0, 0, src[0], src[1])
@@ -279,6 +380,13 @@ def main():
     res["pos_err_median"] = pe[len(pe) // 2]
     ae = sorted(res.pop("att_errs", [])) or [float("nan")]
     res["att_err_median_deg"] = ae[len(ae) // 2]
+    te = sorted(time_errs) or [float("nan")]
+    res["pos_err_time_median"] = te[len(te) // 2]
+    res["pos_err_time_p90"] = te[min(len(te) - 1, int(0.9 * len(te)))]
+    res["pos_err_time_max"] = te[-1]
+    ta = sorted(time_att_errs) or [float("nan")]
+    res["att_err_time_median_deg"] = ta[len(ta) // 2]
+    res["att_err_time_max_deg"] = ta[-1]
     res["reset_counter_values"] = sorted(set(res.pop("reset_counters")))
     q = res.pop("quality")
     res["quality_min"] = min(q) if q else None
