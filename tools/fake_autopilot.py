@@ -380,13 +380,13 @@ def main():
     res["pos_err_median"] = pe[len(pe) // 2]
     ae = sorted(res.pop("att_errs", [])) or [float("nan")]
     res["att_err_median_deg"] = ae[len(ae) // 2]
-    te = sorted(time_errs) or [float("nan")]
-    res["pos_err_time_median"] = te[len(te) // 2]
-    res["pos_err_time_p90"] = te[min(len(te) - 1, int(0.9 * len(te)))]
-    res["pos_err_time_max"] = te[-1]
-    ta = sorted(time_att_errs) or [float("nan")]
-    res["att_err_time_median_deg"] = ta[len(ta) // 2]
-    res["att_err_time_max_deg"] = ta[-1]
+    # Only in --imu-epoch-mono-ns mode (None otherwise: JSON has no NaN).
+    te, ta = sorted(time_errs), sorted(time_att_errs)
+    res["pos_err_time_median"] = te[len(te) // 2] if te else None
+    res["pos_err_time_p90"] = te[min(len(te) - 1, int(0.9 * len(te)))] if te else None
+    res["pos_err_time_max"] = te[-1] if te else None
+    res["att_err_time_median_deg"] = ta[len(ta) // 2] if ta else None
+    res["att_err_time_max_deg"] = ta[-1] if ta else None
     res["reset_counter_values"] = sorted(set(res.pop("reset_counters")))
     q = res.pop("quality")
     res["quality_min"] = min(q) if q else None
