@@ -6,7 +6,8 @@
 //! - [`odometry`]: the estimator seam ([`Odometry`]) and [`GroundTruthOdometry`]
 //!   (ground-truth replay, for motion-capture feeds and link tests; not VIO);
 //! - [`vio_odometry`]: [`VioOdometry`], the sliding-window VIO in that seam (the default);
-//! - [`source`]: the sensor source seam ([`source::Source`]) and the EuRoC replay;
+//! - [`source`]: the sensor source seam ([`source::Source`]), the EuRoC replay and the
+//!   camera-only live replay used with the MAVLink IMU (`[source] imu = "mavlink"`);
 //! - [`queue`]: the drop-oldest frame queue;
 //! - [`stats`]: counters and latency percentiles for the status line;
 //! - [`notify`]: sd_notify (READY, WATCHDOG, STOPPING) over `$NOTIFY_SOCKET`;

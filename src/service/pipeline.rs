@@ -190,7 +190,7 @@ struct Shared {
     ingest_s: Mutex<Option<f64>>,
     /// The MAVLink IMU ingest's counters (`[source] imu = "mavlink"`), else None.
     imu_mavlink: Mutex<Option<MavlinkImuStats>>,
-    /// IMU samples forwarded while the queue was full (logged once per episode).
+    /// Whether the IMU queue was full at the last forward (the error is logged once per episode).
     imu_queue_full: AtomicBool,
 }
 
