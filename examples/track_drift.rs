@@ -85,6 +85,7 @@ fn main() -> anyhow::Result<()> {
     let mut errs: Vec<[Vec<f64>; 2]> = vec![Default::default(); edges.len() - 1];
     let mut depth_cache: HashMap<i64, Option<rpeod::target::depth::DepthImage>> = HashMap::new();
     let mut lifted = 0usize;
+    let mut bias = [(Vector2::<f64>::zeros(), 0usize); 2];
     let mut perp: Vec<Vec<(f64, f64)>> = vec![Vec::new(); edges.len() - 1];
     for obs in tracks.values() {
         let Some(&(t0, _, u0, v0)) = obs.iter().find(|o| o.1 == 0) else {
@@ -126,6 +127,10 @@ fn main() -> anyhow::Result<()> {
                 .unwrap();
             let e = uv - Vector2::new(u, v);
             errs[b][cam as usize].push(e.norm());
+            if e.norm() < 1.0 {
+                bias[cam as usize].0 += e;
+                bias[cam as usize].1 += 1;
+            }
             if let Some(a) = along {
                 let pa = e.dot(&a).abs();
                 perp[b].push(((e.norm_squared() - pa * pa).max(0.0).sqrt(), pa));
@@ -133,6 +138,13 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!("tracks lifted with depth: {lifted}");
+    for (c, (sum, n)) in bias.iter().enumerate() {
+        let m = sum / (*n).max(1) as f64;
+        println!(
+            "cam{c}: mean of (projection - track) over errors < 1 px: ({:.4}, {:.4}) px",
+            m.x, m.y
+        );
+    }
     println!("age (frames) | cam0 n, median, rms (px) | cam1 n, median, rms (px)");
     for (b, e) in errs.iter_mut().enumerate() {
         let mut line = format!("{:>4}..{:<4}", edges[b], edges[b + 1].min(9999));

@@ -39,7 +39,7 @@ impl Default for AffineParams {
     fn default() -> Self {
         AffineParams {
             max_iterations: 10,
-            epsilon: 0.01,
+            epsilon: 0.02,
             min_zncc: 0.8,
             max_scale: 1.6,
         }
@@ -233,12 +233,17 @@ fn align_impl(
                 let (x0, y0) = (q.x as i32, q.y as i32);
                 let (fx, fy) = (q.x - x0 as f32, q.y - y0 as f32);
                 let i = l.index(x0 as isize, y0 as isize);
-                let (p00, p01, p10, p11) = (
-                    data[i] as f32,
-                    data[i + 1] as f32,
-                    data[i + stride] as f32,
-                    data[i + stride + 1] as f32,
-                );
+                debug_assert!(i + stride + 1 < data.len());
+                // SAFETY: the corners test above keeps every sample inside the image, so the
+                // four taps (x0..=x0+1, y0..=y0+1) are inside the padded buffer.
+                let (p00, p01, p10, p11) = unsafe {
+                    (
+                        *data.get_unchecked(i) as f32,
+                        *data.get_unchecked(i + 1) as f32,
+                        *data.get_unchecked(i + stride) as f32,
+                        *data.get_unchecked(i + stride + 1) as f32,
+                    )
+                };
                 *v = p00 + fx * (p01 - p00) + fy * (p10 - p00) + fx * fy * (p00 - p01 - p10 + p11);
                 q += dx;
             }

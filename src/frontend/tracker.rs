@@ -198,6 +198,14 @@ struct FeatureSet {
 }
 
 const NO_ANCHOR: u32 = u32::MAX;
+
+/// Where the forward-backward check of the temporal tracks comes from.
+enum Back {
+    /// Track back now, on the CPU.
+    Cpu,
+    /// The GPU's back-tracked points of this frame.
+    Gpu,
+}
 const IDENTITY: [f32; 4] = [1.0, 0.0, 0.0, 1.0];
 
 /// The features' anchor patches in fixed-size slots of one buffer, so that the steady state
@@ -357,21 +365,46 @@ impl Tracker {
     /// Refines every tracked feature by aligning its anchor patch with the current frame (in
     /// parallel); a feature whose alignment fails or moves farther than `anchor_max_px` keeps
     /// its frame-to-frame position and takes a new anchor there (the template update).
-    fn correct_drift(&mut self) {
+    ///
+    /// `self.tracked` holds the forward tracks, not yet back-checked: an anchor alignment that
+    /// succeeds (correlation with the feature's first appearance, within `anchor_max_px` of the
+    /// track) is a stronger test than the forward-backward check, so only the others are
+    /// back-tracked (`back`: the CPU tracks them now; the GPU already did).
+    fn correct_drift(&mut self, back: Back) {
         let (store, l0) = (&self.anchors, &self.cur.levels[0]);
         let max_d2 = self.params.anchor_max_px.powi(2);
+        let fb_d2 = self.params.fb_threshold_px.powi(2);
         let ap = affine::AffineParams::default();
+        let (prev, cur, klt_params) = (&self.prev, &self.cur, &self.params.klt);
+        let gpu_back = match (&back, self.gpu.as_deref()) {
+            (Back::Gpu, Some(g)) => Some(&g.out.temporal),
+            _ => None,
+        };
         self.aligned.clear();
         self.aligned.resize(self.tracked.len(), None);
         self.tracked
-            .par_iter()
+            .par_iter_mut()
+            .zip(self.feats.pts.par_iter())
             .zip(self.feats.slots.par_iter().zip(self.feats.warps.par_iter()))
             .zip(self.aligned.par_iter_mut())
-            .for_each(|((q, (&slot, &warp)), out)| {
-                if let (Some(q), true) = (q, slot != NO_ANCHOR) {
-                    *out = affine::align(store.get(slot), l0, *q, warp, &ap).filter(|r| {
-                        (r.centre.0 - q.0).powi(2) + (r.centre.1 - q.1).powi(2) <= max_d2
+            .enumerate()
+            .for_each(|(i, (((q, &p), (&slot, &warp)), out))| {
+                let Some(fwd) = *q else { return };
+                if slot != NO_ANCHOR {
+                    *out = affine::align(store.get(slot), l0, fwd, warp, &ap).filter(|r| {
+                        (r.centre.0 - fwd.0).powi(2) + (r.centre.1 - fwd.1).powi(2) <= max_d2
                     });
+                }
+                if out.is_some() {
+                    return;
+                }
+                let b = match gpu_back {
+                    Some(t) => t[i].back,
+                    None => klt::track(cur, prev, fwd, p, klt_params),
+                };
+                let ok = b.is_some_and(|b| (b.0 - p.0).powi(2) + (b.1 - p.1).powi(2) <= fb_d2);
+                if !ok {
+                    *q = None;
                 }
             });
         for i in 0..self.tracked.len() {
@@ -462,13 +495,18 @@ impl Tracker {
                 g.warned_overflow = true;
             }
             self.tracked.clear();
-            self.tracked.extend(
-                self.feats
-                    .pts
-                    .iter()
-                    .zip(&g.out.temporal)
-                    .map(|(&p, r)| back_checked(p, r, max_d2)),
-            );
+            if params.anchor_max_px > 0.0 {
+                // Back-checked in `correct_drift` where the anchor does not confirm the track.
+                self.tracked.extend(g.out.temporal.iter().map(|r| r.fwd));
+            } else {
+                self.tracked.extend(
+                    self.feats
+                        .pts
+                        .iter()
+                        .zip(&g.out.temporal)
+                        .map(|(&p, r)| back_checked(p, r, max_d2)),
+                );
+            }
         } else {
             let (cur, rp) = (&mut self.cur, &mut self.right);
             rayon::join(
@@ -479,21 +517,38 @@ impl Tracker {
                     }
                 },
             );
-            // 1. Temporal tracking with forward-backward check.
-            track_with_back_check(
-                &self.prev,
-                &self.cur,
-                &self.feats.pts,
-                &params,
-                &mut self.tracked,
-            );
+            // 1. Temporal tracking with forward-backward check (with drift correction, the
+            // back-check is left to `correct_drift`).
+            if params.anchor_max_px > 0.0 {
+                let (prev, cur) = (&self.prev, &self.cur);
+                self.tracked.clear();
+                self.tracked.resize(self.feats.pts.len(), None);
+                self.feats
+                    .pts
+                    .par_iter()
+                    .zip(self.tracked.par_iter_mut())
+                    .for_each(|(&p, out)| *out = klt::track(prev, cur, p, p, &params.klt));
+            } else {
+                track_with_back_check(
+                    &self.prev,
+                    &self.cur,
+                    &self.feats.pts,
+                    &params,
+                    &mut self.tracked,
+                );
+            }
         }
         let previous = self.feats.pts.len();
         let focal0 = self.focal();
         self.shift.clear();
         self.shift.resize(previous, (0.0, 0.0));
         if params.anchor_max_px > 0.0 {
-            self.correct_drift();
+            let back = if self.gpu.is_some() {
+                Back::Gpu
+            } else {
+                Back::Cpu
+            };
+            self.correct_drift(back);
         }
 
         // 2. RANSAC on the survivors (previous and current undistorted coordinates).
