@@ -121,6 +121,8 @@ pub struct Tracker {
     inliers: Vec<bool>,
     right_pts: Vec<Option<(f32, f32)>>,
     right_new: Vec<Option<(f32, f32)>>,
+    /// Stereo matches of the temporally tracked points, per previous feature (CPU path).
+    right_tracked: Vec<Option<(f32, f32)>>,
     /// For each tracked entry of `next`, its index in `feats` (the GPU's stereo results are
     /// per previous feature).
     next_src: Vec<usize>,
@@ -168,6 +170,33 @@ fn track_with_back_check(
                 return;
             };
             if close(p, back) {
+                *slot = Some(q);
+            }
+        });
+}
+
+/// [`track_with_back_check`] over optional points: `out[i]` is None where `pts[i]` is.
+fn track_some_with_back_check(
+    a: &Pyramid,
+    b: &Pyramid,
+    pts: &[Option<(f32, f32)>],
+    params: &TrackerParams,
+    out: &mut Vec<Option<(f32, f32)>>,
+) {
+    let max_d2 = params.fb_threshold_px * params.fb_threshold_px;
+    out.clear();
+    out.resize(pts.len(), None);
+    pts.par_iter()
+        .zip(out.par_iter_mut())
+        .for_each(|(p, slot)| {
+            let Some(p) = *p else { return };
+            let Some(q) = klt::track(a, b, p, p, &params.klt) else {
+                return;
+            };
+            let Some(back) = klt::track(b, a, q, p, &params.klt) else {
+                return;
+            };
+            if (back.0 - p.0).powi(2) + (back.1 - p.1).powi(2) <= max_d2 {
                 *slot = Some(q);
             }
         });
@@ -244,6 +273,7 @@ impl Tracker {
             inliers: Vec::new(),
             right_pts: Vec::new(),
             right_new: Vec::new(),
+            right_tracked: Vec::new(),
             next_src: Vec::new(),
             gpu: None,
         }
@@ -371,85 +401,108 @@ impl Tracker {
         }
         let previous = self.feats.pts.len();
         let focal0 = self.focal();
-
-        // 2. RANSAC on the survivors (previous and current undistorted coordinates).
-        self.keep.clear();
-        self.kept_prev.clear();
-        self.kept_cur.clear();
-        for (i, q) in self.tracked.iter().enumerate() {
-            if let Some(q) = q
-                && let Some(n) = undistort(&self.cams, 0, *q)
-            {
-                self.keep.push(i);
-                self.kept_prev.push(self.feats.norm[i]);
-                self.kept_cur.push(n);
-            }
-        }
-        if params.ransac_threshold_px > 0.0 {
-            let focal = self.focal();
-            fundamental_inliers(
-                &self.kept_prev,
-                &self.kept_cur,
-                params.ransac_threshold_px,
-                focal,
-                params.ransac_iterations,
-                self.frame_index,
-                &mut self.inliers,
-            );
-        } else {
-            self.inliers.clear();
-            self.inliers.resize(self.keep.len(), true);
-        }
         let dt = self.prev_t.map_or(0.0, |p| (t_ns - p) as f64 * 1e-9);
-        out.t_ns = t_ns;
-        out.obs.clear();
-        let next = &mut self.next;
-        next.clear();
-        self.next_src.clear();
-        for (k, &i) in self.keep.iter().enumerate() {
-            if !self.inliers[k] {
-                continue;
-            }
-            let q = self.tracked[i].expect("kept points were tracked");
-            let (n, n0) = (self.kept_cur[k], self.kept_prev[k]);
-            let v = if dt > 0.0 {
-                ((n.0 - n0.0) / dt, (n.1 - n0.1) / dt)
-            } else {
-                (0.0, 0.0)
-            };
-            next.push(self.feats.ids[i], q, n, self.feats.lens[i] + 1, v);
-            self.next_src.push(i);
-        }
-        let tracked = next.ids.len();
+        let frame_index = self.frame_index;
+        let maxima = self.gpu.as_deref().map(|g| g.out.local_maxima.as_slice());
 
-        // 3. New corners where there is room.
-        if next.pts.len() < params.max_features {
-            self.new_pts.clear();
-            let wanted = params.max_features - next.pts.len();
-            match self.gpu.as_deref() {
-                Some(g) => self.detector.select_from(
-                    (w, h),
-                    &g.out.local_maxima,
-                    &next.pts,
-                    wanted,
-                    &params.detect,
-                    &mut self.new_pts,
-                ),
-                None => self.detector.detect(
-                    &self.cur.levels[0],
-                    &next.pts,
-                    wanted,
-                    &params.detect,
-                    &mut self.new_pts,
-                ),
-            }
-            for &p in &self.new_pts {
-                if let Some(n) = undistort(&self.cams, 0, p) {
-                    next.push(self.next_id, p, n, 1, (0.0, 0.0));
-                    self.next_id += 1;
+        // Steps 2 and 3 read the tracked points and cur's level 0 and write only their own
+        // buffers, so on the CPU they run beside the tracked features' stereo matching (which
+        // depends on neither); the results are those of running them one after the other.
+        let mut ransac_and_detect = || {
+            // 2. RANSAC on the survivors (previous and current undistorted coordinates).
+            self.keep.clear();
+            self.kept_prev.clear();
+            self.kept_cur.clear();
+            for (i, q) in self.tracked.iter().enumerate() {
+                if let Some(q) = q
+                    && let Some(n) = undistort(&self.cams, 0, *q)
+                {
+                    self.keep.push(i);
+                    self.kept_prev.push(self.feats.norm[i]);
+                    self.kept_cur.push(n);
                 }
             }
-        }
+            if params.ransac_threshold_px > 0.0 {
+                fundamental_inliers(
+                    &self.kept_prev,
+                    &self.kept_cur,
+                    params.ransac_threshold_px,
+                    focal0,
+                    params.ransac_iterations,
+                    frame_index,
+                    &mut self.inliers,
+                );
+            } else {
+                self.inliers.clear();
+                self.inliers.resize(self.keep.len(), true);
+            }
+            let next = &mut self.next;
+            next.clear();
+            self.next_src.clear();
+            for (k, &i) in self.keep.iter().enumerate() {
+                if !self.inliers[k] {
+                    continue;
+                }
+                let q = self.tracked[i].expect("kept points were tracked");
+                let (n, n0) = (self.kept_cur[k], self.kept_prev[k]);
+                let v = if dt > 0.0 {
+                    ((n.0 - n0.0) / dt, (n.1 - n0.1) / dt)
+                } else {
+                    (0.0, 0.0)
+                };
+                next.push(self.feats.ids[i], q, n, self.feats.lens[i] + 1, v);
+                self.next_src.push(i);
+            }
+            let tracked = next.ids.len();
+
+            // 3. New corners where there is room.
+            if next.pts.len() < params.max_features {
+                self.new_pts.clear();
+                let wanted = params.max_features - next.pts.len();
+                match maxima {
+                    Some(m) => self.detector.select_from(
+                        (w, h),
+                        m,
+                        &next.pts,
+                        wanted,
+                        &params.detect,
+                        &mut self.new_pts,
+                    ),
+                    None => self.detector.detect(
+                        &self.cur.levels[0],
+                        &next.pts,
+                        wanted,
+                        &params.detect,
+                        &mut self.new_pts,
+                    ),
+                }
+                for &p in &self.new_pts {
+                    if let Some(n) = undistort(&self.cams, 0, p) {
+                        next.push(self.next_id, p, n, 1, (0.0, 0.0));
+                        self.next_id += 1;
+                    }
+                }
+            }
+            tracked
+        };
+        let cpu_stereo = stereo && maxima.is_none();
+        let tracked = if cpu_stereo {
+            let (cur, right, pts, out) = (
+                &self.cur,
+                &self.right,
+                &self.tracked,
+                &mut self.right_tracked,
+            );
+            rayon::join(ransac_and_detect, || {
+                track_some_with_back_check(cur, right, pts, &params, out)
+            })
+            .0
+        } else {
+            ransac_and_detect()
+        };
+        let next = &self.next;
+        out.t_ns = t_ns;
+        out.obs.clear();
         for i in 0..next.ids.len() {
             out.obs.push(FeatureObs {
                 id: next.ids[i],
@@ -464,36 +517,29 @@ impl Tracker {
             });
         }
 
-        // 4. Stereo: cam0 -> cam1 with back-check and epipolar gating.
+        // 4. Stereo: cam0 -> cam1 with back-check and epipolar gating. Tracked features were
+        // matched above (CPU) or in the frame's submit (GPU); new corners are matched here.
         if stereo {
+            self.right_pts.clear();
             match self.gpu.as_deref() {
-                Some(g) => {
-                    // Tracked features: matched on the GPU in the frame's submit. New corners:
-                    // here, over the read-back pyramids.
-                    self.right_pts.clear();
-                    self.right_pts.extend(
-                        self.next_src
-                            .iter()
-                            .zip(&next.pts)
-                            .map(|(&i, &p)| back_checked(p, &g.out.stereo[i], max_d2)),
-                    );
-                    track_with_back_check(
-                        &self.cur,
-                        &self.right,
-                        &next.pts[tracked..],
-                        &params,
-                        &mut self.right_new,
-                    );
-                    self.right_pts.extend_from_slice(&self.right_new);
-                }
-                None => track_with_back_check(
-                    &self.cur,
-                    &self.right,
-                    &next.pts,
-                    &params,
-                    &mut self.right_pts,
+                Some(g) => self.right_pts.extend(
+                    self.next_src
+                        .iter()
+                        .zip(&next.pts)
+                        .map(|(&i, &p)| back_checked(p, &g.out.stereo[i], max_d2)),
                 ),
+                None => self
+                    .right_pts
+                    .extend(self.next_src.iter().map(|&i| self.right_tracked[i])),
             }
+            track_with_back_check(
+                &self.cur,
+                &self.right,
+                &next.pts[tracked..],
+                &params,
+                &mut self.right_new,
+            );
+            self.right_pts.extend_from_slice(&self.right_new);
             let e = self.essential_01.expect("stereo has an epipolar matrix");
             let thr = (params.epipolar_threshold_px / focal0).powi(2);
             for i in 0..next.pts.len() {
