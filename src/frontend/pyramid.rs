@@ -100,33 +100,49 @@ impl Pyramid {
 }
 
 /// `dst` = Gaussian-blurred (1 4 6 4 1)^2 / 256 and decimated `src`, size ((w+1)/2, (h+1)/2).
-/// The padded source supplies the border (replicated edge).
+/// The padded source supplies the border (replicated edge). Per output row: the vertical pass
+/// over five contiguous source rows (vectorises), split into even and odd columns, then the
+/// horizontal pass on those contiguous halves. Integer sums, so the order of the passes does
+/// not change a single value.
 fn pyr_down(src: &Level, dst: &mut Level, scratch: &mut Vec<u16>) {
     let (w, h) = (src.w, src.h);
     let (dw, dh) = (w.div_ceil(2), h.div_ceil(2));
     dst.w = dw;
     dst.h = dh;
     dst.img.resize((dw + 2 * PAD) * (dh + 2 * PAD), 0);
-    // Horizontal pass at the even columns for source rows -2..h+2, kept in 16 bits.
-    let rows = h + 4;
-    scratch.resize(dw * rows, 0);
-    for r in 0..rows {
-        let start = src.index(-2, r as isize - 2);
-        let row = &src.img[start..start + 2 * dw + 4];
-        let out = &mut scratch[r * dw..(r + 1) * dw];
-        for (dx, o) in out.iter_mut().enumerate() {
-            let p: &[u8; 5] = row[2 * dx..2 * dx + 5].try_into().expect("5 taps");
-            *o = p[0] as u16 + 4 * p[1] as u16 + 6 * p[2] as u16 + 4 * p[3] as u16 + p[4] as u16;
-        }
-    }
+    // Source columns -2 .. 2 dw + 2: n vertical sums, then their even and odd halves.
+    let n = 2 * dw + 4;
+    let half = dw + 2;
+    scratch.resize(n + 2 * half, 0);
+    let (v, rest) = scratch.split_at_mut(n);
+    let (even, odd) = rest.split_at_mut(half);
+    let s = src.stride();
     for dy in 0..dh {
-        let r = |k: usize| &scratch[(2 * dy + k) * dw..(2 * dy + k + 1) * dw];
-        let (a, b, c, d, e) = (r(0), r(1), r(2), r(3), r(4));
-        let start = dst.index(0, dy as isize);
-        let out = &mut dst.img[start..start + dw];
+        let start = src.index(-2, 2 * dy as isize - 2);
+        let r = |k: usize| &src.img[start + k * s..start + k * s + n];
+        let (r0, r1, r2, r3, r4) = (r(0), r(1), r(2), r(3), r(4));
+        for x in 0..n {
+            v[x] = r0[x] as u16
+                + 4 * r1[x] as u16
+                + 6 * r2[x] as u16
+                + 4 * r3[x] as u16
+                + r4[x] as u16;
+        }
+        for (k, pair) in v.chunks_exact(2).enumerate() {
+            even[k] = pair[0];
+            odd[k] = pair[1];
+        }
+        let (e0, e1, e2) = (&even[..dw], &even[1..dw + 1], &even[2..dw + 2]);
+        let (o0, o1) = (&odd[..dw], &odd[1..dw + 1]);
+        let o = dst.index(0, dy as isize);
+        let out = &mut dst.img[o..o + dw];
         for x in 0..dw {
-            let s = a[x] as u32 + 4 * b[x] as u32 + 6 * c[x] as u32 + 4 * d[x] as u32 + e[x] as u32;
-            out[x] = ((s + 128) >> 8) as u8;
+            let t = e0[x] as u32
+                + 4 * o0[x] as u32
+                + 6 * e1[x] as u32
+                + 4 * o1[x] as u32
+                + e2[x] as u32;
+            out[x] = ((t + 128) >> 8) as u8;
         }
     }
     dst.replicate_border();
@@ -162,5 +178,40 @@ mod tests {
         p.build(&ramp, w, h, 2);
         let l1 = &p.levels[1];
         assert_eq!(l1.at(6, 4) as i32 - l1.at(5, 4) as i32, 8);
+    }
+
+    /// Every level equals the direct 5x5 formula on the replicated previous level.
+    #[test]
+    fn pyr_down_matches_the_direct_filter() {
+        for (w, h) in [(37usize, 20usize), (64, 48), (753, 481)] {
+            let img: Vec<u8> = (0..w * h)
+                .map(|i| ((i * 7919 + i / w * 31) % 256) as u8)
+                .collect();
+            let mut p = Pyramid::default();
+            p.build(&img, w, h, 3);
+            for l in 1..3 {
+                let (s, d) = (&p.levels[l - 1], &p.levels[l]);
+                let k = [1u32, 4, 6, 4, 1];
+                for y in 0..d.h {
+                    for x in 0..d.w {
+                        let mut t = 0;
+                        for (j, kj) in k.iter().enumerate() {
+                            for (i, ki) in k.iter().enumerate() {
+                                let (sx, sy) = (
+                                    2 * x as isize + i as isize - 2,
+                                    2 * y as isize + j as isize - 2,
+                                );
+                                t += kj * ki * s.img[s.index(sx, sy)] as u32;
+                            }
+                        }
+                        assert_eq!(
+                            d.at(x, y) as u32,
+                            (t + 128) >> 8,
+                            "level {l} ({x}, {y}) of {w}x{h}"
+                        );
+                    }
+                }
+            }
+        }
     }
 }
