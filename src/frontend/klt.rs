@@ -232,9 +232,8 @@ fn mismatch_portable(
 ) -> (f32, f32) {
     let stride = l.stride();
     let chunks = win.div_ceil(LANES);
-    // Per-chunk accumulators, summed chunk by chunk at the end, as the AVX2 kernel.
-    let mut b1 = [[0.0f32; LANES]; MAX_ROW / LANES];
-    let mut b2 = [[0.0f32; LANES]; MAX_ROW / LANES];
+    let mut b1 = [0.0f32; LANES];
+    let mut b2 = [0.0f32; LANES];
     for r in 0..win {
         let i0 = l.index(x0, y0 + r as isize);
         let i1 = i0 + stride;
@@ -256,21 +255,12 @@ fn mismatch_portable(
                 .expect("template");
             for k in 0..LANES {
                 let d = jv[k] - tv[k];
-                b1[c][k] += d * tx[k];
-                b2[c][k] += d * ty[k];
+                b1[k] += d * tx[k];
+                b2[k] += d * ty[k];
             }
         }
     }
-    let total = |acc: &[[f32; LANES]]| {
-        let mut s = acc[0];
-        for a in &acc[1..chunks] {
-            for k in 0..LANES {
-                s[k] += a[k];
-            }
-        }
-        s.iter().sum::<f32>()
-    };
-    (total(&b1), total(&b2))
+    (b1.iter().sum(), b2.iter().sum())
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -281,7 +271,6 @@ mod x86 {
 
     /// The Gauss-Newton right-hand side with explicit AVX2: eight window columns per step.
     #[target_feature(enable = "avx2,fma")]
-    #[inline]
     pub(super) unsafe fn mismatch_avx2(
         img: &[u8],
         i0: usize,
@@ -292,41 +281,13 @@ mod x86 {
         t: &Template,
     ) -> (f32, f32) {
         debug_assert!(i0 + win * stride + chunks * LANES < img.len());
-        // SAFETY (all arms): the caller's contract, forwarded.
-        unsafe {
-            match chunks {
-                1 => mismatch_rows::<1>(img, i0, stride, win, w, t),
-                2 => mismatch_rows::<2>(img, i0, stride, win, w, t),
-                3 => mismatch_rows::<3>(img, i0, stride, win, w, t),
-                _ => mismatch_rows::<4>(img, i0, stride, win, w, t),
-            }
-        }
-    }
-
-    /// The kernel for `N` chunks per row (`N` fixed, so the carried rows stay in registers).
-    /// Each image row's two converted loads per chunk serve as the lower bilinear row of one
-    /// window row and the upper row of the next, so every row is read and converted once; the
-    /// arithmetic (and its order) is that of the portable kernel.
-    #[target_feature(enable = "avx2,fma")]
-    #[inline]
-    unsafe fn mismatch_rows<const N: usize>(
-        img: &[u8],
-        i0: usize,
-        stride: usize,
-        win: usize,
-        w: [f32; 4],
-        t: &Template,
-    ) -> (f32, f32) {
-        const { assert!(N * LANES <= MAX_ROW) };
         let (w00, w01, w10, w11) = (
             _mm256_set1_ps(w[0]),
             _mm256_set1_ps(w[1]),
             _mm256_set1_ps(w[2]),
             _mm256_set1_ps(w[3]),
         );
-        // One accumulator pair per chunk: independent FMA chains (one shared pair would make
-        // the kernel wait on FMA latency).
-        let mut acc = [(_mm256_setzero_ps(), _mm256_setzero_ps()); N];
+        let (mut b1, mut b2) = (_mm256_setzero_ps(), _mm256_setzero_ps());
         let base = img.as_ptr();
         let load8 = |p: *const u8| -> __m256 {
             // SAFETY: callers pass pointers with 8 readable bytes (see the function's contract).
@@ -334,26 +295,20 @@ mod x86 {
                 _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_loadl_epi64(p as *const __m128i)))
             }
         };
-        let row0 = unsafe { base.add(i0) };
-        let mut upper = [(_mm256_setzero_ps(), _mm256_setzero_ps()); N];
-        for (c, u) in upper.iter_mut().enumerate() {
-            let q = c * LANES;
-            *u = (
-                load8(unsafe { row0.add(q) }),
-                load8(unsafe { row0.add(q + 1) }),
-            );
-        }
         for r in 0..win {
-            let row1 = unsafe { base.add(i0 + (r + 1) * stride) };
+            let row0 = unsafe { base.add(i0 + r * stride) };
+            let row1 = unsafe { row0.add(stride) };
             let o = r * MAX_ROW;
-            for (c, (u, (b1, b2))) in upper.iter_mut().zip(acc.iter_mut()).enumerate() {
+            for c in 0..chunks {
                 let q = c * LANES;
-                let (a, b) = *u;
+                let (a, b) = (
+                    load8(unsafe { row0.add(q) }),
+                    load8(unsafe { row0.add(q + 1) }),
+                );
                 let (cc, d) = (
                     load8(unsafe { row1.add(q) }),
                     load8(unsafe { row1.add(q + 1) }),
                 );
-                *u = (cc, d);
                 let j = _mm256_fmadd_ps(
                     w11,
                     d,
@@ -363,14 +318,9 @@ mod x86 {
                 let tx = unsafe { _mm256_loadu_ps(t.gx.as_ptr().add(o + q)) };
                 let ty = unsafe { _mm256_loadu_ps(t.gy.as_ptr().add(o + q)) };
                 let diff = _mm256_sub_ps(j, tv);
-                *b1 = _mm256_fmadd_ps(diff, tx, *b1);
-                *b2 = _mm256_fmadd_ps(diff, ty, *b2);
+                b1 = _mm256_fmadd_ps(diff, tx, b1);
+                b2 = _mm256_fmadd_ps(diff, ty, b2);
             }
-        }
-        let (mut b1, mut b2) = acc[0];
-        for &(c1, c2) in &acc[1..] {
-            b1 = _mm256_add_ps(b1, c1);
-            b2 = _mm256_add_ps(b2, c2);
         }
         let mut o1 = [0.0f32; 8];
         let mut o2 = [0.0f32; 8];
