@@ -227,8 +227,6 @@ struct FeatureSet {
 }
 
 const NO_ANCHOR: u32 = u32::MAX;
-/// KLT convergence of the temporal tracks that seed the anchor alignment, px.
-const SEED_EPSILON_PX: f32 = 0.05;
 
 /// Where the forward-backward check of the temporal tracks comes from.
 enum Back {
@@ -553,19 +551,13 @@ impl Tracker {
             // back-check is left to `correct_drift`).
             if params.anchor_max_px > 0.0 {
                 let (prev, cur) = (&self.prev, &self.cur);
-                // The track only seeds the anchor alignment, which converges from a few
-                // tenths of a pixel: no need to polish it.
-                let seed = KltParams {
-                    epsilon: params.klt.epsilon.max(SEED_EPSILON_PX),
-                    ..params.klt
-                };
                 self.tracked.clear();
                 self.tracked.resize(self.feats.pts.len(), None);
                 self.feats
                     .pts
                     .par_iter()
                     .zip(self.tracked.par_iter_mut())
-                    .for_each(|(&p, out)| *out = klt::track(prev, cur, p, p, &seed));
+                    .for_each(|(&p, out)| *out = klt::track(prev, cur, p, p, &params.klt));
             } else {
                 track_with_back_check(
                     &self.prev,
