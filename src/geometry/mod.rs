@@ -3,5 +3,6 @@
 pub mod camera;
 pub mod rays;
 pub mod so3;
+pub mod two_view;
 
 pub use camera::Camera;
