@@ -11,6 +11,7 @@ pub mod prior;
 pub mod reprojection;
 pub mod sliding_window;
 pub mod static_init;
+pub mod vi_align;
 
 pub use output::EstimatorOutput;
 pub use params::EstimatorParams;
