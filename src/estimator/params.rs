@@ -32,6 +32,12 @@ pub struct EstimatorParams {
     pub init_window_s: f64,
     /// Monocular: no stereo triangulation, depth only from motion.
     pub mono: bool,
+    /// Monocular start in motion: initialise by visual-inertial alignment (SfM, gyro bias,
+    /// velocities, gravity and scale; see `estimator::vi_align`) instead of a zero velocity
+    /// with a weak prior. A start at rest keeps the static initialisation either way.
+    pub mono_align: bool,
+    /// ... and how long to keep retrying it before falling back to the weak-prior start, s.
+    pub mono_align_max_wait_s: f64,
     /// Compute the newest frame's marginal covariance after each solve (for PX4's ODOMETRY).
     pub covariance: bool,
     /// Failure detection: a reset when a bias norm exceeds these (rad/s, m/s^2)...
@@ -61,6 +67,8 @@ impl Default for EstimatorParams {
             min_triangulation_deg: 1.0,
             init_window_s: 0.5,
             mono: false,
+            mono_align: true,
+            mono_align_max_wait_s: 5.0,
             covariance: true,
             max_gyro_bias: 1.0,
             max_accel_bias: 2.5,
@@ -97,6 +105,10 @@ impl EstimatorParams {
                 self.min_triangulation_deg,
             ),
             ("estimator.init_window_s", self.init_window_s),
+            (
+                "estimator.mono_align_max_wait_s",
+                self.mono_align_max_wait_s,
+            ),
             ("estimator.max_gyro_bias", self.max_gyro_bias),
             ("estimator.max_accel_bias", self.max_accel_bias),
             ("estimator.max_speed", self.max_speed),
