@@ -87,3 +87,53 @@ pub fn gpu() -> Option<rpeod::gpu::GpuContext> {
         }
     }
 }
+
+/// Copies the EuRoC folder `src` to `dst` starting `skip_s` after its first cam0 frame: the
+/// cam0, cam1, imu0 and ground-truth `data.csv` keep only rows at or after that time, the yaml
+/// files are copied and the image folders symlinked (the reader opens only listed images).
+/// Every simulated scenario starts with 1 s at rest; this makes a start in flight
+/// (`tools/trim_euroc.sh` does the same from the shell).
+pub fn trim_euroc(src: &std::path::Path, dst: &std::path::Path, skip_s: f64) {
+    use std::fs;
+    let first: i64 = fs::read_to_string(src.join("mav0/cam0/data.csv"))
+        .unwrap()
+        .lines()
+        .find(|l| !l.starts_with('#'))
+        .and_then(|l| l.split(',').next()?.trim().parse().ok())
+        .expect("cam0/data.csv has a row");
+    let t0 = first + (skip_s * 1e9).round() as i64;
+    if src.join("mav0/body.yaml").exists() {
+        fs::create_dir_all(dst.join("mav0")).unwrap();
+        fs::copy(src.join("mav0/body.yaml"), dst.join("mav0/body.yaml")).unwrap();
+    }
+    for d in ["cam0", "cam1", "imu0", "state_groundtruth_estimate0"] {
+        let (s, t) = (src.join("mav0").join(d), dst.join("mav0").join(d));
+        if !s.exists() {
+            continue;
+        }
+        fs::create_dir_all(&t).unwrap();
+        for e in fs::read_dir(&s).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "yaml") {
+                fs::copy(&p, t.join(p.file_name().unwrap())).unwrap();
+            }
+        }
+        if s.join("data").is_dir() {
+            std::os::unix::fs::symlink(s.join("data").canonicalize().unwrap(), t.join("data"))
+                .unwrap();
+        }
+        let csv = fs::read_to_string(s.join("data.csv")).unwrap();
+        let kept: String = csv
+            .lines()
+            .filter(|l| {
+                l.starts_with('#')
+                    || l.split(',')
+                        .next()
+                        .and_then(|x| x.trim().parse::<i64>().ok())
+                        .is_some_and(|t| t >= t0)
+            })
+            .flat_map(|l| [l, "\n"])
+            .collect();
+        fs::write(t.join("data.csv"), kept).unwrap();
+    }
+}
