@@ -223,11 +223,12 @@ enum Init {
 /// at rest it is the tracking noise (a few px/s at 20 Hz), 1 m/s at 5 m is about 90 px/s.
 const STILL_FLOW_PX_S: f64 = 20.0;
 /// Frames kept for the alignment before initialisation, s.
-const ALIGN_BUFFER_S: f64 = 2.0;
+const ALIGN_BUFFER_S: f64 = 5.0;
 /// Spacings of the frames the alignment tries, s, in order: at 20 Hz every other frame, so that a
-/// `window_size` of 10 spans about a second as VINS-Mono's ten keyframes do, then twice that
-/// for gentle motion (the simulator's vicon-easy only gives a scale over ~2 s).
-const ALIGN_SPACINGS_S: [f64; 2] = [0.1, 0.2];
+/// `window_size` of 10 spans about a second as VINS-Mono's ten keyframes do, then longer spans
+/// for gentler motion (the simulator's vicon-easy gives a scale over ~2 s from 3 s into the
+/// flight, only over ~4.5 s from 10 s in, where it flies at a nearly constant 0.7 m/s).
+const ALIGN_SPACINGS_S: [f64; 3] = [0.1, 0.2, 0.5];
 
 fn residual_scale(p: &EstimatorParams, rig: &Rig) -> f64 {
     rig.focal_px / p.pixel_sigma

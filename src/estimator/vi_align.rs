@@ -26,6 +26,7 @@
 //!    bias along gravity nowhere to go but the scale: on the simulator's gentle vicon-easy
 //!    flight, 0.1 m/s^2 of bias put the scale off by 20-130 % over two seconds. The scale's
 //!    spread is taken from this solve.
+//!
 //! Every refusal is an [`AlignError`] that says why, and the caller retries with more frames.
 
 use std::collections::HashMap;
