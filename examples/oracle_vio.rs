@@ -3,8 +3,8 @@
 //! observation is replaced by the true projection of the feature's first sighting (lifted with
 //! the rendered depth and the true pose), plus white noise of NOISE_PX. Comparing the ATE with
 //! `rpeod euroc` on the same folder separates front-end errors from estimator errors.
-//! Run: `cargo run --release --example oracle_vio -- DIR NOISE_PX [WINDOW]` (prints ATE; writes
-//! DIR-less `oracle.tum` in the working directory).
+//! Run: `cargo run --release --example oracle_vio -- DIR NOISE_PX [WINDOW]` (writes
+//! `oracle.tum` in the working directory; evaluate it with `rpeod eval --gt DIR --est oracle.tum`).
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -21,27 +21,8 @@ use rpeod::geometry::camera::Camera;
 use rpeod::target::DepthStream;
 use rpeod::vio::{VioCore, imu_params};
 
-fn depth_at(d: &rpeod::target::depth::DepthImage, u: f64, v: f64) -> Option<f64> {
-    let (x0, y0) = (u.floor() as i64, v.floor() as i64);
-    if x0 < 0 || y0 < 0 || x0 + 1 >= d.width() as i64 || y0 + 1 >= d.height() as i64 {
-        return None;
-    }
-    let g = |x: i64, y: i64| d.get_pixel(x as u32, y as u32).0[0] as f64 * 1e-3;
-    let q = [g(x0, y0), g(x0 + 1, y0), g(x0, y0 + 1), g(x0 + 1, y0 + 1)];
-    let (lo, hi) = q
-        .iter()
-        .fold((f64::MAX, 0.0f64), |a, &z| (a.0.min(z), a.1.max(z)));
-    if lo <= 0.0 || hi - lo > 0.02 * lo {
-        return None;
-    }
-    let (fx, fy) = (u - x0 as f64, v - y0 as f64);
-    Some(
-        q[0] * (1.0 - fx) * (1.0 - fy)
-            + q[1] * fx * (1.0 - fy)
-            + q[2] * (1.0 - fx) * fy
-            + q[3] * fx * fy,
-    )
-}
+mod common;
+use common::{depth_at, pose_at};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -62,15 +43,7 @@ fn main() -> anyhow::Result<()> {
         Camera::from_calibration(&cals[1]),
     ];
     let gt = seq.groundtruth_trajectory();
-    let pose = |t: i64| {
-        let k = gt.stamps_ns.partition_point(|&s| s < t);
-        [k.checked_sub(1), Some(k)]
-            .into_iter()
-            .flatten()
-            .filter(|&i| i < gt.len() && (gt.stamps_ns[i] - t).abs() < 1_000_000)
-            .map(|i| gt.poses[i])
-            .next()
-    };
+    let pose = |t: i64| pose_at(&gt, t);
     let mut params = EstimatorParams::default();
     if let Some(w) = args.get(3) {
         params.window_size = w.parse()?;

@@ -9,33 +9,13 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use anyhow::Context as _;
-use nalgebra::{Isometry3, Point3, Vector2};
+use nalgebra::{Point3, Vector2};
 use rpeod::dataset::EurocSequence;
 use rpeod::geometry::camera::Camera;
 use rpeod::target::DepthStream;
 
-/// Bilinear depth (m) at a sub-pixel position; `None` near a depth edge or outside.
-fn depth_at(d: &rpeod::target::depth::DepthImage, u: f64, v: f64) -> Option<f64> {
-    let (x0, y0) = (u.floor() as i64, v.floor() as i64);
-    if x0 < 0 || y0 < 0 || x0 + 1 >= d.width() as i64 || y0 + 1 >= d.height() as i64 {
-        return None;
-    }
-    let g = |x: i64, y: i64| d.get_pixel(x as u32, y as u32).0[0] as f64 * 1e-3;
-    let q = [g(x0, y0), g(x0 + 1, y0), g(x0, y0 + 1), g(x0 + 1, y0 + 1)];
-    let (lo, hi) = q
-        .iter()
-        .fold((f64::MAX, 0.0f64), |a, &z| (a.0.min(z), a.1.max(z)));
-    if lo <= 0.0 || hi - lo > 0.02 * lo {
-        return None;
-    }
-    let (fx, fy) = (u - x0 as f64, v - y0 as f64);
-    Some(
-        q[0] * (1.0 - fx) * (1.0 - fy)
-            + q[1] * fx * (1.0 - fy)
-            + q[2] * (1.0 - fx) * fy
-            + q[3] * fx * fy,
-    )
-}
+mod common;
+use common::{depth_at, pose_at};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -52,15 +32,7 @@ fn main() -> anyhow::Result<()> {
         Camera::from_calibration(&cals[1]),
     ];
     let gt = seq.groundtruth_trajectory();
-    let pose = |t: i64| -> Option<Isometry3<f64>> {
-        let k = gt.stamps_ns.partition_point(|&s| s < t);
-        [k.checked_sub(1), Some(k)]
-            .into_iter()
-            .flatten()
-            .filter(|&i| i < gt.len() && (gt.stamps_ns[i] - t).abs() < 1_000_000)
-            .map(|i| gt.poses[i])
-            .next()
-    };
+    let pose = |t: i64| pose_at(&gt, t);
     // id -> observations (t, cam, u, v) in file order (time order).
     let text = std::fs::read_to_string(&args[2])?;
     let mut tracks: HashMap<u64, Vec<(i64, u8, f64, f64)>> = HashMap::new();

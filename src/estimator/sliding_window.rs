@@ -577,27 +577,7 @@ impl SlidingWindow {
         } else {
             (0.05, 1.0, 0.02)
         };
-        let mut info = Matrix15::zeros();
-        let r = rotation.to_rotation_matrix().into_inner();
-        let world_rot_info = Matrix3::from_diagonal(&Vector3::new(
-            1.0 / (sigma_rp * sigma_rp),
-            1.0 / (sigma_rp * sigma_rp),
-            1e8,
-        ));
-        info.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&(r.transpose() * world_rot_info * r));
-        for i in 3..6 {
-            info[(i, i)] = 1e8;
-        }
-        for i in 6..9 {
-            info[(i, i)] = 1.0 / (sigma_v * sigma_v);
-        }
-        for i in 9..12 {
-            info[(i, i)] = 1.0 / (sigma_bg * sigma_bg);
-        }
-        for i in 12..15 {
-            info[(i, i)] = 1.0 / (0.2 * 0.2);
-        }
+        let info = start_information(&rotation, sigma_rp, sigma_v, sigma_bg);
         let seq = self.next_seq;
         self.next_seq += 1;
         let frame = Frame {
@@ -770,28 +750,7 @@ impl SlidingWindow {
         self.triangulate_new();
         // The alignment's tilt is good to about a degree, its velocity to a few cm/s.
         let first = &self.frames[0];
-        let r = first.state.rotation.to_rotation_matrix().into_inner();
-        let (sigma_rp, sigma_v, sigma_bg) = (0.02, 0.1, 0.01);
-        let mut info = Matrix15::zeros();
-        let world_rot_info = Matrix3::from_diagonal(&Vector3::new(
-            1.0 / (sigma_rp * sigma_rp),
-            1.0 / (sigma_rp * sigma_rp),
-            1e8,
-        ));
-        info.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&(r.transpose() * world_rot_info * r));
-        for i in 3..6 {
-            info[(i, i)] = 1e8;
-        }
-        for i in 6..9 {
-            info[(i, i)] = 1.0 / (sigma_v * sigma_v);
-        }
-        for i in 9..12 {
-            info[(i, i)] = 1.0 / (sigma_bg * sigma_bg);
-        }
-        for i in 12..15 {
-            info[(i, i)] = 1.0 / (0.2 * 0.2);
-        }
+        let info = start_information(&first.state.rotation, 0.02, 0.1, 0.01);
         self.prior = Some(Prior::on_frame(first.seq, first.lin_point(), info));
         self.timing.iterations = self.optimise();
         self.remove_outliers();
@@ -1470,6 +1429,37 @@ impl SlidingWindow {
 }
 
 /// Copies the lower triangle onto the upper one.
+/// The first frame's prior: roll/pitch to `sigma_rp` (rad) about the world's horizontal axes,
+/// yaw and position fixed (the gauge), velocity to `sigma_v` (m/s), gyro bias to `sigma_bg`
+/// (rad/s), accelerometer bias to 0.2 m/s^2; in the frame's right-perturbed error state.
+fn start_information(
+    rotation: &UnitQuaternion<f64>,
+    sigma_rp: f64,
+    sigma_v: f64,
+    sigma_bg: f64,
+) -> Matrix15 {
+    let mut info = Matrix15::zeros();
+    let r = rotation.to_rotation_matrix().into_inner();
+    let world_rot_info = Matrix3::from_diagonal(&Vector3::new(
+        1.0 / (sigma_rp * sigma_rp),
+        1.0 / (sigma_rp * sigma_rp),
+        1e8,
+    ));
+    info.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&(r.transpose() * world_rot_info * r));
+    for (range, sigma) in [
+        (3..6, 1e-4),
+        (6..9, sigma_v),
+        (9..12, sigma_bg),
+        (12..15, 0.2),
+    ] {
+        for i in range {
+            info[(i, i)] = 1.0 / (sigma * sigma);
+        }
+    }
+    info
+}
+
 fn mirror_lower(m: &mut DMatrix<f64>) {
     let n = m.nrows();
     for j in 0..n {

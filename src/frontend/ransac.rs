@@ -2,9 +2,12 @@
 //! (the epipolar constraint holds for any rigid motion of a calibrated camera), scored by the
 //! Sampson distance converted to pixels with the focal length. Seeded, so runs are repeatable.
 
-use nalgebra::{Matrix3, SMatrix, SymmetricEigen, Vector3};
+use nalgebra::Matrix3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+use crate::geometry::epipolar::eight_point_svd;
+pub use crate::geometry::epipolar::sampson_sq;
 
 /// Eight-point estimate of F (x2^T F x1 = 0) from normalised correspondences, rank 2 enforced.
 fn eight_point(p1: &[(f64, f64)], p2: &[(f64, f64)]) -> Option<Matrix3<f64>> {
@@ -25,44 +28,9 @@ fn eight_point_masked(p1: &[(f64, f64)], p2: &[(f64, f64)], mask: &[bool]) -> Op
 fn eight_point_iter<'a>(
     pairs: impl Iterator<Item = (&'a (f64, f64), &'a (f64, f64))>,
 ) -> Option<Matrix3<f64>> {
-    let mut ata = SMatrix::<f64, 9, 9>::zeros();
-    for (a, b) in pairs {
-        let r = nalgebra::SVector::<f64, 9>::from([
-            b.0 * a.0,
-            b.0 * a.1,
-            b.0,
-            b.1 * a.0,
-            b.1 * a.1,
-            b.1,
-            a.0,
-            a.1,
-            1.0,
-        ]);
-        ata += r * r.transpose();
-    }
-    let eig = SymmetricEigen::new(ata);
-    let (k, _) = eig
-        .eigenvalues
-        .iter()
-        .enumerate()
-        .min_by(|a, b| a.1.total_cmp(b.1))?;
-    let f = eig.eigenvectors.column(k);
-    let f = Matrix3::new(f[0], f[1], f[2], f[3], f[4], f[5], f[6], f[7], f[8]);
-    let svd = f.svd(true, true);
-    let (u, v_t) = (svd.u?, svd.v_t?);
-    let mut s = svd.singular_values;
+    let (u, mut s, v_t) = eight_point_svd(pairs.map(|(a, b)| (*a, *b)))?;
     s[2] = 0.0;
     Some(u * Matrix3::from_diagonal(&s) * v_t)
-}
-
-/// Squared Sampson distance of a correspondence under F (normalised units).
-pub fn sampson_sq(f: &Matrix3<f64>, a: (f64, f64), b: (f64, f64)) -> f64 {
-    let x1 = Vector3::new(a.0, a.1, 1.0);
-    let x2 = Vector3::new(b.0, b.1, 1.0);
-    let fx1 = f * x1;
-    let ftx2 = f.transpose() * x2;
-    let e = x2.dot(&fx1);
-    e * e / (fx1.x * fx1.x + fx1.y * fx1.y + ftx2.x * ftx2.x + ftx2.y * ftx2.y).max(1e-30)
 }
 
 /// Marks inliers of the best model in `inliers` (same length as the points). `threshold_px` is
@@ -126,7 +94,7 @@ pub fn fundamental_inliers(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use nalgebra::{Isometry3, Point3};
+    use nalgebra::{Isometry3, Point3, Vector3};
 
     #[test]
     fn finds_outliers_of_a_rigid_motion() {

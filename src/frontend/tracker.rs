@@ -228,13 +228,6 @@ struct FeatureSet {
 
 const NO_ANCHOR: u32 = u32::MAX;
 
-/// Where the forward-backward check of the temporal tracks comes from.
-enum Back {
-    /// Track back now, on the CPU.
-    Cpu,
-    /// The GPU's back-tracked points of this frame.
-    Gpu,
-}
 const IDENTITY: [f32; 4] = [1.0, 0.0, 0.0, 1.0];
 
 /// The features' anchor patches in fixed-size slots of one buffer, so that the steady state
@@ -399,17 +392,14 @@ impl Tracker {
     /// `self.tracked` holds the forward tracks, not yet back-checked: an anchor alignment that
     /// succeeds (correlation with the feature's first appearance, within `anchor_max_px` of the
     /// track) is a stronger test than the forward-backward check, so only the others are
-    /// back-tracked (`back`: the CPU tracks them now; the GPU already did).
-    fn correct_drift(&mut self, back: Back) {
+    /// back-tracked (the CPU tracks them now; the GPU backend already did).
+    fn correct_drift(&mut self) {
         let (store, l0) = (&self.anchors, &self.cur.levels[0]);
         let max_d2 = self.params.anchor_max_px.powi(2);
         let fb_d2 = self.params.fb_threshold_px.powi(2);
         let ap = affine::AffineParams::default();
         let (prev, cur, klt_params) = (&self.prev, &self.cur, &self.params.klt);
-        let gpu_back = match (&back, self.gpu.as_deref()) {
-            (Back::Gpu, Some(g)) => Some(&g.out.temporal),
-            _ => None,
-        };
+        let gpu_back = self.gpu.as_deref().map(|g| &g.out.temporal);
         self.aligned.clear();
         self.aligned.resize(self.tracked.len(), None);
         self.tracked
@@ -573,12 +563,7 @@ impl Tracker {
         self.shift.clear();
         self.shift.resize(previous, (0.0, 0.0));
         if params.anchor_max_px > 0.0 {
-            let back = if self.gpu.is_some() {
-                Back::Gpu
-            } else {
-                Back::Cpu
-            };
-            self.correct_drift(back);
+            self.correct_drift();
         }
         let dt = self.prev_t.map_or(0.0, |p| (t_ns - p) as f64 * 1e-9);
         let frame_index = self.frame_index;

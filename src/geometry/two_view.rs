@@ -13,6 +13,7 @@ use nalgebra::{
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use super::epipolar::{self, eight_point_svd};
 use super::so3;
 
 /// Linear eight-point estimate of `E` (`x2^T E x1 = 0`) from normalised correspondences,
@@ -20,46 +21,13 @@ use super::so3;
 fn eight_point<'a>(
     pairs: impl Iterator<Item = (&'a Vector2<f64>, &'a Vector2<f64>)>,
 ) -> Option<Matrix3<f64>> {
-    let mut ata = SMatrix::<f64, 9, 9>::zeros();
-    let mut n = 0;
-    for (a, b) in pairs {
-        let r = nalgebra::SVector::<f64, 9>::from([
-            b.x * a.x,
-            b.x * a.y,
-            b.x,
-            b.y * a.x,
-            b.y * a.y,
-            b.y,
-            a.x,
-            a.y,
-            1.0,
-        ]);
-        ata += r * r.transpose();
-        n += 1;
-    }
-    if n < 8 {
-        return None;
-    }
-    let eig = SymmetricEigen::new(ata);
-    let (k, _) = eig
-        .eigenvalues
-        .iter()
-        .enumerate()
-        .min_by(|a, b| a.1.total_cmp(b.1))?;
-    let e = eig.eigenvectors.column(k);
-    let e = Matrix3::new(e[0], e[1], e[2], e[3], e[4], e[5], e[6], e[7], e[8]);
-    let svd = e.svd(true, true);
-    let (u, v_t) = (svd.u?, svd.v_t?);
+    let (u, _, v_t) = eight_point_svd(pairs.map(|(a, b)| ((a.x, a.y), (b.x, b.y))))?;
     Some(u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.0)) * v_t)
 }
 
 /// Squared Sampson distance of a correspondence under `E` (normalised units).
 pub fn sampson_sq(e: &Matrix3<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
-    let (x1, x2) = (a.push(1.0), b.push(1.0));
-    let ex1 = e * x1;
-    let etx2 = e.transpose() * x2;
-    let r = x2.dot(&ex1);
-    r * r / (ex1.x * ex1.x + ex1.y * ex1.y + etx2.x * etx2.x + etx2.y * etx2.y).max(1e-30)
+    epipolar::sampson_sq(e, (a.x, a.y), (b.x, b.y))
 }
 
 /// RANSAC over eight-point samples, refit on the inliers. `threshold` is the Sampson distance in
