@@ -371,7 +371,7 @@ pub fn write_timing(path: &Path, times: &[FrameTimes]) -> Result<(), DatasetErro
     use std::io::Write as _;
     writeln!(
         w,
-        "timestamp_ns,frontend_ms,solve_ms,marginalise_ms,total_ms"
+        "timestamp_ns,frontend_ms,solve_ms,marginalise_ms,total_ms,iterations"
     )
     .map_err(io)?;
     for t in times {

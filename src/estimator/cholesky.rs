@@ -54,17 +54,14 @@ impl DenseCholesky {
     pub fn factor(&mut self, a: &DMatrix<f64>, n: usize) -> Result<(), NotPositiveDefinite> {
         self.reserve(n);
         self.dim = n;
+        let src = a.as_slice();
+        let rows = a.nrows();
         for j in 0..n {
-            for i in j..n {
-                self.l[(i, j)] = a[(i, j)];
-            }
+            let col = &mut self.l.col_as_slice_mut(j)[..n];
+            col[..j].fill(0.0);
+            col[j..].copy_from_slice(&src[j * rows + j..j * rows + n]);
         }
-        let mut l = self.l.as_mut().submatrix_mut(0, 0, n, n);
-        for j in 0..n {
-            for i in 0..j {
-                l[(i, j)] = 0.0;
-            }
-        }
+        let l = self.l.as_mut().submatrix_mut(0, 0, n, n);
         factor::cholesky_in_place(
             l,
             Default::default(),
@@ -74,6 +71,27 @@ impl DenseCholesky {
         )
         .map(|_| ())
         .map_err(|_| NotPositiveDefinite)
+    }
+
+    /// The diagonal of the trailing `k x k` block of `A^-1` for the last factored `A = L L^T`:
+    /// `L^-1` is lower triangular, so that block is `(L22 L22^T)^-1` with `L22` the trailing
+    /// block of `L`, and no full solve is needed.
+    pub fn trailing_inverse_diagonal<const K: usize>(&self) -> [f64; K] {
+        let n = self.dim;
+        debug_assert!(K <= n);
+        let o = n - K;
+        let l22 = nalgebra::SMatrix::<f64, K, K>::from_fn(|i, j| {
+            if i >= j { self.l[(o + i, o + j)] } else { 0.0 }
+        });
+        let mut x = nalgebra::SMatrix::<f64, K, K>::identity();
+        let mut out = [f64::NAN; K];
+        if l22.solve_lower_triangular_mut(&mut x) {
+            // (L22 L22^T)^-1 = X^T X with X = L22^-1.
+            for (i, d) in out.iter_mut().enumerate() {
+                *d = x.column(i).norm_squared();
+            }
+        }
+        out
     }
 
     /// Solves `A x = b` in place for the last factored `A`.
@@ -101,6 +119,24 @@ impl DenseCholesky {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn trailing_inverse_diagonal_matches_the_inverse() {
+        let n = 9;
+        let b = DMatrix::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 11) as f64 / 11.0 - 0.4);
+        let a = &b * b.transpose() + DMatrix::identity(n, n);
+        let mut c = DenseCholesky::default();
+        c.factor(&a, n).unwrap();
+        let d: [f64; 4] = c.trailing_inverse_diagonal();
+        let inv = a.clone().try_inverse().unwrap();
+        for (i, v) in d.iter().enumerate() {
+            let want = inv[(n - 4 + i, n - 4 + i)];
+            assert!(
+                (v - want).abs() < 1e-12 * want.abs().max(1.0),
+                "{i}: {v} vs {want}"
+            );
+        }
+    }
 
     #[test]
     fn solves_a_spd_system_and_refuses_an_indefinite_one() {

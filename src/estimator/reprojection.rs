@@ -175,8 +175,36 @@ impl AnchoredPoint {
         }
     }
 
+    /// The residual alone (`None` when the point is not in front of the camera or the result
+    /// is not finite), exactly as [`AnchoredPoint::observe`] computes it.
+    #[inline]
+    pub fn residual(
+        &self,
+        obs: &Vector2<f64>,
+        target: Option<(&nalgebra::Matrix3<f64>, &Vector3<f64>)>,
+        cam: &CameraExtrinsics,
+        scale: f64,
+    ) -> Option<Vector2<f64>> {
+        let p_bj = match target {
+            Some((rjt, pj)) => rjt * (self.p_w - pj),
+            None => self.p_ba,
+        };
+        let p_c = cam.r_c_b * (p_bj - cam.t_b_c);
+        let iz = 1.0 / p_c.z;
+        let (x, y) = (p_c.x * iz, p_c.y * iz);
+        let residual = scale * Vector2::new(x - obs.x, y - obs.y);
+        (p_c.z > 1e-3 && residual.iter().all(|v| v.is_finite())).then_some(residual)
+    }
+
+    /// `R_a [P_ba]x`: the anchor's Jacobian is `M [-R_a [P_ba]x, I]` with `M` its position
+    /// part, the same matrix for every observation of the landmark.
+    pub fn ra_skew(&self) -> &nalgebra::Matrix3<f64> {
+        &self.ra_skew
+    }
+
     /// [`linearise`] for one observation: `target = Some((R_j^T, p_j))`, or `None` for the
     /// anchor frame itself.
+    #[inline]
     pub fn observe(
         &self,
         obs: &Vector2<f64>,

@@ -18,13 +18,15 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, UnitQuaternion, Vector2, Vector3, Vector6};
+use nalgebra::{
+    DMatrix, DVector, Isometry3, Matrix3, Matrix6, UnitQuaternion, Vector2, Vector3, Vector6,
+};
 
 use super::cholesky::DenseCholesky;
 use super::output::EstimatorOutput;
 use super::params::EstimatorParams;
 use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_blocks};
-use super::reprojection::{AnchoredPoint, BodyPose, CameraExtrinsics, huber_cost, huber_weight};
+use super::reprojection::{AnchoredPoint, CameraExtrinsics, Matrix2x6, huber_cost, huber_weight};
 use super::static_init::{StillnessParams, static_init};
 use super::vi_align::{AlignFrame, AlignParams, Alignment, align};
 use crate::frontend::FrameFeatures;
@@ -160,10 +162,16 @@ struct Scratch {
     gs: DVector<f64>,
     blocks: Vec<LandmarkBlock>,
     hpl: Vec<(usize, Vector6<f64>)>,
-    per_slot: Vec<Option<Vector6<f64>>>,
+    /// One landmark's pose-landmark columns by window slot, and the slots it touched.
+    per_slot: Vec<[f64; 6]>,
+    touched: Vec<usize>,
+    /// Window slot of a frame by `seq - frames[0].seq` (`u8::MAX`: not in the window).
+    slot_of: Vec<u8>,
     rot_t: Vec<Matrix3<f64>>,
     delta: Vec<f64>,
     chol: DenseCholesky,
+    /// The damping `chol` holds a factorisation of, if it holds one of this frame's system.
+    factored_lambda: Option<f64>,
     dx: DVector<f64>,
     backup_frames: Vec<(NavState, ImuBias)>,
     backup_rho: Vec<f64>,
@@ -869,14 +877,34 @@ impl SlidingWindow {
         let scale = residual_scale(&self.params, &self.rig);
         let delta = self.params.huber_delta;
         let sc = &mut self.scratch;
-        sc.h.resize_mut(dim, dim, 0.0);
-        sc.h.fill(0.0);
+        if sc.h.nrows() != dim {
+            sc.h.resize_mut(dim, dim, 0.0);
+        }
+        // Every factor adds into the block lower triangle only (blocks (i, j), i >= j): the
+        // rest of `h` is never read (see `schur`).
+        let h = sc.h.as_mut_slice();
+        for r in block_lower(dim) {
+            h[r].fill(0.0);
+        }
         sc.g.resize_vertically_mut(dim, 0.0);
         sc.g.fill(0.0);
         sc.blocks.clear();
         sc.hpl.clear();
         sc.per_slot.clear();
-        sc.per_slot.resize(n, None);
+        sc.per_slot.resize(n, [0.0; 6]);
+        sc.touched.clear();
+        let first_seq = self.frames[0].seq;
+        let span = (self.frames[n - 1].seq - first_seq) as usize + 1;
+        let mut slots = std::mem::take(&mut sc.slot_of);
+        slots.clear();
+        slots.resize(span, u8::MAX);
+        for (i, f) in self.frames.iter().enumerate() {
+            slots[(f.seq - first_seq) as usize] = i as u8;
+        }
+        let slot_of = |seq: u64| -> Option<usize> {
+            let i = seq.checked_sub(first_seq)? as usize;
+            slots.get(i).filter(|&&s| s != u8::MAX).map(|&s| s as usize)
+        };
         let mut cost = 0.0;
 
         // Prior.
@@ -899,6 +927,9 @@ impl SlidingWindow {
                     let sj = frames
                         .binary_search_by_key(&fj, |f| f.seq)
                         .expect("window frame");
+                    if sj > si {
+                        continue;
+                    }
                     let mut dst =
                         sc.h.view_mut((si * FRAME_DOF, sj * FRAME_DOF), (FRAME_DOF, FRAME_DOF));
                     dst += prior
@@ -949,8 +980,6 @@ impl SlidingWindow {
             let (oi, oj) = ((j - 1) * FRAME_DOF, j * FRAME_DOF);
             let mut b = sc.h.fixed_view_mut::<15, 15>(oi, oi);
             b += ji.transpose() * wji;
-            let mut b = sc.h.fixed_view_mut::<15, 15>(oi, oj);
-            b += ji.transpose() * wjj;
             let mut b = sc.h.fixed_view_mut::<15, 15>(oj, oi);
             b += jj.transpose() * wji;
             let mut b = sc.h.fixed_view_mut::<15, 15>(oj, oj);
@@ -961,8 +990,9 @@ impl SlidingWindow {
             gb += wjj.transpose() * r;
         }
 
-        // Visual factors. Only the lower triangle of the pose-pose blocks is accumulated here;
-        // `mirror_lower` completes the matrix.
+        // Visual factors. Only the lower triangle of the pose-pose blocks is accumulated (the
+        // Cholesky reads no more; `schur` completes the matrix when the marginalisation needs
+        // it). The anchor's blocks are summed per landmark and added once.
         sc.rot_t.clear();
         sc.rot_t.extend(self.frames.iter().map(|f| {
             f.state
@@ -974,6 +1004,8 @@ impl SlidingWindow {
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         let oldest = self.frames[0].seq;
+        let h = sc.h.as_mut_slice();
+        let g = sc.g.as_mut_slice();
         for (k, l) in self.landmarks.iter().enumerate() {
             if !l.ready() {
                 continue;
@@ -981,17 +1013,26 @@ impl SlidingWindow {
             if matches!(sel, Selection::Oldest) && l.anchor != oldest {
                 continue;
             }
-            let Ok(a) = self.frames.binary_search_by_key(&l.anchor, |f| f.seq) else {
+            let Some(a) = slot_of(l.anchor) else {
                 continue;
             };
             let fa = &self.frames[a];
             let ra = sc.rot_t[a].transpose();
             let point = AnchoredPoint::new(&l.bearing, l.rho, &ra, &fa.state.position, &cam0);
+            let oa = a * FRAME_DOF;
             let mut hll = 0.0;
             let mut gl = 0.0;
             let mut touched = false;
+            // The anchor's Jacobian is `M G` with `M` (2x3) the position part and
+            // `G = [-R_a [P_ba]x, I]` the same for every observation: its pose-pose block,
+            // gradient and pose-landmark column are `G^T S G`, `G^T u`, `G^T q` of the sums
+            // `S = sum M^T M`, `u = sum M^T r`, `q = sum M^T j_rho`, formed once per landmark.
+            let mut s_mm = Matrix3::zeros();
+            let mut u = Vector3::zeros();
+            let mut q = Vector3::zeros();
+            let mut anchor_seen = false;
             for o in &l.obs {
-                let Ok(j) = self.frames.binary_search_by_key(&o.frame, |f| f.seq) else {
+                let Some(j) = slot_of(o.frame) else {
                     continue;
                 };
                 let target = (j != a).then(|| (&sc.rot_t[j], &self.frames[j].state.position));
@@ -1003,43 +1044,74 @@ impl SlidingWindow {
                 let sq = lin.residual.norm_squared();
                 cost += huber_cost(sq, delta);
                 let w = huber_weight(sq.sqrt(), delta);
-                let r = lin.residual;
-                hll += w * lin.d_rho.norm_squared();
-                gl += w * lin.d_rho.dot(&r);
+                // Whitened by the Huber weight: J' = sqrt(w) J, r' = sqrt(w) r.
+                let sw = w.sqrt();
+                let r = [lin.residual.x * sw, lin.residual.y * sw];
+                let jr = [lin.d_rho.x * sw, lin.d_rho.y * sw];
+                hll += jr[0] * jr[0] + jr[1] * jr[1];
+                gl += jr[0] * r[0] + jr[1] * r[1];
                 touched = true;
-                if target.is_some() {
-                    let jt_rho = w * lin.d_target.transpose() * lin.d_rho;
-                    *sc.per_slot[j].get_or_insert_with(Vector6::zeros) += jt_rho;
-                    let ja_rho = w * lin.d_anchor.transpose() * lin.d_rho;
-                    *sc.per_slot[a].get_or_insert_with(Vector6::zeros) += ja_rho;
-                    let (ja, jt) = (lin.d_anchor * w.sqrt(), lin.d_target * w.sqrt());
-                    let (oa, ot) = (a * FRAME_DOF, j * FRAME_DOF);
-                    let mut b = sc.h.fixed_view_mut::<6, 6>(oa, oa);
-                    b += ja.transpose() * ja;
-                    let mut b = sc.h.fixed_view_mut::<6, 6>(ot, ot);
-                    b += jt.transpose() * jt;
-                    if oa > ot {
-                        let mut b = sc.h.fixed_view_mut::<6, 6>(oa, ot);
-                        b += ja.transpose() * jt;
-                    } else {
-                        let mut b = sc.h.fixed_view_mut::<6, 6>(ot, oa);
-                        b += jt.transpose() * ja;
+                if target.is_none() {
+                    continue;
+                }
+                anchor_seen = true;
+                let ja = whitened_rows(&lin.d_anchor, sw);
+                let jt = whitened_rows(&lin.d_target, sw);
+                let ot = j * FRAME_DOF;
+                let v = &mut sc.per_slot[j];
+                if !sc.touched.contains(&j) {
+                    sc.touched.push(j);
+                }
+                for c in 0..6 {
+                    v[c] += jt[0][c] * jr[0] + jt[1][c] * jr[1];
+                    g[ot + c] += jt[0][c] * r[0] + jt[1][c] * r[1];
+                }
+                for c in 0..3 {
+                    let (m0, m1) = (ja[0][3 + c], ja[1][3 + c]);
+                    u[c] += m0 * r[0] + m1 * r[1];
+                    q[c] += m0 * jr[0] + m1 * jr[1];
+                    for rr in 0..3 {
+                        s_mm[(rr, c)] += ja[0][3 + rr] * m0 + ja[1][3 + rr] * m1;
                     }
-                    let mut gb = sc.g.fixed_rows_mut::<6>(oa);
-                    gb += w * lin.d_anchor.transpose() * r;
-                    let mut gb = sc.g.fixed_rows_mut::<6>(ot);
-                    gb += w * lin.d_target.transpose() * r;
+                }
+                add_outer(h, dim, ot, ot, &jt, &jt);
+                if oa > ot {
+                    add_outer(h, dim, oa, ot, &ja, &jt);
+                } else {
+                    add_outer(h, dim, ot, oa, &jt, &ja);
                 }
             }
             if !touched {
                 continue;
             }
-            let start = sc.hpl.len();
-            for (slot, v) in sc.per_slot.iter_mut().enumerate() {
-                if let Some(v) = v.take() {
-                    sc.hpl.push((slot, v));
+            if anchor_seen {
+                let k_t = point.ra_skew().transpose();
+                let sk = s_mm * point.ra_skew();
+                // G^T S G = [[K^T S K, -K^T S], [-S K, S]] with K = R_a [P_ba]x.
+                let mut haa = Matrix6::zeros();
+                haa.fixed_view_mut::<3, 3>(0, 0).copy_from(&(k_t * sk));
+                haa.fixed_view_mut::<3, 3>(3, 0).copy_from(&(-sk));
+                haa.fixed_view_mut::<3, 3>(0, 3)
+                    .copy_from(&(-sk.transpose()));
+                haa.fixed_view_mut::<3, 3>(3, 3).copy_from(&s_mm);
+                let (ku, kq) = (k_t * u, k_t * q);
+                for c in 0..6 {
+                    g[oa + c] += if c < 3 { -ku[c] } else { u[c - 3] };
+                    let col = &mut h[(oa + c) * dim + oa..(oa + c) * dim + oa + 6];
+                    for (x, y) in col.iter_mut().zip(haa.column(c).iter()) {
+                        *x += y;
+                    }
                 }
+                sc.per_slot[a] = [-kq[0], -kq[1], -kq[2], q[0], q[1], q[2]];
+                sc.touched.push(a);
             }
+            // Slot order is not needed: `schur` writes every pair into the lower triangle.
+            let start = sc.hpl.len();
+            for &slot in &sc.touched {
+                let v = std::mem::replace(&mut sc.per_slot[slot], [0.0; 6]);
+                sc.hpl.push((slot, Vector6::from(v)));
+            }
+            sc.touched.clear();
             sc.blocks.push(LandmarkBlock {
                 landmark: k,
                 hll,
@@ -1048,38 +1120,135 @@ impl SlidingWindow {
                 len: sc.hpl.len() - start,
             });
         }
-        mirror_lower(&mut sc.h);
+        sc.slot_of = slots;
         cost
     }
 
-    /// Eliminates the landmarks (damped by `lambda`) into `scratch.hs`, `scratch.gs`.
-    fn schur(&mut self, lambda: f64) {
+    /// The cost `linearise(Selection::All)` would return, without the linear system: for the
+    /// last iteration's accept/reject test, whose system nobody solves.
+    fn cost(&mut self) -> f64 {
+        let scale = residual_scale(&self.params, &self.rig);
+        let delta = self.params.huber_delta;
+        let mut cost = 0.0;
+        if let Some(prior) = &self.prior {
+            let frames = &self.frames;
+            let lookup = |seq: u64| {
+                let s = frames
+                    .binary_search_by_key(&seq, |f| f.seq)
+                    .expect("the prior only holds window frames");
+                frames[s].lin_point()
+            };
+            prior.difference(lookup, &mut self.scratch.dx);
+            cost += 2.0 * prior.energy(&self.scratch.dx);
+        }
+        for j in 1..self.frames.len() {
+            let (fi, fj) = (&self.frames[j - 1], &self.frames[j]);
+            let pre = fj
+                .preint
+                .as_ref()
+                .expect("every frame but the first has one");
+            let mut r = Vector15::zeros();
+            r.fixed_rows_mut::<9>(0)
+                .copy_from(&pre.residual(&fi.state, &fj.state, &fi.bias));
+            r.fixed_rows_mut::<3>(9)
+                .copy_from(&(fj.bias.gyro - fi.bias.gyro));
+            r.fixed_rows_mut::<3>(12)
+                .copy_from(&(fj.bias.accel - fi.bias.accel));
+            cost += r.dot(&(fj.info * r));
+        }
+        let rot_t = &mut self.scratch.rot_t;
+        rot_t.clear();
+        rot_t.extend(self.frames.iter().map(|f| {
+            f.state
+                .rotation
+                .to_rotation_matrix()
+                .into_inner()
+                .transpose()
+        }));
+        let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
+        let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
+        for l in &self.landmarks {
+            if !l.ready() {
+                continue;
+            }
+            let Ok(a) = self.frames.binary_search_by_key(&l.anchor, |f| f.seq) else {
+                continue;
+            };
+            let ra = rot_t[a].transpose();
+            let point = AnchoredPoint::new(
+                &l.bearing,
+                l.rho,
+                &ra,
+                &self.frames[a].state.position,
+                &cam0,
+            );
+            for o in &l.obs {
+                let Ok(j) = self.frames.binary_search_by_key(&o.frame, |f| f.seq) else {
+                    continue;
+                };
+                let target = (j != a).then(|| (&rot_t[j], &self.frames[j].state.position));
+                let cam = if o.cam == 0 { &cam0 } else { &cam1 };
+                let Some(r) = point.residual(&o.xy, target, cam, scale) else {
+                    continue;
+                };
+                cost += huber_cost(r.norm_squared(), delta);
+            }
+        }
+        cost
+    }
+
+    /// Eliminates the landmarks (damped by `lambda`) into `scratch.hs`, `scratch.gs`. Only the
+    /// lower triangle of `hs` is valid unless `full` (the marginalisation reads both).
+    fn schur(&mut self, lambda: f64, full: bool) {
         let sc = &mut self.scratch;
-        sc.hs.clone_from(&sc.h);
+        let dim = sc.h.nrows();
+        if sc.hs.nrows() != dim {
+            sc.hs.resize_mut(dim, dim, 0.0);
+        }
+        let (h, hs) = (sc.h.as_slice(), sc.hs.as_mut_slice());
+        for r in block_lower(dim) {
+            hs[r.clone()].copy_from_slice(&h[r]);
+        }
         sc.gs.clone_from(&sc.g);
-        let dim = sc.hs.nrows();
         if lambda > 0.0 {
             for i in 0..dim {
                 let d = sc.hs[(i, i)];
                 sc.hs[(i, i)] = d + lambda * d.max(1e-6);
             }
         }
+        let hs = sc.hs.as_mut_slice();
+        let gs = sc.gs.as_mut_slice();
         for b in &sc.blocks {
             let hll = b.hll * (1.0 + lambda) + 1e-9;
             let inv = 1.0 / hll;
             let entries = &sc.hpl[b.start..b.start + b.len];
-            // Entries are in slot order: (s1, s2) with s2 <= s1 is the lower triangle.
+            // Each pair once, written into the lower triangle: block (max, min) gets
+            // v_max v_min^T / hll.
             for (i1, &(s1, v1)) in entries.iter().enumerate() {
-                let mut gb = sc.gs.fixed_rows_mut::<6>(s1 * FRAME_DOF);
-                gb -= v1 * (b.gl * inv);
+                let o1 = s1 * FRAME_DOF;
                 let v1s = v1 * inv;
+                for r in 0..6 {
+                    gs[o1 + r] -= v1s[r] * b.gl;
+                }
                 for &(s2, v2) in &entries[..=i1] {
-                    let mut hb = sc.hs.fixed_view_mut::<6, 6>(s1 * FRAME_DOF, s2 * FRAME_DOF);
-                    hb -= v1s * v2.transpose();
+                    let (row, col, vr, vc) = if s1 >= s2 {
+                        (o1, s2 * FRAME_DOF, v1s, v2)
+                    } else {
+                        (s2 * FRAME_DOF, o1, v2 * inv, v1)
+                    };
+                    for c in 0..6 {
+                        let dst = &mut hs[(col + c) * dim + row..(col + c) * dim + row + 6];
+                        let vcc = vc[c];
+                        for r in 0..6 {
+                            dst[r] -= vr[r] * vcc;
+                        }
+                    }
                 }
             }
         }
-        mirror_lower(&mut sc.hs);
+        if full {
+            mirror_lower(&mut sc.hs);
+        }
     }
 
     fn backup(&mut self) {
@@ -1103,7 +1272,7 @@ impl SlidingWindow {
 
     /// Solves the damped system and applies the step; false if the system is singular.
     fn step(&mut self, lambda: f64) -> Option<f64> {
-        self.schur(lambda);
+        self.schur(lambda, false);
         let sc = &mut self.scratch;
         let dim = sc.hs.nrows();
         if sc.chol.factor(&sc.hs, dim).is_err() {
@@ -1151,16 +1320,24 @@ impl SlidingWindow {
         let start = Instant::now();
         let mut lambda = 1e-4;
         let mut cost = self.linearise(Selection::All);
+        self.scratch.factored_lambda = None;
         let mut iterations = 0;
         while iterations < self.params.max_iterations {
             iterations += 1;
+            // The last iteration only needs the new cost: nothing solves its system.
+            let last = iterations == self.params.max_iterations;
             self.backup();
             let Some(norm) = self.step(lambda) else {
                 self.restore();
                 lambda *= 10.0;
                 continue;
             };
-            let new_cost = self.linearise(Selection::All);
+            self.scratch.factored_lambda = Some(lambda);
+            let new_cost = if last {
+                self.cost()
+            } else {
+                self.linearise(Selection::All)
+            };
             if new_cost.is_finite() && new_cost <= cost {
                 let gain = (cost - new_cost) / cost.max(1e-12);
                 cost = new_cost;
@@ -1174,7 +1351,9 @@ impl SlidingWindow {
                 if lambda > 1e6 {
                     break;
                 }
-                cost = self.linearise(Selection::All);
+                if !last {
+                    cost = self.linearise(Selection::All);
+                }
             }
             if start.elapsed().as_secs_f64() * 1e3 > self.params.max_solve_ms {
                 break;
@@ -1183,32 +1362,43 @@ impl SlidingWindow {
         iterations
     }
 
-    /// Marginal variances of the newest frame's rotation, position and velocity.
+    /// Marginal variances of the newest frame's rotation, position and velocity, from the
+    /// last solve's factorisation: that system was linearised at most one step before the
+    /// final estimate and damped by a `lambda` of 1e-4 or less, which changes a variance by a
+    /// fraction of that. A system damped harder (steps were refused) is re-factored undamped.
     fn newest_covariance(&mut self) {
-        // `optimise` always ends with the system linearised at the current estimate.
-        self.schur(0.0);
-        let sc = &mut self.scratch;
-        let dim = sc.hs.nrows();
-        self.newest_cov = [f64::NAN; 9];
-        if sc.chol.factor(&sc.hs, dim).is_err() {
-            return;
+        let damped = self.scratch.factored_lambda.is_none_or(|l| l > 1e-4);
+        if damped {
+            self.schur(0.0, false);
+            let sc = &mut self.scratch;
+            let dim = sc.hs.nrows();
+            if sc.chol.factor(&sc.hs, dim).is_err() {
+                self.newest_cov = [f64::NAN; 9];
+                return;
+            }
         }
-        let base = dim - FRAME_DOF;
-        for (i, c) in self.newest_cov.iter_mut().enumerate() {
-            sc.delta.clear();
-            sc.delta.resize(dim, 0.0);
-            sc.delta[base + i] = 1.0;
-            sc.chol.solve_in_place(&mut sc.delta);
-            *c = sc.delta[base + i];
-        }
+        let diag: [f64; FRAME_DOF] = self.scratch.chol.trailing_inverse_diagonal();
+        self.newest_cov.copy_from_slice(&diag[..9]);
     }
 
     /// Drops observations that reproject far from where they were seen, and landmarks that
     /// lost their depth.
     fn remove_outliers(&mut self) {
-        let max = self.params.outlier_px / self.rig.focal_px;
+        // Compared on the residual's scale (normalised plane times `scale`).
+        let scale = residual_scale(&self.params, &self.rig);
+        let max = self.params.outlier_px / self.rig.focal_px * scale;
         let frames = &self.frames;
-        let rig = self.rig;
+        let rot_t = &mut self.scratch.rot_t;
+        rot_t.clear();
+        rot_t.extend(frames.iter().map(|f| {
+            f.state
+                .rotation
+                .to_rotation_matrix()
+                .into_inner()
+                .transpose()
+        }));
+        let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
+        let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         for l in &mut self.landmarks {
             if !l.rho.is_finite() {
                 continue;
@@ -1216,31 +1406,18 @@ impl SlidingWindow {
             let Ok(a) = frames.binary_search_by_key(&l.anchor, |f| f.seq) else {
                 continue;
             };
-            let fa = &frames[a];
-            let (bearing, rho) = (l.bearing, l.rho);
+            let ra = rot_t[a].transpose();
+            let point =
+                AnchoredPoint::new(&l.bearing, l.rho, &ra, &frames[a].state.position, &cam0);
             l.obs.retain(|o| {
                 let Ok(j) = frames.binary_search_by_key(&o.frame, |f| f.seq) else {
                     return true;
                 };
-                let fj = &frames[j];
-                let t_b_ck = rig.t_b_c(o.cam);
-                let target = (j != a).then_some(BodyPose {
-                    rotation: &fj.state.rotation,
-                    position: &fj.state.position,
-                });
-                let anchor = BodyPose {
-                    rotation: &fa.state.rotation,
-                    position: &fa.state.position,
-                };
-                let p = super::reprojection::point_in_camera(
-                    &bearing,
-                    rho,
-                    anchor,
-                    target,
-                    &rig.t_b_c0,
-                    &t_b_ck,
-                );
-                p.z > 1e-3 && (p.xy() / p.z - o.xy).norm() <= max
+                let target = (j != a).then(|| (&rot_t[j], &frames[j].state.position));
+                let cam = if o.cam == 0 { &cam0 } else { &cam1 };
+                point
+                    .residual(&o.xy, target, cam, scale)
+                    .is_some_and(|r| r.norm() <= max)
             });
             let depth = 1.0 / l.rho;
             if depth < self.params.min_depth_m * 0.5 || depth > self.params.max_depth_m * 2.0 {
@@ -1313,7 +1490,7 @@ impl SlidingWindow {
         let n = self.frames.len();
         self.linearise(Selection::Oldest);
         // Landmarks anchored in the oldest frame go with it: eliminate them, then the frame.
-        self.schur(0.0);
+        self.schur(0.0, true);
         let keep: Vec<usize> = (1..n).collect();
         let (h, g) = schur_blocks(&self.scratch.hs, &self.scratch.gs, &[0], &keep);
         let x0 = self.frames[1..].iter().map(Frame::lin_point).collect();
@@ -1460,11 +1637,49 @@ fn start_information(
     info
 }
 
+/// The part of a column-major `dim x dim` system the factors write and the solver reads: per
+/// column, from the top of its diagonal block down (the block lower triangle).
+fn block_lower(dim: usize) -> impl Iterator<Item = std::ops::Range<usize>> {
+    (0..dim).map(move |j| j * dim + j / FRAME_DOF * FRAME_DOF..(j + 1) * dim)
+}
+
+/// The rows of a 2x6 Jacobian scaled by `s`.
+#[inline(always)]
+fn whitened_rows(j: &Matrix2x6, s: f64) -> [[f64; 6]; 2] {
+    let mut out = [[0.0; 6]; 2];
+    for c in 0..6 {
+        out[0][c] = j[(0, c)] * s;
+        out[1][c] = j[(1, c)] * s;
+    }
+    out
+}
+
+/// `H[row.., col..] += a^T b` for 2x6 `a` (rows) and `b` (columns) into the column-major `h`
+/// of side `dim`.
+#[inline(always)]
+fn add_outer(
+    h: &mut [f64],
+    dim: usize,
+    row: usize,
+    col: usize,
+    a: &[[f64; 6]; 2],
+    b: &[[f64; 6]; 2],
+) {
+    for c in 0..6 {
+        let dst = &mut h[(col + c) * dim + row..(col + c) * dim + row + 6];
+        let (b0, b1) = (b[0][c], b[1][c]);
+        for r in 0..6 {
+            dst[r] += a[0][r] * b0 + a[1][r] * b1;
+        }
+    }
+}
+
 fn mirror_lower(m: &mut DMatrix<f64>) {
     let n = m.nrows();
+    let s = m.as_mut_slice();
     for j in 0..n {
         for i in (j + 1)..n {
-            m[(j, i)] = m[(i, j)];
+            s[i * n + j] = s[j * n + i];
         }
     }
 }
@@ -1477,5 +1692,356 @@ fn information(pre: &Preintegration) -> Matrix15 {
     match sym.cholesky() {
         Some(ch) => ch.inverse(),
         None => Matrix15::identity(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Translation3;
+
+    /// A four-frame window with a prior on its first frame, IMU factors and stereo landmarks
+    /// (a few observations far off, so that Huber's branch is exercised).
+    fn window() -> SlidingWindow {
+        let r_b_c = UnitQuaternion::from_euler_angles(-std::f64::consts::FRAC_PI_2, 0.0, -1.5);
+        let t_b_c0 = Isometry3::from_parts(Translation3::new(0.05, 0.02, -0.01), r_b_c);
+        let rig = Rig {
+            t_b_c0,
+            t_b_c1: Some(t_b_c0 * Isometry3::translation(0.11, 0.0, 0.0)),
+            focal_px: 450.0,
+        };
+        let mut w = SlidingWindow::new(
+            EstimatorParams::default(),
+            rig,
+            PreintegrationParams::default(),
+        );
+        for k in 0..=40 {
+            let t = k as f64 * 0.005;
+            w.imu.push(ImuSample {
+                t_ns: (t * 1e9) as i64,
+                gyro: Vector3::new(0.1, -0.05, 0.2 + t),
+                accel: Vector3::new(0.3, 0.1 - t, 9.7),
+            });
+        }
+        let bias = ImuBias {
+            gyro: Vector3::new(0.01, -0.02, 0.005),
+            accel: Vector3::new(0.05, 0.02, -0.03),
+        };
+        for k in 0..4u64 {
+            let t_ns = (k as i64) * 50_000_000;
+            let state = NavState {
+                rotation: UnitQuaternion::from_euler_angles(
+                    0.02 * k as f64,
+                    -0.01,
+                    0.05 * k as f64,
+                ),
+                position: Vector3::new(0.1 * k as f64, 0.02 * k as f64, 1.0),
+                velocity: Vector3::new(1.9, 0.5, 0.1),
+            };
+            let preint = (k > 0).then(|| {
+                Preintegration::new(&w.imu, t_ns - 50_000_000, t_ns, bias, w.imu_params).unwrap()
+            });
+            let info = preint.as_ref().map_or(Matrix15::zeros(), information);
+            w.frames.push(Frame {
+                seq: k * 3,
+                t_ns,
+                state,
+                bias,
+                preint,
+                info,
+            });
+        }
+        let x0 = w.frames[0].lin_point();
+        let mut info = Matrix15::identity() * 50.0;
+        info[(3, 4)] = 10.0;
+        info[(4, 3)] = 10.0;
+        let mut prior = Prior::on_frame(0, x0, info);
+        prior.g0 = DVector::from_fn(FRAME_DOF, |i, _| 0.3 * (i as f64 - 7.0));
+        w.prior = Some(prior);
+        for i in 0..40 {
+            let p_w = Vector3::new(
+                3.0 + (i % 5) as f64,
+                -2.0 + 0.37 * (i % 11) as f64,
+                0.2 + 0.29 * (i % 7) as f64,
+            );
+            let anchor = i % 2;
+            let seen = |f: &Frame, cam: u8| {
+                let t = f.state.pose() * w.rig.t_b_c(cam);
+                let p = t.inverse_transform_point(&p_w.into());
+                Vector2::new(p.x / p.z, p.y / p.z)
+            };
+            let a = &w.frames[anchor];
+            let xy = seen(a, 0);
+            let depth = (a.state.pose() * w.rig.t_b_c0)
+                .inverse_transform_point(&p_w.into())
+                .z;
+            let mut obs = vec![];
+            for (j, f) in w.frames.iter().enumerate().skip(anchor) {
+                for cam in 0..2u8 {
+                    if j == anchor && cam == 0 {
+                        continue;
+                    }
+                    // Mostly pixel-level noise; every seventh observation 20 px off.
+                    let off = if (i + j) % 7 == 0 { 0.045 } else { 0.002 };
+                    let n = Vector2::new(off * ((i * 3 + j) % 5) as f64 / 4.0, -off * 0.5);
+                    obs.push(Obs {
+                        frame: f.seq,
+                        cam,
+                        xy: seen(f, cam) + n,
+                    });
+                }
+            }
+            w.landmarks.push(Landmark {
+                id: i as u64,
+                anchor: w.frames[anchor].seq,
+                bearing: Vector3::new(xy.x, xy.y, 1.0),
+                rho: 1.0 / depth * 1.05,
+                obs,
+            });
+        }
+        w
+    }
+
+    fn perturb(w: &mut SlidingWindow, slot: usize, dof: usize, h: f64) {
+        let f = &mut w.frames[slot];
+        let mut d = Vector15::zeros();
+        d[dof] = h;
+        f.state.rotation *= so3::exp(&Vector3::new(d[0], d[1], d[2]));
+        f.state.position += Vector3::new(d[3], d[4], d[5]);
+        f.state.velocity += Vector3::new(d[6], d[7], d[8]);
+    }
+
+    #[test]
+    fn cost_alone_equals_the_linearisation_cost() {
+        let mut w = window();
+        let full = w.linearise(Selection::All);
+        let alone = w.cost();
+        assert!(full > 0.0);
+        assert!((full - alone).abs() <= 1e-12 * full, "{full} vs {alone}");
+    }
+
+    /// The assembled gradient (`g`, and each landmark's `gl`) is half the derivative of the cost,
+    /// by central differences over every frame's rotation, position and velocity and every
+    /// landmark's inverse depth: this checks the accumulation of all factors into the system.
+    #[test]
+    fn assembled_gradient_matches_central_differences_of_the_cost() {
+        let mut w = window();
+        w.linearise(Selection::All);
+        let g = w.scratch.g.clone();
+        let h = 1e-6;
+        for slot in 0..w.frames.len() {
+            for dof in 0..9 {
+                let mut wp = window();
+                perturb(&mut wp, slot, dof, h);
+                let mut wm = window();
+                perturb(&mut wm, slot, dof, -h);
+                let fd = (wp.cost() - wm.cost()) / (2.0 * h) * 0.5;
+                let an = g[slot * FRAME_DOF + dof];
+                assert!(
+                    (fd - an).abs() <= 1e-4 * an.abs().max(1.0),
+                    "frame {slot} dof {dof}: analytic {an} vs numeric {fd}"
+                );
+            }
+        }
+        let blocks = w.scratch.blocks.clone();
+        assert!(blocks.len() >= 30);
+        for b in blocks {
+            let mut wp = window();
+            wp.landmarks[b.landmark].rho += h;
+            let mut wm = window();
+            wm.landmarks[b.landmark].rho -= h;
+            let fd = (wp.cost() - wm.cost()) / (2.0 * h) * 0.5;
+            assert!(
+                (fd - b.gl).abs() <= 1e-4 * b.gl.abs().max(1.0),
+                "landmark {}: analytic {} vs numeric {fd}",
+                b.landmark,
+                b.gl
+            );
+        }
+    }
+
+    /// Every visual residual, whitened by the Huber weights `w` (computed here when empty), in
+    /// the order `linearise` visits them.
+    fn visual_residuals(w: &SlidingWindow, weights: &mut Vec<f64>) -> Vec<Vector2<f64>> {
+        let scale = residual_scale(&w.params, &w.rig);
+        let (cam0, cam1) = (
+            CameraExtrinsics::new(&w.rig.t_b_c0),
+            CameraExtrinsics::new(&w.rig.t_b_c(1)),
+        );
+        let rot_t: Vec<Matrix3<f64>> = w
+            .frames
+            .iter()
+            .map(|f| {
+                f.state
+                    .rotation
+                    .to_rotation_matrix()
+                    .into_inner()
+                    .transpose()
+            })
+            .collect();
+        let fill = weights.is_empty();
+        let mut out = vec![];
+        for l in &w.landmarks {
+            let a = w.slot(l.anchor).unwrap();
+            let ra = rot_t[a].transpose();
+            let point =
+                AnchoredPoint::new(&l.bearing, l.rho, &ra, &w.frames[a].state.position, &cam0);
+            for o in &l.obs {
+                let j = w.slot(o.frame).unwrap();
+                let target = (j != a).then(|| (&rot_t[j], &w.frames[j].state.position));
+                let cam = if o.cam == 0 { &cam0 } else { &cam1 };
+                let r = point.residual(&o.xy, target, cam, scale).unwrap();
+                if fill {
+                    weights.push(huber_weight(r.norm(), w.params.huber_delta));
+                }
+                out.push(r * weights[out.len()].sqrt());
+            }
+        }
+        out
+    }
+
+    /// The visual part of the assembled system (the pose-pose blocks, each landmark's
+    /// pose-landmark columns and `hll`) equals `J^T W J` with `J` from central differences of
+    /// the whitened residuals.
+    #[test]
+    fn assembled_visual_system_matches_numeric_jacobians() {
+        let mut w = window();
+        w.linearise(Selection::All);
+        let h_all = w.scratch.h.clone();
+        let blocks = w.scratch.blocks.clone();
+        let hpl = w.scratch.hpl.clone();
+        let mut no_vis = window();
+        no_vis.landmarks.clear();
+        no_vis.linearise(Selection::All);
+        let mut weights = vec![];
+        visual_residuals(&w, &mut weights);
+        let h = 1e-6;
+        let n = w.frames.len();
+        // Numeric Jacobian columns: pose dofs (slot, 0..6), then each landmark's rho.
+        let mut cols: Vec<Vec<Vector2<f64>>> = vec![];
+        for slot in 0..n {
+            for dof in 0..6 {
+                let (mut wp, mut wm) = (window(), window());
+                perturb(&mut wp, slot, dof, h);
+                perturb(&mut wm, slot, dof, -h);
+                let (rp, rm) = (
+                    visual_residuals(&wp, &mut weights),
+                    visual_residuals(&wm, &mut weights),
+                );
+                cols.push(
+                    rp.iter()
+                        .zip(&rm)
+                        .map(|(p, m)| (p - m) / (2.0 * h))
+                        .collect(),
+                );
+            }
+        }
+        let dot = |a: &[Vector2<f64>], b: &[Vector2<f64>]| -> f64 {
+            a.iter().zip(b).map(|(x, y)| x.dot(y)).sum()
+        };
+        // Relative to the visual blocks' own size (the IMU's information is far larger).
+        let scale = (0..6 * n)
+            .map(|p| dot(&cols[p], &cols[p]))
+            .fold(0.0, f64::max);
+        for p in 0..6 * n {
+            for q in 0..=p {
+                let (sp, dp, sq, dq) = (p / 6, p % 6, q / 6, q % 6);
+                let (r, c) = (sp * FRAME_DOF + dp, sq * FRAME_DOF + dq);
+                let an = h_all[(r, c)] - no_vis.scratch.h[(r, c)];
+                let fd = dot(&cols[p], &cols[q]);
+                assert!(
+                    (an - fd).abs() <= 1e-5 * scale,
+                    "H[{r},{c}]: analytic {an} vs numeric {fd}"
+                );
+            }
+        }
+        for b in &blocks {
+            let (mut wp, mut wm) = (window(), window());
+            wp.landmarks[b.landmark].rho += h;
+            wm.landmarks[b.landmark].rho -= h;
+            let (rp, rm) = (
+                visual_residuals(&wp, &mut weights),
+                visual_residuals(&wm, &mut weights),
+            );
+            let jr: Vec<Vector2<f64>> = rp
+                .iter()
+                .zip(&rm)
+                .map(|(p, m)| (p - m) / (2.0 * h))
+                .collect();
+            let hll = dot(&jr, &jr);
+            assert!(
+                (b.hll - hll).abs() <= 1e-5 * hll.max(1.0),
+                "hll {} vs {hll}",
+                b.hll
+            );
+            for &(slot, v) in &hpl[b.start..b.start + b.len] {
+                for d in 0..6 {
+                    let fd = dot(&cols[slot * 6 + d], &jr);
+                    assert!(
+                        (v[d] - fd).abs() <= 1e-5 * hll.max(1.0).max(fd.abs()),
+                        "landmark {} slot {slot} dof {d}: {} vs {fd}",
+                        b.landmark,
+                        v[d]
+                    );
+                }
+            }
+        }
+    }
+
+    /// The Schur-reduced solve equals the solve of the full system (poses and inverse depths)
+    /// assembled densely from the same blocks (to 1e-5: the small window is poorly conditioned,
+    /// the two factorisations round differently; an algebra error is off by order one).
+    #[test]
+    fn schur_step_equals_the_full_solve() {
+        let mut w = window();
+        w.linearise(Selection::All);
+        let sc = &w.scratch;
+        let np = sc.h.nrows();
+        let nl = sc.blocks.len();
+        let n = np + nl;
+        let mut full = DMatrix::zeros(n, n);
+        for r in block_lower(np) {
+            for idx in r {
+                let (i, j) = (idx % np, idx / np);
+                full[(i, j)] = sc.h.as_slice()[idx];
+                full[(j, i)] = sc.h.as_slice()[idx];
+            }
+        }
+        let mut rhs = DVector::zeros(n);
+        rhs.rows_mut(0, np).copy_from(&(-&sc.g));
+        for (k, b) in sc.blocks.iter().enumerate() {
+            full[(np + k, np + k)] = b.hll + 1e-9;
+            rhs[np + k] = -b.gl;
+            for &(s, v) in &sc.hpl[b.start..b.start + b.len] {
+                for d in 0..6 {
+                    full[(s * FRAME_DOF + d, np + k)] = v[d];
+                    full[(np + k, s * FRAME_DOF + d)] = v[d];
+                }
+            }
+        }
+        let x = full.cholesky().expect("positive definite").solve(&rhs);
+        let rho0: Vec<f64> = sc
+            .blocks
+            .iter()
+            .map(|b| w.landmarks[b.landmark].rho)
+            .collect();
+        let blocks = sc.blocks.clone();
+        let before: Vec<Vector3<f64>> = w.frames.iter().map(|f| f.state.position).collect();
+        w.step(0.0).expect("solvable");
+        for (k, f) in w.frames.iter().enumerate() {
+            let dp = f.state.position - before[k];
+            let want = x.fixed_rows::<3>(k * FRAME_DOF + 3);
+            assert!(
+                (dp - want).norm() < 1e-5 * want.norm().max(1e-3),
+                "frame {k}: {dp} vs {want}"
+            );
+        }
+        for (k, b) in blocks.iter().enumerate() {
+            let drho = w.landmarks[b.landmark].rho - rho0[k];
+            assert!(
+                (drho - x[np + k]).abs() < 1e-5 * x[np + k].abs().max(1e-3),
+                "landmark {k}"
+            );
+        }
     }
 }

@@ -1,0 +1,194 @@
+//! The sliding-window estimator alone, at several window sizes, on identical input.
+//!
+//! The front end runs once over a sequence and its features are recorded; every estimator run
+//! then replays the same features and IMU, so the figures differ only by the estimator's own
+//! work (and the machine's noise: each configuration is repeated, interleaved, and the median of
+//! the per-run medians is printed). The per-frame time is what `rpeod euroc --json` reports as
+//! `estimator_ms`: solve (LM, outliers, covariance) + marginalisation.
+//!
+//! Run: `cargo bench --bench estimator` (a 20 s simulated hall-easy flight is rendered into
+//! `target/bench-estimator/` on the first run), or set `RPEOD_BENCH_SEQ` to an ASL folder.
+//! `RPEOD_BENCH_WINDOWS=10,12,15` picks the window sizes, `RPEOD_BENCH_REPS` the repetitions. The replay figures
+//! cover everything the estimator does per frame, preintegration included; "CPU" is the
+//! thread's CPU time (the minimum over the runs).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use rpeod::dataset::player::{Event, Player, PlayerOptions};
+use rpeod::dataset::{EurocSequence, ReadOptions, Trajectory};
+use rpeod::estimator::{EstimatorParams, Rig};
+use rpeod::eval::{AlignMode, EvalOptions, evaluate};
+use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+use rpeod::sim::{SimOptions, simulate};
+use rpeod::types::ImuSample;
+use rpeod::vio::{VioCore, imu_params};
+
+/// One replay: per-frame median and p95, replay wall and CPU ms, ATE m.
+type Run = (f64, f64, f64, f64, f64);
+
+enum Recorded {
+    Imu(ImuSample),
+    Frame(FrameFeatures),
+}
+
+fn sequence() -> PathBuf {
+    if let Ok(p) = std::env::var("RPEOD_BENCH_SEQ") {
+        return PathBuf::from(p);
+    }
+    let dir =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("target/bench-estimator/hall-easy-20s");
+    if !dir
+        .join("mav0/state_groundtruth_estimate0/data.csv")
+        .is_file()
+    {
+        println!("rendering a 20 s hall-easy flight into {}", dir.display());
+        let opts = SimOptions {
+            motion: rpeod::sim::MotionSource::Scenario(rpeod::sim::scenarios::Scenario::HallEasy),
+            seconds: 20.0,
+            photos: rpeod::shared::shared_dir().map(|s| s.join("data/images")),
+            ..SimOptions::default()
+        };
+        simulate(&dir, &opts, &|_, _| {}).expect("simulate");
+    }
+    dir
+}
+
+/// CPU time of this thread, ms: less sensitive than wall time to other jobs on a shared machine.
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid out-pointer for the duration of the call.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+}
+
+fn percentile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+fn main() {
+    let dir = sequence();
+    let seq = EurocSequence::open(&dir, &ReadOptions::default()).expect("open the sequence");
+    let cam0 = &seq.cam0.as_ref().expect("cam0").calib;
+    let cam1 = seq.cam1.as_ref().map(|c| &c.calib);
+    let stereo = cam1.is_some() && !seq.stereo_pairs.is_empty();
+    let tp = TrackerParams {
+        stereo,
+        ..TrackerParams::default()
+    };
+    let mut tracker = Tracker::new(tp, cam0, cam1.filter(|_| stereo));
+    let player = Player::new(
+        &seq,
+        PlayerOptions {
+            speed: 0.0,
+            stereo,
+            load_images: true,
+        },
+    );
+    let mut recorded = Vec::new();
+    let mut ff = FrameFeatures::default();
+    for ev in player {
+        match ev.expect("sequence event") {
+            Event::Imu(s) => recorded.push(Recorded::Imu(s)),
+            Event::Frame(f) => {
+                let right = f.cam1.as_ref().map(|i| i.as_raw().as_slice());
+                tracker
+                    .process(f.t_ns, f.cam0.as_raw(), right, &mut ff)
+                    .expect("front end");
+                recorded.push(Recorded::Frame(ff.clone()));
+            }
+        }
+    }
+    let frames = recorded
+        .iter()
+        .filter(|r| matches!(r, Recorded::Frame(_)))
+        .count();
+    println!(
+        "{}: {frames} frames of recorded features ({})",
+        seq.name,
+        if stereo { "stereo" } else { "mono" }
+    );
+    let windows: Vec<usize> = std::env::var("RPEOD_BENCH_WINDOWS")
+        .unwrap_or_else(|_| "10,12,15".into())
+        .split(',')
+        .map(|w| {
+            w.trim()
+                .parse()
+                .expect("RPEOD_BENCH_WINDOWS: comma-separated counts")
+        })
+        .collect();
+    let reps: usize = std::env::var("RPEOD_BENCH_REPS")
+        .ok()
+        .and_then(|r| r.parse().ok())
+        .unwrap_or(3);
+    let rig = Rig::from_calibration(cam0, cam1.filter(|_| stereo));
+    let imu = imu_params(&seq);
+    let gt = seq.groundtruth_trajectory();
+
+    let mut results: Vec<Vec<Run>> = vec![Vec::new(); windows.len()];
+    for _ in 0..reps {
+        for (wi, &w) in windows.iter().enumerate() {
+            let params = EstimatorParams {
+                window_size: w,
+                ..EstimatorParams::default()
+            };
+            let mut core = VioCore::new(params, rig, imu);
+            let mut per_frame = Vec::with_capacity(frames);
+            let mut traj = Trajectory::default();
+            let mut record = |core: &VioCore, o: rpeod::estimator::EstimatorOutput| {
+                let t = core.estimator().timing();
+                per_frame.push(t.solve_ms + t.marginalise_ms);
+                traj.push(o.t_ns, o.state.pose());
+            };
+            let start = Instant::now();
+            let cpu0 = thread_cpu_ms();
+            for r in &recorded {
+                match r {
+                    Recorded::Imu(s) => {
+                        if let (Some(o), _) = core.push_imu(s).expect("imu") {
+                            record(&core, o);
+                        }
+                    }
+                    Recorded::Frame(f) => {
+                        if let Some(o) = core.push_frame(f).expect("frame") {
+                            record(&core, o);
+                        }
+                    }
+                }
+            }
+            let wall = start.elapsed().as_secs_f64() * 1e3;
+            let cpu = thread_cpu_ms() - cpu0;
+            let ate = evaluate(
+                &gt,
+                &traj,
+                &EvalOptions {
+                    align: AlignMode::Se3,
+                    ..EvalOptions::default()
+                },
+            )
+            .map_or(f64::NAN, |e| e.report.ate_rmse_m);
+            let median = percentile(&mut per_frame, 0.5);
+            let p95 = percentile(&mut per_frame, 0.95);
+            results[wi].push((median, p95, wall, cpu, ate));
+        }
+    }
+    for (wi, &w) in windows.iter().enumerate() {
+        let r = &mut results[wi];
+        let mut med: Vec<f64> = r.iter().map(|x| x.0).collect();
+        let mut p95: Vec<f64> = r.iter().map(|x| x.1).collect();
+        let mut wall: Vec<f64> = r.iter().map(|x| x.2).collect();
+        let mut cpu: Vec<f64> = r.iter().map(|x| x.3).collect();
+        println!(
+            "window {w:>2}: estimator median {:>6.3} ms  p95 {:>6.3} ms  replay {:>7.3} ms/frame wall, {:>7.3} ms/frame CPU (min)  ATE {:.4} m  ({reps} runs)",
+            percentile(&mut med, 0.5),
+            percentile(&mut p95, 0.5),
+            percentile(&mut wall, 0.5) / frames as f64,
+            percentile(&mut cpu, 0.0) / frames as f64,
+            r[0].4,
+        );
+    }
+}
