@@ -53,7 +53,7 @@ pub struct EstimatorParams {
 impl Default for EstimatorParams {
     fn default() -> Self {
         EstimatorParams {
-            window_size: 12,
+            window_size: 15,
             max_iterations: 4,
             max_solve_ms: 25.0,
             pixel_sigma: 1.0,
