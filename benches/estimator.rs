@@ -12,7 +12,9 @@
 //! cover everything the estimator does per frame, preintegration included; "CPU" is the
 //! thread's CPU time (the minimum over the runs).
 
+use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use rpeod::dataset::player::{Event, Player, PlayerOptions};
@@ -24,8 +26,34 @@ use rpeod::sim::{SimOptions, simulate};
 use rpeod::types::ImuSample;
 use rpeod::vio::{VioCore, imu_params};
 
-/// One replay: per-frame median and p95, replay wall and CPU ms, ATE m.
-type Run = (f64, f64, f64, f64, f64);
+/// Counts heap allocations (and reallocations), to report the estimator's per frame.
+struct Counting;
+
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards to the system allocator, only counting calls.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+/// One replay: per-frame median and p95, replay wall and CPU ms, ATE m, allocations per frame.
+type Run = (f64, f64, f64, f64, f64, f64);
 
 enum Recorded {
     Imu(ImuSample),
@@ -146,6 +174,7 @@ fn main() {
             };
             let start = Instant::now();
             let cpu0 = thread_cpu_ms();
+            let allocs0 = ALLOCS.load(Ordering::Relaxed);
             for r in &recorded {
                 match r {
                     Recorded::Imu(s) => {
@@ -162,6 +191,7 @@ fn main() {
             }
             let wall = start.elapsed().as_secs_f64() * 1e3;
             let cpu = thread_cpu_ms() - cpu0;
+            let allocs = (ALLOCS.load(Ordering::Relaxed) - allocs0) as f64 / frames as f64;
             let ate = evaluate(
                 &gt,
                 &traj,
@@ -173,7 +203,7 @@ fn main() {
             .map_or(f64::NAN, |e| e.report.ate_rmse_m);
             let median = percentile(&mut per_frame, 0.5);
             let p95 = percentile(&mut per_frame, 0.95);
-            results[wi].push((median, p95, wall, cpu, ate));
+            results[wi].push((median, p95, wall, cpu, ate, allocs));
         }
     }
     for (wi, &w) in windows.iter().enumerate() {
@@ -183,12 +213,13 @@ fn main() {
         let mut wall: Vec<f64> = r.iter().map(|x| x.2).collect();
         let mut cpu: Vec<f64> = r.iter().map(|x| x.3).collect();
         println!(
-            "window {w:>2}: estimator median {:>6.3} ms  p95 {:>6.3} ms  replay {:>7.3} ms/frame wall, {:>7.3} ms/frame CPU (min)  ATE {:.4} m  ({reps} runs)",
+            "window {w:>2}: estimator median {:>6.3} ms  p95 {:>6.3} ms  replay {:>7.3} ms/frame wall, {:>7.3} ms/frame CPU (min)  ATE {:.4} m  {:.1} allocations/frame  ({reps} runs)",
             percentile(&mut med, 0.5),
             percentile(&mut p95, 0.5),
             percentile(&mut wall, 0.5) / frames as f64,
             percentile(&mut cpu, 0.0) / frames as f64,
             r[0].4,
+            r[0].5,
         );
     }
 }

@@ -10,7 +10,7 @@
 //! by `Jr^-1(dtheta) - I = O(|dtheta|)`, a fraction of a percent for the few milliradians a
 //! frame moves while it stays in the window (VINS-Fusion makes the same approximation).
 
-use nalgebra::{DMatrix, DVector, SMatrix, SVector, SymmetricEigen};
+use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 
 use crate::geometry::so3;
 use crate::imu::{ImuBias, NavState};
@@ -49,6 +49,8 @@ pub struct Prior {
     pub x0: Vec<LinPoint>,
     pub h: DMatrix<f64>,
     pub g0: DVector<f64>,
+    /// Buffers for marginalising a frame out of the prior.
+    pub scratch: SchurScratch,
 }
 
 impl Prior {
@@ -61,6 +63,7 @@ impl Prior {
             x0: vec![x0],
             h,
             g0: DVector::zeros(FRAME_DOF),
+            scratch: SchurScratch::default(),
         }
     }
 
@@ -74,7 +77,9 @@ impl Prior {
 
     /// Stacked `dx` at the given points (same order as `frames`), into `out`.
     pub fn difference(&self, points: impl Fn(u64) -> LinPoint, out: &mut DVector<f64>) {
-        out.resize_vertically_mut(self.dim(), 0.0);
+        if out.len() != self.dim() {
+            *out = DVector::zeros(self.dim());
+        }
         for (k, (&f, x0)) in self.frames.iter().zip(&self.x0).enumerate() {
             out.fixed_rows_mut::<FRAME_DOF>(k * FRAME_DOF)
                 .copy_from(&state_difference(&points(f), x0));
@@ -83,7 +88,10 @@ impl Prior {
 
     /// The prior's energy at `dx` (up to a constant).
     pub fn energy(&self, dx: &DVector<f64>) -> f64 {
-        self.g0.dot(dx) + 0.5 * dx.dot(&(&self.h * dx))
+        let quad: f64 = (0..dx.len())
+            .map(|j| dx[j] * self.h.column(j).dot(dx))
+            .sum();
+        self.g0.dot(dx) + 0.5 * quad
     }
 
     /// Eliminates `frame` from the prior (Schur complement); a no-op if it is not in it.
@@ -91,52 +99,94 @@ impl Prior {
         let Some(k) = self.block_of(frame) else {
             return;
         };
-        let keep: Vec<usize> = (0..self.frames.len()).filter(|&b| b != k).collect();
-        let (h, g) = schur_blocks(&self.h, &self.g0, &[k], &keep);
-        self.h = h;
-        self.g0 = g;
+        let mut s = std::mem::take(&mut self.scratch);
+        schur_block_into(&self.h, &self.g0, k, &mut s);
+        std::mem::swap(&mut self.h, &mut s.out_h);
+        std::mem::swap(&mut self.g0, &mut s.out_g);
+        self.scratch = s;
         self.frames.remove(k);
         self.x0.remove(k);
     }
 }
 
-/// The pseudo-inverse of a small symmetric matrix (eigenvalues below `1e-8 * max` dropped):
-/// marginalised blocks can be rank-deficient (a frame whose landmarks all went with it).
-pub fn pseudo_inverse(m: &DMatrix<f64>) -> DMatrix<f64> {
+/// Buffers of [`schur_block_into`], reused across marginalisations: the result is in
+/// `out_h`, `out_g`; nothing is allocated while the sizes repeat.
+#[derive(Debug, Clone, Default)]
+pub struct SchurScratch {
+    pub out_h: DMatrix<f64>,
+    pub out_g: DVector<f64>,
+    /// `H` rows of the eliminated block, kept columns; then `H_mm^+ H_mr`.
+    h_mr: DMatrix<f64>,
+    k: DMatrix<f64>,
+}
+
+fn ensure(m: &mut DMatrix<f64>, r: usize, c: usize) {
+    if m.shape() != (r, c) {
+        *m = DMatrix::zeros(r, c);
+    }
+}
+
+/// Pseudo-inverse of a symmetric 15x15 block (eigenvalues below 1e-8 of the largest dropped):
+/// the eliminated frame may be unobservable in some direction (yaw, position) without a prior.
+fn pseudo_inverse(m: &Matrix15) -> Matrix15 {
     let sym = (m + m.transpose()) * 0.5;
-    let e = SymmetricEigen::new(sym);
+    let e = nalgebra::SymmetricEigen::new(sym);
     let max = e.eigenvalues.iter().fold(0.0f64, |a, &b| a.max(b));
     let tol = max * 1e-8;
     let inv = e.eigenvalues.map(|l| if l > tol { 1.0 / l } else { 0.0 });
-    &e.eigenvectors * DMatrix::from_diagonal(&inv) * e.eigenvectors.transpose()
+    e.eigenvectors * Matrix15::from_diagonal(&inv) * e.eigenvectors.transpose()
 }
 
-/// Schur complement of `(h, g)` eliminating the 15-dof blocks `gone`, keeping `keep` (in order).
-pub fn schur_blocks(
-    h: &DMatrix<f64>,
-    g: &DVector<f64>,
-    gone: &[usize],
-    keep: &[usize],
-) -> (DMatrix<f64>, DVector<f64>) {
-    let idx = |blocks: &[usize]| -> Vec<usize> {
-        blocks
-            .iter()
-            .flat_map(|&b| b * FRAME_DOF..(b + 1) * FRAME_DOF)
-            .collect()
-    };
-    let m = idx(gone);
-    let r = idx(keep);
-    let hmm = h.select_rows(&m).select_columns(&m);
-    let hrm = h.select_rows(&r).select_columns(&m);
-    let hrr = h.select_rows(&r).select_columns(&r);
-    let gm = g.select_rows(&m);
-    let gr = g.select_rows(&r);
-    let inv = pseudo_inverse(&hmm);
-    let k = &hrm * inv;
-    let mut hs = hrr - &k * hrm.transpose();
-    hs = (&hs + hs.transpose()) * 0.5;
-    let gs = gr - k * gm;
-    (hs, gs)
+/// Schur complement of `(h, g)` eliminating the 15-dof block `gone`, keeping the other blocks
+/// in order, into `s.out_h`, `s.out_g`.
+pub fn schur_block_into(h: &DMatrix<f64>, g: &DVector<f64>, gone: usize, s: &mut SchurScratch) {
+    let n = h.nrows();
+    let m0 = gone * FRAME_DOF;
+    let r = n - FRAME_DOF;
+    let (lo, hi) = (m0, r - m0);
+    let h_mm = Matrix15::from_fn(|i, j| h[(m0 + i, m0 + j)]);
+    let inv = pseudo_inverse(&h_mm);
+    // The kept part of H and g: the blocks before and after the eliminated one.
+    ensure(&mut s.out_h, r, r);
+    s.out_h
+        .view_mut((0, 0), (lo, lo))
+        .copy_from(&h.view((0, 0), (lo, lo)));
+    s.out_h
+        .view_mut((0, lo), (lo, hi))
+        .copy_from(&h.view((0, m0 + FRAME_DOF), (lo, hi)));
+    s.out_h
+        .view_mut((lo, 0), (hi, lo))
+        .copy_from(&h.view((m0 + FRAME_DOF, 0), (hi, lo)));
+    s.out_h
+        .view_mut((lo, lo), (hi, hi))
+        .copy_from(&h.view((m0 + FRAME_DOF, m0 + FRAME_DOF), (hi, hi)));
+    if s.out_g.len() != r {
+        s.out_g = DVector::zeros(r);
+    }
+    s.out_g.rows_mut(0, lo).copy_from(&g.rows(0, lo));
+    s.out_g
+        .rows_mut(lo, hi)
+        .copy_from(&g.rows(m0 + FRAME_DOF, hi));
+    ensure(&mut s.h_mr, FRAME_DOF, r);
+    s.h_mr
+        .columns_mut(0, lo)
+        .copy_from(&h.view((m0, 0), (FRAME_DOF, lo)));
+    s.h_mr
+        .columns_mut(lo, hi)
+        .copy_from(&h.view((m0, m0 + FRAME_DOF), (FRAME_DOF, hi)));
+    // K = H_mm^+ H_mr;  H_rr - H_rm K;  g_r - K^T g_m.
+    ensure(&mut s.k, FRAME_DOF, r);
+    s.k.gemm(1.0, &inv, &s.h_mr, 0.0);
+    s.out_h.gemm_tr(-1.0, &s.h_mr, &s.k, 1.0);
+    let g_m = g.fixed_rows::<FRAME_DOF>(m0);
+    s.out_g.gemv_tr(-1.0, &s.k, &g_m, 1.0);
+    for j in 0..r {
+        for i in j + 1..r {
+            let v = 0.5 * (s.out_h[(i, j)] + s.out_h[(j, i)]);
+            s.out_h[(i, j)] = v;
+            s.out_h[(j, i)] = v;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -151,19 +201,44 @@ mod tests {
             DMatrix::<f64>::from_fn(n, n, |i, j| (((i * 31 + j * 17) % 23) as f64 - 11.0) * 0.1);
         let h = &m * m.transpose() + DMatrix::identity(n, n);
         let g = DVector::<f64>::from_fn(n, |i, _| i as f64 * 0.01);
-        let (hs, gs) = schur_blocks(&h, &g, &[0], &[1]);
+        let mut s = SchurScratch::default();
+        schur_block_into(&h, &g, 0, &mut s);
+        let (hs, gs) = (s.out_h.clone(), s.out_g.clone());
         let cov = h.clone().try_inverse().unwrap();
         let kept = cov
             .view((FRAME_DOF, FRAME_DOF), (FRAME_DOF, FRAME_DOF))
             .into_owned();
-        let hs_inv = hs.try_inverse().unwrap();
+        let hs_inv = hs.clone().try_inverse().unwrap();
         assert!((hs_inv - kept).abs().max() < 1e-9);
         // Minimisers agree: x = -H^-1 g restricted to the kept block.
         let x = -(cov * &g);
-        let xs = -(hs_inv_of(&schur_blocks(&h, &g, &[0], &[1]).0) * gs);
+        let xs = -(hs_inv_of(&hs) * gs);
         for i in 0..FRAME_DOF {
             assert!((x[FRAME_DOF + i] - xs[i]).abs() < 1e-9);
         }
+    }
+
+    #[test]
+    fn eliminating_a_middle_block_keeps_the_marginal_of_the_others() {
+        let n = 3 * FRAME_DOF;
+        let m = DMatrix::<f64>::from_fn(n, n, |i, j| (((i * 13 + j * 7) % 19) as f64 - 9.0) * 0.1);
+        let h = &m * m.transpose() + DMatrix::identity(n, n);
+        let g = DVector::<f64>::from_fn(n, |i, _| (i as f64).sin());
+        let mut s = SchurScratch::default();
+        schur_block_into(&h, &g, 1, &mut s);
+        let cov = h.clone().try_inverse().unwrap();
+        let keep: Vec<usize> = (0..FRAME_DOF).chain(2 * FRAME_DOF..n).collect();
+        let kept = cov.select_rows(&keep).select_columns(&keep);
+        assert!((hs_inv_of(&s.out_h) - &kept).abs().max() < 1e-9);
+        let x = -(cov * &g);
+        let xs = -(hs_inv_of(&s.out_h) * &s.out_g);
+        for (i, &k) in keep.iter().enumerate() {
+            assert!((x[k] - xs[i]).abs() < 1e-9);
+        }
+        // Buffers are reused: a second call at the same size keeps the same allocation.
+        let ptr = s.out_h.as_ptr();
+        schur_block_into(&h, &g, 0, &mut s);
+        assert_eq!(ptr, s.out_h.as_ptr());
     }
 
     fn hs_inv_of(h: &DMatrix<f64>) -> DMatrix<f64> {

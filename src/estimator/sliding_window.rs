@@ -25,7 +25,7 @@ use nalgebra::{
 use super::cholesky::DenseCholesky;
 use super::output::EstimatorOutput;
 use super::params::EstimatorParams;
-use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_blocks};
+use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_block_into};
 use super::reprojection::{AnchoredPoint, CameraExtrinsics, Matrix2x6, huber_cost, huber_weight};
 use super::static_init::{StillnessParams, static_init};
 use super::vi_align::{AlignFrame, AlignParams, Alignment, align};
@@ -173,6 +173,8 @@ struct Scratch {
     /// The damping `chol` holds a factorisation of, if it holds one of this frame's system.
     factored_lambda: Option<f64>,
     dx: DVector<f64>,
+    /// The prior's `H dx`, then its gradient `g0 + H dx`.
+    prior_hdx: DVector<f64>,
     backup_frames: Vec<(NavState, ImuBias)>,
     backup_rho: Vec<f64>,
     merged: Vec<ImuSample>,
@@ -214,6 +216,10 @@ pub struct SlidingWindow {
     /// [`ALIGN_BUFFER_S`]), and when the first of them came, for the fallback.
     align_buffer: Vec<FrameFeatures>,
     align_since_ns: Option<TimestampNs>,
+    /// Buffers of departed preintegrations and landmarks, reused so that a warmed-up window
+    /// does not allocate for them.
+    spare_samples: Vec<Vec<ImuSample>>,
+    spare_obs: Vec<Vec<Obs>>,
 }
 
 /// What [`SlidingWindow::initialise`] did.
@@ -271,6 +277,8 @@ impl SlidingWindow {
             scratch: Scratch::default(),
             align_buffer: Vec::new(),
             align_since_ns: None,
+            spare_samples: Vec::new(),
+            spare_obs: Vec::new(),
         }
     }
 
@@ -370,7 +378,14 @@ impl SlidingWindow {
             return Ok(Some(self.output()));
         }
         let prev = self.frames.last().expect("non-empty window");
-        let pre = Preintegration::new(&self.imu, prev.t_ns, ff.t_ns, prev.bias, self.imu_params)?;
+        let pre = Preintegration::with_buffer(
+            self.spare_samples.pop().unwrap_or_default(),
+            &self.imu,
+            prev.t_ns,
+            ff.t_ns,
+            prev.bias,
+            self.imu_params,
+        )?;
         let state = pre.predict(&prev.state, &prev.bias);
         let frame = Frame {
             seq: self.next_seq,
@@ -465,7 +480,10 @@ impl SlidingWindow {
             .map(|s| (s, trusted))
             .or(self.resume);
         self.frames.clear();
-        self.landmarks.clear();
+        self.spare_obs.extend(self.landmarks.drain(..).map(|mut l| {
+            l.obs.clear();
+            l.obs
+        }));
         self.index.clear();
         self.prior = None;
         self.lost_count = 0;
@@ -794,12 +812,17 @@ impl SlidingWindow {
                 }),
                 None => {
                     self.index.insert(o.id, self.landmarks.len());
+                    // Room for a cam0 and a cam1 observation in every frame of the window.
+                    let obs = self
+                        .spare_obs
+                        .pop()
+                        .unwrap_or_else(|| Vec::with_capacity(2 * (self.params.window_size + 1)));
                     self.landmarks.push(Landmark {
                         id: o.id,
                         anchor: seq,
                         bearing: Vector3::new(o.x, o.y, 1.0),
                         rho: f64::NAN,
-                        obs: Vec::new(),
+                        obs,
                     });
                 }
             }
@@ -886,7 +909,10 @@ impl SlidingWindow {
         for r in block_lower(dim) {
             h[r].fill(0.0);
         }
-        sc.g.resize_vertically_mut(dim, 0.0);
+        // nalgebra's resize re-allocates even to the same size: resize only when it changes.
+        if sc.g.len() != dim {
+            sc.g = DVector::zeros(dim);
+        }
         sc.g.fill(0.0);
         sc.blocks.clear();
         sc.hpl.clear();
@@ -917,8 +943,13 @@ impl SlidingWindow {
                 frames[s].lin_point()
             };
             prior.difference(lookup, &mut sc.dx);
-            cost += 2.0 * prior.energy(&sc.dx);
-            let grad = &prior.g0 + &prior.h * &sc.dx;
+            if sc.prior_hdx.len() != sc.dx.len() {
+                sc.prior_hdx = DVector::zeros(sc.dx.len());
+            }
+            sc.prior_hdx.gemv(1.0, &prior.h, &sc.dx, 0.0);
+            cost += 2.0 * (prior.g0.dot(&sc.dx) + 0.5 * sc.dx.dot(&sc.prior_hdx));
+            sc.prior_hdx += &prior.g0;
+            let grad = &sc.prior_hdx;
             for (bi, &fi) in prior.frames.iter().enumerate() {
                 let si = frames
                     .binary_search_by_key(&fi, |f| f.seq)
@@ -1209,7 +1240,10 @@ impl SlidingWindow {
         for r in block_lower(dim) {
             hs[r.clone()].copy_from_slice(&h[r]);
         }
-        sc.gs.clone_from(&sc.g);
+        if sc.gs.len() != dim {
+            sc.gs = DVector::zeros(dim);
+        }
+        sc.gs.copy_from(&sc.g);
         if lambda > 0.0 {
             for i in 0..dim {
                 let d = sc.hs[(i, i)];
@@ -1487,23 +1521,33 @@ impl SlidingWindow {
     }
 
     fn marginalise_oldest(&mut self) {
-        let n = self.frames.len();
         self.linearise(Selection::Oldest);
         // Landmarks anchored in the oldest frame go with it: eliminate them, then the frame.
         self.schur(0.0, true);
-        let keep: Vec<usize> = (1..n).collect();
-        let (h, g) = schur_blocks(&self.scratch.hs, &self.scratch.gs, &[0], &keep);
-        let x0 = self.frames[1..].iter().map(Frame::lin_point).collect();
-        self.prior = Some(Prior {
-            frames: self.frames[1..].iter().map(|f| f.seq).collect(),
-            x0,
-            h,
-            g0: g,
+        // The new prior replaces the old one (which `hs` already holds), reusing its buffers.
+        let mut prior = self.prior.take().unwrap_or_else(|| Prior {
+            frames: Vec::new(),
+            x0: Vec::new(),
+            h: DMatrix::zeros(0, 0),
+            g0: DVector::zeros(0),
+            scratch: Default::default(),
         });
+        schur_block_into(&self.scratch.hs, &self.scratch.gs, 0, &mut prior.scratch);
+        std::mem::swap(&mut prior.h, &mut prior.scratch.out_h);
+        std::mem::swap(&mut prior.g0, &mut prior.scratch.out_g);
+        prior.frames.clear();
+        prior.frames.extend(self.frames[1..].iter().map(|f| f.seq));
+        prior.x0.clear();
+        prior
+            .x0
+            .extend(self.frames[1..].iter().map(Frame::lin_point));
+        self.prior = Some(prior);
         let old = self.frames[0].seq;
         self.reanchor(old);
-        self.frames.remove(0);
-        self.frames[0].preint = None;
+        let gone = self.frames.remove(0);
+        self.recycle(gone.preint);
+        let next = self.frames[0].preint.take();
+        self.recycle(next);
         self.frames[0].info = Matrix15::zeros();
     }
 
@@ -1522,15 +1566,30 @@ impl SlidingWindow {
         }
         let (t_i, bias) = (self.frames[n - 3].t_ns, self.frames[n - 3].bias);
         let t_j = self.frames[n - 1].t_ns;
-        let pre = Preintegration::new(merged, t_i, t_j, bias, self.imu_params)?;
+        let pre = Preintegration::with_buffer(
+            self.spare_samples.pop().unwrap_or_default(),
+            merged,
+            t_i,
+            t_j,
+            bias,
+            self.imu_params,
+        )?;
         self.frames[n - 1].info = information(&pre);
-        self.frames[n - 1].preint = Some(pre);
+        let old = self.frames[n - 1].preint.replace(pre);
+        self.recycle(old);
         if let Some(p) = &mut self.prior {
             p.marginalise_frame(gone);
         }
         self.reanchor(gone);
-        self.frames.remove(n - 2);
+        let f = self.frames.remove(n - 2);
+        self.recycle(f.preint);
         Ok(())
+    }
+
+    fn recycle(&mut self, pre: Option<Preintegration>) {
+        if let Some(p) = pre {
+            self.spare_samples.push(p.into_buffer());
+        }
     }
 
     /// After frame `gone` left the window: its observations go, and landmarks anchored in it
@@ -1550,7 +1609,9 @@ impl SlidingWindow {
             } else {
                 let id = self.landmarks[k].id;
                 self.index.remove(&id);
-                self.landmarks.swap_remove(k);
+                let mut l = self.landmarks.swap_remove(k);
+                l.obs.clear();
+                self.spare_obs.push(l.obs);
                 if let Some(moved) = self.landmarks.get(k) {
                     self.index.insert(moved.id, k);
                 }

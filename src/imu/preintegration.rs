@@ -105,11 +105,24 @@ impl Preintegration {
         bias: ImuBias,
         params: PreintegrationParams,
     ) -> Result<Self, ImuError> {
+        Self::with_buffer(Vec::new(), imu, t_i_ns, t_j_ns, bias, params)
+    }
+
+    /// [`Preintegration::new`] keeping its samples in `samples` (cleared first), so that a
+    /// caller recycling [`Preintegration::into_buffer`] allocates nothing once warmed up.
+    pub fn with_buffer(
+        mut samples: Vec<ImuSample>,
+        imu: &[ImuSample],
+        t_i_ns: TimestampNs,
+        t_j_ns: TimestampNs,
+        bias: ImuBias,
+        params: PreintegrationParams,
+    ) -> Result<Self, ImuError> {
         params.validate()?;
         if !bias.is_finite() {
             return Err(ImuError::NonFiniteBias);
         }
-        let mut samples = Vec::new();
+        samples.clear();
         window::select(imu, t_i_ns, t_j_ns, &mut samples)?;
         let mut pre = Preintegration {
             params,
@@ -124,6 +137,11 @@ impl Preintegration {
         };
         pre.integrate();
         Ok(pre)
+    }
+
+    /// The sample buffer, for reuse by [`Preintegration::with_buffer`].
+    pub fn into_buffer(self) -> Vec<ImuSample> {
+        self.samples
     }
 
     pub fn t_i_ns(&self) -> TimestampNs {
