@@ -5,6 +5,7 @@
 //! (`cholesky`) and marginalises (`prior`); `static_init` gives gravity and the gyro bias.
 
 pub mod cholesky;
+pub mod online_calib;
 pub mod output;
 pub mod params;
 pub mod prior;
@@ -13,6 +14,7 @@ pub mod sliding_window;
 pub mod static_init;
 pub mod vi_align;
 
+pub use online_calib::CalibEstimate;
 pub use output::EstimatorOutput;
 pub use params::EstimatorParams;
 pub use sliding_window::{EstimatorError, FrameTiming, ResetReason, Rig, SlidingWindow};

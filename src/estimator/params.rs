@@ -48,6 +48,21 @@ pub struct EstimatorParams {
     /// ... or fewer landmarks than this are seen in the newest frame for `lost_frames` frames.
     pub min_tracked_landmarks: usize,
     pub lost_frames: usize,
+    /// Camera-IMU time offset `td`, s, with `t_imu = t_cam + td`: an image stamped `t` was
+    /// taken at IMU time `t + td`. Applied (observations moved along their image velocity) even
+    /// when not estimated; the initial value when it is.
+    pub time_offset_s: f64,
+    /// Estimate `td` online (one global state of the window; see `estimator::online_calib`).
+    pub estimate_time_offset: bool,
+    /// ... with a prior of this standard deviation around `time_offset_s`, s.
+    pub time_offset_prior_s: f64,
+    /// Refine cam0's extrinsics `T_b_c0` online (6 global states; cam1 stays rigidly attached
+    /// to cam0 through the calibrated `T_c0_c1`).
+    pub estimate_extrinsics: bool,
+    /// ... with a prior around the calibration of this standard deviation per axis: rotation, deg...
+    pub extrinsic_prior_deg: f64,
+    /// ... and translation, m.
+    pub extrinsic_prior_m: f64,
 }
 
 impl Default for EstimatorParams {
@@ -75,6 +90,12 @@ impl Default for EstimatorParams {
             max_speed: 20.0,
             min_tracked_landmarks: 8,
             lost_frames: 10,
+            time_offset_s: 0.0,
+            estimate_time_offset: false,
+            time_offset_prior_s: 0.02,
+            estimate_extrinsics: false,
+            extrinsic_prior_deg: 2.0,
+            extrinsic_prior_m: 0.02,
         }
     }
 }
@@ -112,6 +133,9 @@ impl EstimatorParams {
             ("estimator.max_gyro_bias", self.max_gyro_bias),
             ("estimator.max_accel_bias", self.max_accel_bias),
             ("estimator.max_speed", self.max_speed),
+            ("estimator.time_offset_prior_s", self.time_offset_prior_s),
+            ("estimator.extrinsic_prior_deg", self.extrinsic_prior_deg),
+            ("estimator.extrinsic_prior_m", self.extrinsic_prior_m),
         ] {
             if !pos(v) {
                 return Some((k, "must be a positive number"));
@@ -122,6 +146,12 @@ impl EstimatorParams {
         }
         if self.lost_frames == 0 {
             return Some(("estimator.lost_frames", "must be positive"));
+        }
+        if !(self.time_offset_s.is_finite() && self.time_offset_s.abs() <= 0.5) {
+            return Some((
+                "estimator.time_offset_s",
+                "must be a number of seconds between -0.5 and 0.5",
+            ));
         }
         None
     }

@@ -217,6 +217,163 @@ impl AnchoredPoint {
     }
 }
 
+/// The online calibration's columns of one residual (see `estimator::online_calib`).
+#[derive(Debug, Clone, Copy)]
+pub struct CalibLinearisation {
+    /// The factor at the shifted observation and bearing, Jacobians as [`linearise`].
+    pub base: ReprojectionLinearisation,
+    /// w.r.t. the time offset `td`, s.
+    pub d_td: Vector2<f64>,
+    /// w.r.t. cam0's extrinsics `[dtheta, dt]` (`R_b_c0 Exp(dtheta)`, `t_b_c0 + dt`; camera `k`
+    /// rigidly attached to cam0). Zero when the anchor observes itself: the point's path from
+    /// cam0 to camera `k` of the same frame never leaves the rig.
+    pub d_extrinsic: Matrix2x6,
+}
+
+/// Where an observation and its landmark's anchor bearing were at the frames' stamps, given the
+/// time offset: `xy - td * v` (`t_imu = t_cam + td`, `v` the image velocity on the normalised
+/// plane, 1/s).
+pub fn shift_to_stamp(xy: &Vector2<f64>, velocity: &Vector2<f64>, td: f64) -> Vector2<f64> {
+    xy - velocity * td
+}
+
+/// The reference form of the calibrated factor: [`linearise`] at the observation `obs` (velocity
+/// `obs_vel`) and the anchor's bearing `anchor_xy` (velocity `anchor_vel`) both moved by `td`,
+/// camera `k` at `T_b_ck = T_b_c0 T_c0_ck`, with the `td` and extrinsic columns.
+#[allow(clippy::too_many_arguments)]
+pub fn linearise_calibrated(
+    obs: &Vector2<f64>,
+    obs_vel: &Vector2<f64>,
+    anchor_xy: &Vector2<f64>,
+    anchor_vel: &Vector2<f64>,
+    td: f64,
+    rho: f64,
+    anchor: BodyPose<'_>,
+    target: Option<BodyPose<'_>>,
+    t_b_c0: &Isometry3<f64>,
+    t_c0_ck: &Isometry3<f64>,
+    scale: f64,
+) -> CalibLinearisation {
+    let xy = shift_to_stamp(obs, obs_vel, td);
+    let a = shift_to_stamp(anchor_xy, anchor_vel, td);
+    let bearing = Vector3::new(a.x, a.y, 1.0);
+    let t_b_ck = t_b_c0 * t_c0_ck;
+    let base = linearise(&xy, &bearing, rho, anchor, target, t_b_c0, &t_b_ck, scale);
+    let r_bc0 = t_b_c0.rotation.to_rotation_matrix().into_inner();
+    let r_ckc0 = t_c0_ck
+        .rotation
+        .to_rotation_matrix()
+        .into_inner()
+        .transpose();
+    let p_ca = bearing / rho;
+    // P_bj = M P_ba + c with M = R_j^T R_a (identity in the anchor frame).
+    let m = match target {
+        Some(t) => {
+            t.rotation.to_rotation_matrix().into_inner().transpose()
+                * anchor.rotation.to_rotation_matrix().into_inner()
+        }
+        None => nalgebra::Matrix3::identity(),
+    };
+    let p_bj = point_in_camera(
+        &bearing,
+        rho,
+        anchor,
+        target,
+        t_b_c0,
+        &Isometry3::identity(),
+    );
+    // Q: the point in cam0 of the observing frame; P_ck = T_ck_c0 Q.
+    let q = r_bc0.transpose() * (p_bj - t_b_c0.translation.vector);
+    let p_c = t_c0_ck
+        .inverse_transform_point(&nalgebra::Point3::from(q))
+        .coords;
+    let iz = 1.0 / p_c.z;
+    let d_proj =
+        scale * Matrix2x3::new(iz, 0.0, -p_c.x * iz * iz, 0.0, iz, -p_c.y * iz * iz) * r_ckc0;
+    let mrot = r_bc0.transpose() * m * r_bc0;
+    let dq_dtd = mrot * Vector3::new(-anchor_vel.x / rho, -anchor_vel.y / rho, 0.0);
+    let d_td = d_proj * dq_dtd + obs_vel * scale;
+    let mut dq = SMatrix::<f64, 3, 6>::zeros();
+    dq.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&(skew(&q) - mrot * skew(&p_ca)));
+    dq.fixed_view_mut::<3, 3>(0, 3)
+        .copy_from(&(r_bc0.transpose() * (m - nalgebra::Matrix3::identity())));
+    CalibLinearisation {
+        base,
+        d_td,
+        d_extrinsic: d_proj * dq,
+    }
+}
+
+/// The online calibration's part of a landmark's precomputation ([`AnchoredPoint`] built at the
+/// shifted bearing), for [`AnchoredCalib::observe`].
+#[derive(Debug, Clone, Copy)]
+pub struct AnchoredCalib {
+    /// `d P_ba / d td` and `d P_w / d td` (the anchor bearing's shift).
+    dpba_dtd: Vector3<f64>,
+    dpw_dtd: Vector3<f64>,
+    /// `d P_w / d dtheta = -R_a R_b_c0 [P_ca]x` and `d P_w / d dt = R_a`.
+    dpw_dth: nalgebra::Matrix3<f64>,
+    r_wa: nalgebra::Matrix3<f64>,
+}
+
+impl AnchoredCalib {
+    /// `bearing` is the shifted anchor bearing the [`AnchoredPoint`] was built with, `velocity`
+    /// its image velocity.
+    pub fn new(
+        bearing: &Vector3<f64>,
+        velocity: &Vector2<f64>,
+        rho: f64,
+        r_wa: &nalgebra::Matrix3<f64>,
+        cam0: &CameraExtrinsics,
+    ) -> Self {
+        let r_bc0 = cam0.r_c_b.transpose();
+        let dpba_dtd = r_bc0 * Vector3::new(-velocity.x / rho, -velocity.y / rho, 0.0);
+        AnchoredCalib {
+            dpba_dtd,
+            dpw_dtd: r_wa * dpba_dtd,
+            dpw_dth: -(r_wa * r_bc0 * skew(&(bearing / rho))),
+            r_wa: *r_wa,
+        }
+    }
+
+    /// The `td` column and the extrinsic columns of [`AnchoredPoint::observe`]'s residual
+    /// (`obs_vel`: the observation's image velocity; `r_ck_c0`: camera `k` from cam0).
+    #[allow(clippy::too_many_arguments)]
+    pub fn observe(
+        &self,
+        point: &AnchoredPoint,
+        obs_vel: &Vector2<f64>,
+        target: Option<(&nalgebra::Matrix3<f64>, &Vector3<f64>)>,
+        cam: &CameraExtrinsics,
+        cam0: &CameraExtrinsics,
+        r_ck_c0: &nalgebra::Matrix3<f64>,
+        scale: f64,
+    ) -> (Vector2<f64>, Matrix2x6) {
+        let (p_bj, dpbj_dtd) = match target {
+            Some((rjt, pj)) => (rjt * (point.p_w - pj), rjt * self.dpw_dtd),
+            None => (point.p_ba, self.dpba_dtd),
+        };
+        let p_c = cam.r_c_b * (p_bj - cam.t_b_c);
+        let iz = 1.0 / p_c.z;
+        let (x, y) = (p_c.x * iz, p_c.y * iz);
+        let d_proj = Matrix2x3::new(iz, 0.0, -x * iz, 0.0, iz, -y * iz) * scale;
+        let dc = d_proj * cam.r_c_b;
+        let d_td = dc * dpbj_dtd + obs_vel * scale;
+        let mut d_ext = Matrix2x6::zeros();
+        if let Some((rjt, _)) = target {
+            let q = cam0.r_c_b * (p_bj - cam0.t_b_c);
+            d_ext
+                .fixed_view_mut::<2, 3>(0, 0)
+                .copy_from(&(d_proj * r_ck_c0 * skew(&q) + dc * rjt * self.dpw_dth));
+            d_ext
+                .fixed_view_mut::<2, 3>(0, 3)
+                .copy_from(&(dc * (rjt * self.r_wa - nalgebra::Matrix3::identity())));
+        }
+        (d_td, d_ext)
+    }
+}
+
 /// Huber weight for a whitened residual of norm `norm` (`delta` in the same units): the
 /// weight that turns least squares into Huber's loss by iterative reweighting.
 pub fn huber_weight(norm: f64, delta: f64) -> f64 {
@@ -381,6 +538,158 @@ mod tests {
             assert!((reference.d_target - fast.d_target).abs().max() < 1e-9);
             assert!((reference.d_rho - fast.d_rho).abs().max() < 1e-9);
             assert!((reference.depth - fast.depth).abs() < 1e-12);
+        }
+    }
+
+    /// `T_c0_c1` of the test rig.
+    fn c0_c1() -> Isometry3<f64> {
+        let (c0, c1) = extrinsics();
+        c0.inverse() * c1
+    }
+
+    #[test]
+    fn calibration_columns_match_central_differences() {
+        let (c0, _) = extrinsics();
+        let (qa, pa, qj, pj, bearing) = poses();
+        let (obs, obs_vel) = (Vector2::new(0.02, 0.03), Vector2::new(0.4, -0.7));
+        let (anchor_xy, anchor_vel) = (bearing.xy(), Vector2::new(-0.3, 0.5));
+        let (rho, td, s) = (0.25, 0.012, 300.0);
+        let a = BodyPose {
+            rotation: &qa,
+            position: &pa,
+        };
+        let t = BodyPose {
+            rotation: &qj,
+            position: &pj,
+        };
+        for (target, t_c0_ck) in [
+            (true, Isometry3::identity()),
+            (true, c0_c1()),
+            (false, c0_c1()),
+        ] {
+            let f = |td: f64, t_b_c0: &Isometry3<f64>| {
+                linearise_calibrated(
+                    &obs,
+                    &obs_vel,
+                    &anchor_xy,
+                    &anchor_vel,
+                    td,
+                    rho,
+                    a,
+                    target.then_some(t),
+                    t_b_c0,
+                    &t_c0_ck,
+                    s,
+                )
+            };
+            let lin = f(td, &c0);
+            assert!(lin.base.depth > 0.0);
+            let h = 1e-6;
+            let num_td = (f(td + h, &c0).base.residual - f(td - h, &c0).base.residual) / (2.0 * h);
+            let mut num_ext = Matrix2x6::zeros();
+            for k in 0..6 {
+                let mut d = Vector6::zeros();
+                d[k] = h;
+                let perturbed = |d: &Vector6<f64>| {
+                    let (q, p) = perturb(&c0.rotation, &c0.translation.vector, d);
+                    Isometry3::from_parts(p.into(), q)
+                };
+                num_ext.set_column(
+                    k,
+                    &((f(td, &perturbed(&d)).base.residual
+                        - f(td, &perturbed(&(-d))).base.residual)
+                        / (2.0 * h)),
+                );
+            }
+            let tol = 1e-5 * s;
+            assert!(
+                (num_td - lin.d_td).abs().max() < tol,
+                "td {num_td} vs {}",
+                lin.d_td
+            );
+            assert!(
+                (num_ext - lin.d_extrinsic).abs().max() < tol,
+                "extrinsic {num_ext} vs {}",
+                lin.d_extrinsic
+            );
+            if !target {
+                // The stereo pair of the anchor frame does not see the rig's mounting.
+                assert!(lin.d_extrinsic.abs().max() < 1e-9);
+            }
+            // The td column is not trivially zero, nor (with a target) the extrinsic one.
+            assert!(lin.d_td.norm() > 1.0);
+            if target {
+                assert!(lin.d_extrinsic.norm() > 1.0);
+            }
+            // At td = 0 the calibrated factor is the plain one.
+            let plain = linearise(
+                &obs,
+                &bearing,
+                rho,
+                a,
+                target.then_some(t),
+                &c0,
+                &(c0 * t_c0_ck),
+                s,
+            );
+            let at_zero = f(0.0, &c0).base;
+            assert!((plain.residual - at_zero.residual).abs().max() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn precomputed_calibration_columns_equal_the_reference() {
+        let (c0, _) = extrinsics();
+        let (qa, pa, qj, pj, bearing) = poses();
+        let (obs, obs_vel) = (Vector2::new(0.02, 0.03), Vector2::new(0.4, -0.7));
+        let (anchor_xy, anchor_vel) = (bearing.xy(), Vector2::new(-0.3, 0.5));
+        let (rho, td, s) = (0.3, -0.008, 250.0);
+        let e0 = CameraExtrinsics::new(&c0);
+        let ra = qa.to_rotation_matrix().into_inner();
+        let rjt = qj.to_rotation_matrix().into_inner().transpose();
+        let shifted = shift_to_stamp(&anchor_xy, &anchor_vel, td);
+        let b = Vector3::new(shifted.x, shifted.y, 1.0);
+        let ap = AnchoredPoint::new(&b, rho, &ra, &pa, &e0);
+        let ac = AnchoredCalib::new(&b, &anchor_vel, rho, &ra, &e0);
+        for (target, t_c0_ck) in [
+            (true, Isometry3::identity()),
+            (true, c0_c1()),
+            (false, c0_c1()),
+        ] {
+            let a = BodyPose {
+                rotation: &qa,
+                position: &pa,
+            };
+            let t = BodyPose {
+                rotation: &qj,
+                position: &pj,
+            };
+            let reference = linearise_calibrated(
+                &obs,
+                &obs_vel,
+                &anchor_xy,
+                &anchor_vel,
+                td,
+                rho,
+                a,
+                target.then_some(t),
+                &c0,
+                &t_c0_ck,
+                s,
+            );
+            let cam = CameraExtrinsics::new(&(c0 * t_c0_ck));
+            let r_ck_c0 = t_c0_ck
+                .rotation
+                .to_rotation_matrix()
+                .into_inner()
+                .transpose();
+            let tgt = target.then_some((&rjt, &pj));
+            let fast = ap.observe(&shift_to_stamp(&obs, &obs_vel, td), tgt, &cam, s);
+            let (d_td, d_ext) = ac.observe(&ap, &obs_vel, tgt, &cam, &e0, &r_ck_c0, s);
+            assert!((reference.base.residual - fast.residual).abs().max() < 1e-9);
+            assert!((reference.base.d_target - fast.d_target).abs().max() < 1e-9);
+            assert!((reference.d_td - d_td).abs().max() < 1e-9);
+            assert!((reference.d_extrinsic - d_ext).abs().max() < 1e-9);
         }
     }
 
