@@ -282,6 +282,8 @@ pub struct RunResult {
     pub outputs: Vec<EstimatorOutput>,
     pub resets: u32,
     pub initialised_after_s: Option<f64>,
+    /// The online calibration's final estimate (all `None` when it is off).
+    pub calibration: crate::estimator::CalibEstimate,
 }
 
 /// How to replay.
@@ -358,6 +360,7 @@ pub fn run_sequence(
     }
     res.resets = vio.estimator().resets();
     res.initialised_after_s = vio.estimator().initialised_after_s();
+    res.calibration = vio.estimator().calibration();
     Ok(res)
 }
 

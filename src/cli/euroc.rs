@@ -56,6 +56,14 @@ pub struct SequenceReport {
     pub estimator_ms_median: f64,
     pub estimator_ms_p95: f64,
     pub iterations_mean: f64,
+    /// Online calibration (`null` unless estimated): the time offset at the end of the run, s
+    /// (`t_imu = t_cam + td`)...
+    pub time_offset_s: Option<f64>,
+    /// ... and how far the refined cam0 extrinsics moved from the calibration (rotation, deg;
+    /// translation, m), with the refined `T_BS` of cam0 (row-major 4x4, as in sensor.yaml).
+    pub extrinsic_correction_deg: Option<f64>,
+    pub extrinsic_correction_m: Option<f64>,
+    pub cam0_t_bs_estimated: Option<[f64; 16]>,
 }
 
 fn percentile(v: &[f64], q: f64) -> f64 {
@@ -137,6 +145,14 @@ fn report(seq: &EurocSequence, r: &RunResult, mono: bool) -> SequenceReport {
         estimator_ms_p95: percentile(&est, 0.95),
         iterations_mean: r.times.iter().map(|t| t.iterations as f64).sum::<f64>()
             / r.times.len().max(1) as f64,
+        time_offset_s: r.calibration.time_offset_s,
+        extrinsic_correction_deg: r.calibration.extrinsic_correction_deg,
+        extrinsic_correction_m: r.calibration.extrinsic_correction_m,
+        cam0_t_bs_estimated: r
+            .calibration
+            .t_b_c0
+            .as_ref()
+            .map(rpeod::calib::isometry_to_row_major),
     }
 }
 
@@ -234,6 +250,24 @@ fn run_one(
                 fmt(r.ate_rmse_m, 3),
                 r.ms_per_frame_median
             );
+            if let Some(td) = r.time_offset_s {
+                eprintln!(
+                    "{}: estimated time offset {:.2} ms (t_imu = t_cam + td)",
+                    r.sequence,
+                    td * 1e3
+                );
+            }
+            if let (Some(deg), Some(m), Some(t)) = (
+                r.extrinsic_correction_deg,
+                r.extrinsic_correction_m,
+                &r.cam0_t_bs_estimated,
+            ) {
+                eprintln!(
+                    "{}: cam0 extrinsics refined by {deg:.3} deg, {:.1} mm; T_BS: {t:?}",
+                    r.sequence,
+                    m * 1e3
+                );
+            }
         }
         Ok(r)
     }

@@ -52,6 +52,22 @@ pub struct Args {
     /// IMU rate, Hz.
     #[arg(long, value_name = "HZ", default_value_t = 200.0)]
     pub rate_imu: f64,
+    /// Camera-IMU time offset td, ms: camera stamps are written as the capture time minus td
+    /// (an estimator needs t_imu = t_cam + td, `[estimator] time_offset_s`).
+    #[arg(
+        long,
+        value_name = "MS",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub time_offset_ms: f64,
+    /// Write cam0/cam1 T_BS rotated by this much from the truth the images are rendered with
+    /// (about a fixed camera-frame axis; cam1 keeps its mounting on cam0), deg.
+    #[arg(long, value_name = "DEG", default_value_t = 0.0)]
+    pub extrinsic_error_deg: f64,
+    /// ... and shifted by this much (along a fixed body-frame direction), m.
+    #[arg(long, value_name = "M", default_value_t = 0.0)]
+    pub extrinsic_error_m: f64,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -73,6 +89,9 @@ pub fn run(_ctx: &Context, a: Args) -> anyhow::Result<()> {
         noise: a.noise == OnOff::On,
         rate_cam_hz: a.rate_cam,
         rate_imu_hz: a.rate_imu,
+        time_offset_s: a.time_offset_ms * 1e-3,
+        extrinsic_error_deg: a.extrinsic_error_deg,
+        extrinsic_error_m: a.extrinsic_error_m,
         ..SimOptions::default()
     };
     if opts.photos.is_none() {

@@ -9,9 +9,14 @@
 //! update is taken as the identity: exact at `x0` for every block, and for the rotation block off
 //! by `Jr^-1(dtheta) - I = O(|dtheta|)`, a fraction of a percent for the few milliradians a
 //! frame moves while it stays in the window (VINS-Fusion makes the same approximation).
+//!
+//! With online calibration (`estimator::online_calib`) the prior also holds the global block
+//! `[td, dtheta_bc, dt_bc]` after the frames, with its own linearisation point: kept through
+//! every marginalisation, never marginalised itself.
 
 use nalgebra::{DMatrix, DVector, SMatrix, SVector, SymmetricEigen};
 
+use super::online_calib::CalibPoint;
 use crate::geometry::so3;
 use crate::imu::{ImuBias, NavState};
 
@@ -49,6 +54,8 @@ pub struct Prior {
     pub x0: Vec<LinPoint>,
     pub h: DMatrix<f64>,
     pub g0: DVector<f64>,
+    /// The global calibration block after the frames' blocks, when the prior holds one.
+    pub calib: Option<CalibPoint>,
 }
 
 impl Prior {
@@ -61,11 +68,26 @@ impl Prior {
             x0: vec![x0],
             h,
             g0: DVector::zeros(FRAME_DOF),
+            calib: None,
         }
     }
 
     pub fn dim(&self) -> usize {
-        self.frames.len() * FRAME_DOF
+        self.frames.len() * FRAME_DOF + self.calib_dim()
+    }
+
+    /// Size of the global calibration block (0 without one).
+    pub fn calib_dim(&self) -> usize {
+        self.calib.map_or(0, |c| c.layout.dim())
+    }
+
+    /// Fills the calibration block of `out` (sized by [`Prior::difference`]) with
+    /// `x [-] x0` at the current calibration.
+    pub fn calib_difference(&self, x: &super::online_calib::CalibState, out: &mut DVector<f64>) {
+        if let Some(c) = &self.calib {
+            let k = self.frames.len() * FRAME_DOF;
+            x.difference(&c.x0, &c.layout, &mut out.as_mut_slice()[k..]);
+        }
     }
 
     pub fn block_of(&self, frame: u64) -> Option<usize> {
@@ -92,7 +114,7 @@ impl Prior {
             return;
         };
         let keep: Vec<usize> = (0..self.frames.len()).filter(|&b| b != k).collect();
-        let (h, g) = schur_blocks(&self.h, &self.g0, &[k], &keep);
+        let (h, g) = schur_blocks_tail(&self.h, &self.g0, &[k], &keep, self.calib_dim());
         self.h = h;
         self.g0 = g;
         self.frames.remove(k);
@@ -118,6 +140,18 @@ pub fn schur_blocks(
     gone: &[usize],
     keep: &[usize],
 ) -> (DMatrix<f64>, DVector<f64>) {
+    schur_blocks_tail(h, g, gone, keep, 0)
+}
+
+/// [`schur_blocks`] that also keeps the last `tail` rows (the global calibration block, after
+/// the kept frames).
+pub fn schur_blocks_tail(
+    h: &DMatrix<f64>,
+    g: &DVector<f64>,
+    gone: &[usize],
+    keep: &[usize],
+    tail: usize,
+) -> (DMatrix<f64>, DVector<f64>) {
     let idx = |blocks: &[usize]| -> Vec<usize> {
         blocks
             .iter()
@@ -125,7 +159,8 @@ pub fn schur_blocks(
             .collect()
     };
     let m = idx(gone);
-    let r = idx(keep);
+    let mut r = idx(keep);
+    r.extend(h.nrows() - tail..h.nrows());
     let hmm = h.select_rows(&m).select_columns(&m);
     let hrm = h.select_rows(&r).select_columns(&m);
     let hrr = h.select_rows(&r).select_columns(&r);

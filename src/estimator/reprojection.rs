@@ -230,16 +230,17 @@ pub struct CalibLinearisation {
     pub d_extrinsic: Matrix2x6,
 }
 
-/// Where an observation and its landmark's anchor bearing were at the frames' stamps, given the
-/// time offset: `xy - td * v` (`t_imu = t_cam + td`, `v` the image velocity on the normalised
-/// plane, 1/s).
-pub fn shift_to_stamp(xy: &Vector2<f64>, velocity: &Vector2<f64>, td: f64) -> Vector2<f64> {
-    xy - velocity * td
+/// Where an observation was at its frame's time, given the time offset: `xy - dtd * v` (`v` the
+/// image velocity on the normalised plane, 1/s; `dtd = td - td_k`, the offset not yet in the
+/// frame's time `stamp + td_k`, with `t_imu = t_cam + td`).
+pub fn shift_to_stamp(xy: &Vector2<f64>, velocity: &Vector2<f64>, dtd: f64) -> Vector2<f64> {
+    xy - velocity * dtd
 }
 
 /// The reference form of the calibrated factor: [`linearise`] at the observation `obs` (velocity
-/// `obs_vel`) and the anchor's bearing `anchor_xy` (velocity `anchor_vel`) both moved by `td`,
-/// camera `k` at `T_b_ck = T_b_c0 T_c0_ck`, with the `td` and extrinsic columns.
+/// `obs_vel`) and the anchor's bearing `anchor_xy` (velocity `anchor_vel`) moved by `td` less
+/// their frames' shifts `td_frames = (observing, anchor)`, camera `k` at
+/// `T_b_ck = T_b_c0 T_c0_ck`, with the `td` and extrinsic columns.
 #[allow(clippy::too_many_arguments)]
 pub fn linearise_calibrated(
     obs: &Vector2<f64>,
@@ -247,6 +248,7 @@ pub fn linearise_calibrated(
     anchor_xy: &Vector2<f64>,
     anchor_vel: &Vector2<f64>,
     td: f64,
+    td_frames: (f64, f64),
     rho: f64,
     anchor: BodyPose<'_>,
     target: Option<BodyPose<'_>>,
@@ -254,8 +256,8 @@ pub fn linearise_calibrated(
     t_c0_ck: &Isometry3<f64>,
     scale: f64,
 ) -> CalibLinearisation {
-    let xy = shift_to_stamp(obs, obs_vel, td);
-    let a = shift_to_stamp(anchor_xy, anchor_vel, td);
+    let xy = shift_to_stamp(obs, obs_vel, td - td_frames.0);
+    let a = shift_to_stamp(anchor_xy, anchor_vel, td - td_frames.1);
     let bearing = Vector3::new(a.x, a.y, 1.0);
     let t_b_ck = t_b_c0 * t_c0_ck;
     let base = linearise(&xy, &bearing, rho, anchor, target, t_b_c0, &t_b_ck, scale);
@@ -554,6 +556,7 @@ mod tests {
         let (obs, obs_vel) = (Vector2::new(0.02, 0.03), Vector2::new(0.4, -0.7));
         let (anchor_xy, anchor_vel) = (bearing.xy(), Vector2::new(-0.3, 0.5));
         let (rho, td, s) = (0.25, 0.012, 300.0);
+        let frames_td = (0.004, -0.002);
         let a = BodyPose {
             rotation: &qa,
             position: &pa,
@@ -574,6 +577,7 @@ mod tests {
                     &anchor_xy,
                     &anchor_vel,
                     td,
+                    frames_td,
                     rho,
                     a,
                     target.then_some(t),
@@ -621,7 +625,7 @@ mod tests {
             if target {
                 assert!(lin.d_extrinsic.norm() > 1.0);
             }
-            // At td = 0 the calibrated factor is the plain one.
+            // With the frames already shifted by td the calibrated factor is the plain one.
             let plain = linearise(
                 &obs,
                 &bearing,
@@ -632,7 +636,21 @@ mod tests {
                 &(c0 * t_c0_ck),
                 s,
             );
-            let at_zero = f(0.0, &c0).base;
+            let at_zero = linearise_calibrated(
+                &obs,
+                &obs_vel,
+                &anchor_xy,
+                &anchor_vel,
+                0.01,
+                (0.01, 0.01),
+                rho,
+                a,
+                target.then_some(t),
+                &c0,
+                &t_c0_ck,
+                s,
+            )
+            .base;
             assert!((plain.residual - at_zero.residual).abs().max() < 1e-12);
         }
     }
@@ -644,10 +662,11 @@ mod tests {
         let (obs, obs_vel) = (Vector2::new(0.02, 0.03), Vector2::new(0.4, -0.7));
         let (anchor_xy, anchor_vel) = (bearing.xy(), Vector2::new(-0.3, 0.5));
         let (rho, td, s) = (0.3, -0.008, 250.0);
+        let frames_td = (0.001, -0.003);
         let e0 = CameraExtrinsics::new(&c0);
         let ra = qa.to_rotation_matrix().into_inner();
         let rjt = qj.to_rotation_matrix().into_inner().transpose();
-        let shifted = shift_to_stamp(&anchor_xy, &anchor_vel, td);
+        let shifted = shift_to_stamp(&anchor_xy, &anchor_vel, td - frames_td.1);
         let b = Vector3::new(shifted.x, shifted.y, 1.0);
         let ap = AnchoredPoint::new(&b, rho, &ra, &pa, &e0);
         let ac = AnchoredCalib::new(&b, &anchor_vel, rho, &ra, &e0);
@@ -670,6 +689,7 @@ mod tests {
                 &anchor_xy,
                 &anchor_vel,
                 td,
+                frames_td,
                 rho,
                 a,
                 target.then_some(t),
@@ -684,7 +704,8 @@ mod tests {
                 .into_inner()
                 .transpose();
             let tgt = target.then_some((&rjt, &pj));
-            let fast = ap.observe(&shift_to_stamp(&obs, &obs_vel, td), tgt, &cam, s);
+            let xy = shift_to_stamp(&obs, &obs_vel, td - frames_td.0);
+            let fast = ap.observe(&xy, tgt, &cam, s);
             let (d_td, d_ext) = ac.observe(&ap, &obs_vel, tgt, &cam, &e0, &r_ck_c0, s);
             assert!((reference.base.residual - fast.residual).abs().max() < 1e-9);
             assert!((reference.base.d_target - fast.d_target).abs().max() < 1e-9);

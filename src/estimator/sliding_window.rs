@@ -14,6 +14,9 @@
 //! tracked are re-anchored in their next observing frame); otherwise the second-newest frame's
 //! visual terms are dropped and its IMU factor merged into the next (re-integrated from the
 //! raw samples), and the frame is eliminated from the prior if the prior holds it.
+//!
+//! Optionally (off by default) the camera-IMU time offset and cam0's extrinsics are estimated
+//! too: global states after the frames' blocks (`online_calib`), kept by the prior.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -21,10 +24,16 @@ use std::time::Instant;
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, UnitQuaternion, Vector2, Vector3, Vector6};
 
 use super::cholesky::DenseCholesky;
+use super::online_calib::{
+    CalibEstimate, CalibLayout, CalibPoint, CalibState, GlobalJacobian, GlobalVector, add_priors,
+};
 use super::output::EstimatorOutput;
 use super::params::EstimatorParams;
-use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_blocks};
-use super::reprojection::{AnchoredPoint, BodyPose, CameraExtrinsics, huber_cost, huber_weight};
+use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_blocks_tail};
+use super::reprojection::{
+    AnchoredCalib, AnchoredPoint, BodyPose, CameraExtrinsics, ReprojectionLinearisation,
+    huber_cost, huber_weight, shift_to_stamp,
+};
 use super::static_init::{StillnessParams, static_init};
 use super::vi_align::{AlignFrame, AlignParams, Alignment, align};
 use crate::frontend::FrameFeatures;
@@ -106,9 +115,17 @@ struct Frame {
     preint: Option<Preintegration>,
     /// Inverse of `preint`'s covariance, cached.
     info: Matrix15,
+    /// The time offset this frame's time was shifted by (`t_ns` = stamp + this, on the IMU's
+    /// clock), ns: its observations are moved by `td - td_ns` (`online_calib`).
+    td_ns: i64,
 }
 
 impl Frame {
+    /// [`Frame::td_ns`] in seconds.
+    fn td(&self) -> f64 {
+        self.td_ns as f64 * 1e-9
+    }
+
     fn lin_point(&self) -> LinPoint {
         LinPoint {
             state: self.state,
@@ -122,6 +139,8 @@ struct Obs {
     frame: u64,
     cam: u8,
     xy: Vector2<f64>,
+    /// Image velocity of `xy`, 1/s (the online time offset's; see `online_calib`).
+    vel: Vector2<f64>,
 }
 
 #[derive(Debug, Clone)]
@@ -133,11 +152,60 @@ struct Landmark {
     rho: f64,
     /// Observations other than the anchor's own cam0 one.
     obs: Vec<Obs>,
+    /// Image velocity of the anchor's bearing, 1/s (see [`Landmark::observe_velocity`]).
+    bearing_vel: Vector2<f64>,
+    /// The last cam0 sighting: its frame, the front end's velocity there (backward difference)
+    /// and whether it had one (not the feature's first sighting).
+    last_seq: u64,
+    last_u: Vector2<f64>,
+    last_valid: bool,
+    /// A first sighting still waiting for the velocity two frames later.
+    first_fix: Option<u64>,
 }
 
 impl Landmark {
     fn ready(&self) -> bool {
         self.rho.is_finite() && !self.obs.is_empty()
+    }
+
+    /// Velocities for the time offset, from the front end's backward differences `u_k =
+    /// (x_k - x_{k-1}) / dt`, chosen never to contain the observation's own position noise (a
+    /// velocity that does makes `x - td v` a blend towards the previous position, and the
+    /// least-squares `td` drifts positive to average the noise: 13 ms at 0.5 px, measured):
+    /// a sighting gets the central `(u_k + u_{k+1}) / 2 = (x_{k+1} - x_{k-1}) / 2 dt` once the
+    /// next one comes, the newest the previous one's `u_{k-1}`, and a first sighting (no `u_k`)
+    /// `u_{k+2}` (meanwhile `u_{k+1}`). `u` is the new cam0 sighting's at `seq`; returns the
+    /// newest one's velocity.
+    fn observe_velocity(&mut self, seq: u64, u: Vector2<f64>, valid: bool) -> Vector2<f64> {
+        let newest = if self.last_valid {
+            self.set_velocity_at(self.last_seq, (self.last_u + u) * 0.5);
+            self.last_u
+        } else {
+            self.set_velocity_at(self.last_seq, u);
+            self.first_fix = Some(self.last_seq);
+            u
+        };
+        if let Some(f) = self.first_fix
+            && f != self.last_seq
+        {
+            self.set_velocity_at(f, u);
+            self.first_fix = None;
+        }
+        (self.last_seq, self.last_u, self.last_valid) = (seq, u, valid);
+        newest
+    }
+
+    /// Sets the velocity of the sighting in frame `frame` (the anchor bearing or observations,
+    /// cam1's twin included: it moves as cam0).
+    fn set_velocity_at(&mut self, frame: u64, v: Vector2<f64>) {
+        if self.anchor == frame {
+            self.bearing_vel = v;
+        }
+        for o in self.obs.iter_mut().rev().take_while(|o| o.frame >= frame) {
+            if o.frame == frame {
+                o.vel = v;
+            }
+        }
     }
 }
 
@@ -168,6 +236,10 @@ struct Scratch {
     backup_frames: Vec<(NavState, ImuBias)>,
     backup_rho: Vec<f64>,
     merged: Vec<ImuSample>,
+    /// Landmark-to-calibration couplings, one per entry of `blocks` (empty without online
+    /// calibration), and the calibration before a step.
+    hlg: Vec<GlobalVector>,
+    backup_calib: Option<CalibState>,
 }
 
 enum Selection {
@@ -206,6 +278,14 @@ pub struct SlidingWindow {
     /// [`ALIGN_BUFFER_S`]), and when the first of them came, for the fallback.
     align_buffer: Vec<FrameFeatures>,
     align_since_ns: Option<TimestampNs>,
+    /// Online calibration: which global states, their estimate (`rig` follows its extrinsics),
+    /// the configured values (prior centre, reset value) and cam1's calibrated mounting on cam0.
+    layout: CalibLayout,
+    calib: CalibState,
+    calib_cfg: CalibState,
+    t_c0_c1: Option<Isometry3<f64>>,
+    /// The shift of the frame being processed (see [`Frame::td_ns`]).
+    shift_ns: i64,
 }
 
 /// What [`SlidingWindow::initialise`] did.
@@ -240,6 +320,10 @@ impl SlidingWindow {
         if params.mono {
             rig.t_b_c1 = None;
         }
+        let calib_cfg = CalibState {
+            td: params.time_offset_s,
+            t_b_c0: rig.t_b_c0,
+        };
         SlidingWindow {
             params,
             rig,
@@ -263,6 +347,50 @@ impl SlidingWindow {
             scratch: Scratch::default(),
             align_buffer: Vec::new(),
             align_since_ns: None,
+            layout: CalibLayout::from_params(&params),
+            calib: calib_cfg,
+            calib_cfg,
+            t_c0_c1: rig.t_b_c1.map(|t1| rig.t_b_c0.inverse() * t1),
+            shift_ns: 0,
+        }
+    }
+
+    /// The IMU-clock time of a frame stamped `stamp` (`stamp + td`; kept after the last frame
+    /// if `td` moved back further than the frames are apart), or `None` when the time offset
+    /// is off.
+    fn frame_time(&self, stamp: TimestampNs) -> Option<TimestampNs> {
+        let td = self.td_shift()?;
+        let t = stamp + (td * 1e9).round() as TimestampNs;
+        Some(match self.frames.last() {
+            Some(last) if stamp > last.t_ns - last.td_ns && t <= last.t_ns => last.t_ns + 1,
+            _ => t,
+        })
+    }
+
+    /// The online calibration's current estimate (`None` for what is not estimated).
+    pub fn calibration(&self) -> CalibEstimate {
+        let (deg, m) = self.calib.extrinsic_change(&self.calib_cfg);
+        let ext = self.layout.extrinsics;
+        CalibEstimate {
+            time_offset_s: self.layout.time_offset.then_some(self.calib.td),
+            t_b_c0: ext.then_some(self.calib.t_b_c0),
+            extrinsic_correction_deg: ext.then_some(deg),
+            extrinsic_correction_m: ext.then_some(m),
+        }
+    }
+
+    /// The time offset observations are moved by, when they are (estimated, or configured
+    /// non-zero): `None` keeps the measured positions untouched.
+    fn td_shift(&self) -> Option<f64> {
+        (self.layout.time_offset || self.calib.td != 0.0).then_some(self.calib.td)
+    }
+
+    /// Sets the calibration and the rig's extrinsics that follow it.
+    fn set_calib(&mut self, c: CalibState) {
+        self.calib = c;
+        if self.layout.extrinsics {
+            self.rig.t_b_c0 = c.t_b_c0;
+            self.rig.t_b_c1 = self.t_c0_c1.map(|t| c.t_b_c0 * t);
         }
     }
 
@@ -325,8 +453,14 @@ impl SlidingWindow {
         self.imu.push(*s);
     }
 
-    /// Whether the IMU buffer reaches `t_ns` (a frame can only be processed once it does).
+    /// Whether the IMU buffer reaches the frame stamped `t_ns` (a frame can only be processed
+    /// once it does; with a time offset, its time on the IMU clock, `t_ns + td`).
     pub fn imu_covers(&self, t_ns: TimestampNs) -> bool {
+        self.imu_reaches(self.frame_time(t_ns).unwrap_or(t_ns))
+    }
+
+    /// Whether the IMU buffer reaches `t_ns` (IMU clock).
+    fn imu_reaches(&self, t_ns: TimestampNs) -> bool {
         self.imu.last().is_some_and(|s| s.t_ns >= t_ns)
     }
 
@@ -336,6 +470,19 @@ impl SlidingWindow {
         &mut self,
         ff: &FrameFeatures,
     ) -> Result<Option<EstimatorOutput>, EstimatorError> {
+        // With a time offset the frame lives at its IMU-clock time from here on.
+        let shifted;
+        let ff = match self.frame_time(ff.t_ns) {
+            Some(t) => {
+                self.shift_ns = t - ff.t_ns;
+                shifted = FrameFeatures {
+                    t_ns: t,
+                    ..ff.clone()
+                };
+                &shifted
+            }
+            None => ff,
+        };
         if let Some(last) = self.frames.last()
             && ff.t_ns <= last.t_ns
         {
@@ -371,6 +518,7 @@ impl SlidingWindow {
             bias: prev.bias,
             info: information(&pre),
             preint: Some(pre),
+            td_ns: self.shift_ns,
         };
         self.next_seq += 1;
         self.frames.push(frame);
@@ -384,6 +532,16 @@ impl SlidingWindow {
             self.newest_covariance();
         }
         self.timing.solve_ms = start.elapsed().as_secs_f64() * 1e3;
+        if self.layout.dim() > 0 {
+            let (deg, m) = self.calib.extrinsic_change(&self.calib_cfg);
+            tracing::debug!(
+                "estimator: calibration at {} ns: td {:.3} ms, extrinsics moved {deg:.3} deg, \
+                 {:.2} mm",
+                ff.t_ns,
+                self.calib.td * 1e3,
+                m * 1e3
+            );
+        }
 
         if let Some(reason) = self.failure() {
             tracing::warn!("estimator: reset ({reason:?}) at {} ns", ff.t_ns);
@@ -466,6 +624,10 @@ impl SlidingWindow {
         self.newest_cov = [f64::NAN; 9];
         self.align_buffer.clear();
         self.align_since_ns = None;
+        if self.layout.dim() > 0 {
+            // The estimate may be what failed: start again from the configuration.
+            self.set_calib(self.calib_cfg);
+        }
     }
 
     /// Gravity (and, at rest, the gyro bias) from the IMU before the first frame; for a
@@ -483,7 +645,7 @@ impl SlidingWindow {
         let Some(first) = self.imu.first() else {
             return Init::Waiting;
         };
-        if first.t_ns > t0 || !self.imu_covers(ff.t_ns) {
+        if first.t_ns > t0 || !self.imu_reaches(ff.t_ns) {
             return Init::Waiting;
         }
         let samples: Vec<ImuSample> = self
@@ -587,6 +749,7 @@ impl SlidingWindow {
             bias,
             preint: None,
             info: Matrix15::zeros(),
+            td_ns: self.shift_ns,
         };
         self.prior = Some(Prior::on_frame(seq, frame.lin_point(), info));
         self.frames.push(frame);
@@ -732,6 +895,7 @@ impl SlidingWindow {
                 bias,
                 info: preint.as_ref().map_or(Matrix15::zeros(), information),
                 preint,
+                td_ns: self.shift_ns,
             });
             self.add_observations(ff);
         }
@@ -776,14 +940,25 @@ impl SlidingWindow {
 
     fn add_observations(&mut self, ff: &FrameFeatures) {
         let seq = self.frames.last().expect("frame added").seq;
+        let velocities = self.layout.time_offset;
         for o in ff.obs.iter().filter(|o| o.cam == 0) {
             let xy = Vector2::new(o.x, o.y);
+            let u = Vector2::new(o.vx, o.vy);
             match self.index.get(&o.id) {
-                Some(&k) => self.landmarks[k].obs.push(Obs {
-                    frame: seq,
-                    cam: 0,
-                    xy,
-                }),
+                Some(&k) => {
+                    let l = &mut self.landmarks[k];
+                    let vel = if velocities {
+                        l.observe_velocity(seq, u, o.track_len > 1)
+                    } else {
+                        u
+                    };
+                    l.obs.push(Obs {
+                        frame: seq,
+                        cam: 0,
+                        xy,
+                        vel,
+                    })
+                }
                 None => {
                     self.index.insert(o.id, self.landmarks.len());
                     self.landmarks.push(Landmark {
@@ -792,6 +967,11 @@ impl SlidingWindow {
                         bearing: Vector3::new(o.x, o.y, 1.0),
                         rho: f64::NAN,
                         obs: Vec::new(),
+                        bearing_vel: u,
+                        last_seq: seq,
+                        last_u: u,
+                        last_valid: o.track_len > 1,
+                        first_fix: None,
                     });
                 }
             }
@@ -801,10 +981,22 @@ impl SlidingWindow {
         }
         for o in ff.obs.iter().filter(|o| o.cam == 1) {
             if let Some(&k) = self.index.get(&o.id) {
-                self.landmarks[k].obs.push(Obs {
+                let l = &mut self.landmarks[k];
+                // cam1 is tracked by stereo only: it moves as its cam0 twin (`online_calib`).
+                let vel = if l.anchor == seq {
+                    l.bearing_vel
+                } else {
+                    l.obs
+                        .iter()
+                        .rev()
+                        .find(|ob| ob.frame == seq && ob.cam == 0)
+                        .map_or(Vector2::zeros(), |ob| ob.vel)
+                };
+                l.obs.push(Obs {
                     frame: seq,
                     cam: 1,
                     xy: Vector2::new(o.x, o.y),
+                    vel,
                 });
             }
         }
@@ -826,6 +1018,7 @@ impl SlidingWindow {
     /// baseline among the window's observations (the current pose estimates give the scale).
     fn triangulate_new(&mut self) {
         let min_cos = self.params.min_triangulation_deg.to_radians().cos();
+        let td = self.td_shift();
         for k in 0..self.landmarks.len() {
             let l = &self.landmarks[k];
             if l.rho.is_finite() || l.obs.is_empty() {
@@ -834,13 +1027,14 @@ impl SlidingWindow {
             let Some(a) = self.slot(l.anchor) else {
                 continue;
             };
-            let (ca, da) = self.ray(a, 0, &l.bearing.xy());
+            let dtd = |s: usize| td.map(|t| t - self.frames[s].td());
+            let (ca, da) = self.ray(a, 0, &bearing_at_stamp(l, dtd(a)).xy());
             let mut best: Option<(f64, f64)> = None; // (cos, depth)
             for o in &l.obs {
                 let Some(s) = self.slot(o.frame) else {
                     continue;
                 };
-                let (cb, db) = self.ray(s, o.cam, &o.xy);
+                let (cb, db) = self.ray(s, o.cam, &obs_at_stamp(o, dtd(s)));
                 let cos = da.normalize().dot(&db.normalize());
                 let stereo_pair = o.frame == l.anchor;
                 if !stereo_pair && cos > min_cos {
@@ -865,7 +1059,9 @@ impl SlidingWindow {
     /// landmark blocks) and returns the cost.
     fn linearise(&mut self, sel: Selection) -> f64 {
         let n = self.frames.len();
-        let dim = n * FRAME_DOF;
+        let (gdim, td) = (self.layout.dim(), self.td_shift());
+        let goff = n * FRAME_DOF;
+        let dim = n * FRAME_DOF + gdim;
         let scale = residual_scale(&self.params, &self.rig);
         let delta = self.params.huber_delta;
         let sc = &mut self.scratch;
@@ -875,6 +1071,7 @@ impl SlidingWindow {
         sc.g.fill(0.0);
         sc.blocks.clear();
         sc.hpl.clear();
+        sc.hlg.clear();
         sc.per_slot.clear();
         sc.per_slot.resize(n, None);
         let mut cost = 0.0;
@@ -889,6 +1086,7 @@ impl SlidingWindow {
                 frames[s].lin_point()
             };
             prior.difference(lookup, &mut sc.dx);
+            prior.calib_difference(&self.calib, &mut sc.dx);
             cost += 2.0 * prior.energy(&sc.dx);
             let grad = &prior.g0 + &prior.h * &sc.dx;
             for (bi, &fi) in prior.frames.iter().enumerate() {
@@ -908,6 +1106,20 @@ impl SlidingWindow {
                 let mut gdst = sc.g.rows_mut(si * FRAME_DOF, FRAME_DOF);
                 gdst += grad.rows(bi * FRAME_DOF, FRAME_DOF);
             }
+            if prior.calib.is_some() {
+                add_prior_calib(prior, &grad, frames, &mut sc.h, &mut sc.g, goff);
+            }
+        }
+        if gdim > 0 && matches!(sel, Selection::All) {
+            cost += add_priors(
+                &self.layout,
+                &self.calib,
+                &self.calib_cfg,
+                &self.params,
+                &mut sc.h,
+                &mut sc.g,
+                goff,
+            );
         }
 
         // IMU factors.
@@ -973,6 +1185,13 @@ impl SlidingWindow {
         }));
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
+        // cam1 from cam0 (identity for cam0), for the extrinsic columns.
+        let r_ck_c0 = [
+            Matrix3::identity(),
+            self.t_c0_c1.map_or(Matrix3::identity(), |t| {
+                t.rotation.to_rotation_matrix().into_inner().transpose()
+            }),
+        ];
         let oldest = self.frames[0].seq;
         for (k, l) in self.landmarks.iter().enumerate() {
             if !l.ready() {
@@ -986,7 +1205,11 @@ impl SlidingWindow {
             };
             let fa = &self.frames[a];
             let ra = sc.rot_t[a].transpose();
-            let point = AnchoredPoint::new(&l.bearing, l.rho, &ra, &fa.state.position, &cam0);
+            let bearing = bearing_at_stamp(l, td.map(|t| t - fa.td()));
+            let point = AnchoredPoint::new(&bearing, l.rho, &ra, &fa.state.position, &cam0);
+            let calib =
+                (gdim > 0).then(|| AnchoredCalib::new(&bearing, &l.bearing_vel, l.rho, &ra, &cam0));
+            let mut hlg = GlobalVector::zeros();
             let mut hll = 0.0;
             let mut gl = 0.0;
             let mut touched = false;
@@ -996,7 +1219,8 @@ impl SlidingWindow {
                 };
                 let target = (j != a).then(|| (&sc.rot_t[j], &self.frames[j].state.position));
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
-                let lin = point.observe(&o.xy, target, cam, scale);
+                let xy = obs_at_stamp(o, td.map(|t| t - self.frames[j].td()));
+                let lin = point.observe(&xy, target, cam, scale);
                 if lin.depth <= 1e-3 || !lin.residual.iter().all(|x| x.is_finite()) {
                     continue;
                 }
@@ -1030,6 +1254,14 @@ impl SlidingWindow {
                     let mut gb = sc.g.fixed_rows_mut::<6>(ot);
                     gb += w * lin.d_target.transpose() * r;
                 }
+                if let Some(c) = &calib {
+                    let rc = &r_ck_c0[usize::from(o.cam == 1)];
+                    let (d_td, d_ext) = c.observe(&point, &o.vel, target, cam, &cam0, rc, scale);
+                    let jg = self.layout.pack(&d_td, &d_ext);
+                    let poses = target.map(|_| (a * FRAME_DOF, j * FRAME_DOF));
+                    let (h, g) = (&mut sc.h, &mut sc.g);
+                    accumulate_calib(h, g, (goff, gdim), &jg, w, &lin, poses, &mut hlg);
+                }
             }
             if !touched {
                 continue;
@@ -1047,6 +1279,9 @@ impl SlidingWindow {
                 start,
                 len: sc.hpl.len() - start,
             });
+            if gdim > 0 {
+                sc.hlg.push(hlg);
+            }
         }
         mirror_lower(&mut sc.h);
         cost
@@ -1079,6 +1314,9 @@ impl SlidingWindow {
                 }
             }
         }
+        if !sc.hlg.is_empty() {
+            schur_calib(sc, lambda, self.layout.dim());
+        }
         mirror_lower(&mut sc.hs);
     }
 
@@ -1089,6 +1327,9 @@ impl SlidingWindow {
             .extend(self.frames.iter().map(|f| (f.state, f.bias)));
         sc.backup_rho.clear();
         sc.backup_rho.extend(self.landmarks.iter().map(|l| l.rho));
+        if self.layout.dim() > 0 {
+            sc.backup_calib = Some(self.calib);
+        }
     }
 
     fn restore(&mut self) {
@@ -1098,6 +1339,9 @@ impl SlidingWindow {
         }
         for (l, r) in self.landmarks.iter_mut().zip(&self.scratch.backup_rho) {
             l.rho = *r;
+        }
+        if let Some(c) = self.scratch.backup_calib {
+            self.set_calib(c);
         }
     }
 
@@ -1122,17 +1366,27 @@ impl SlidingWindow {
             f.bias.gyro += Vector3::new(d[9], d[10], d[11]);
             f.bias.accel += Vector3::new(d[12], d[13], d[14]);
         }
-        for b in &sc.blocks {
+        let (gdim, goff) = (self.layout.dim(), self.frames.len() * FRAME_DOF);
+        for (bi, b) in sc.blocks.iter().enumerate() {
             let hll = b.hll * (1.0 + lambda) + 1e-9;
             let mut rhs = b.gl;
             for &(s, v) in &sc.hpl[b.start..b.start + b.len] {
                 let d = &sc.delta[s * FRAME_DOF..s * FRAME_DOF + 6];
                 rhs += v.iter().zip(d).map(|(a, b)| a * b).sum::<f64>();
             }
+            if let Some(c) = sc.hlg.get(bi) {
+                let d = &sc.delta[goff..goff + gdim];
+                rhs += c.iter().zip(d).map(|(a, b)| a * b).sum::<f64>();
+            }
             let l = &mut self.landmarks[b.landmark];
             let new = l.rho - rhs / hll;
             // Keep depths positive: a point pushed behind the camera is re-triangulated.
             l.rho = if new > 1e-4 { new } else { f64::NAN };
+        }
+        if gdim > 0 {
+            let mut c = self.calib;
+            c.retract(&self.layout, &self.scratch.delta[goff..goff + gdim]);
+            self.set_calib(c);
         }
         Some(norm.sqrt())
     }
@@ -1187,13 +1441,14 @@ impl SlidingWindow {
     fn newest_covariance(&mut self) {
         // `optimise` always ends with the system linearised at the current estimate.
         self.schur(0.0);
+        let gdim = self.layout.dim();
         let sc = &mut self.scratch;
         let dim = sc.hs.nrows();
         self.newest_cov = [f64::NAN; 9];
         if sc.chol.factor(&sc.hs, dim).is_err() {
             return;
         }
-        let base = dim - FRAME_DOF;
+        let base = dim - FRAME_DOF - gdim;
         for (i, c) in self.newest_cov.iter_mut().enumerate() {
             sc.delta.clear();
             sc.delta.resize(dim, 0.0);
@@ -1209,6 +1464,7 @@ impl SlidingWindow {
         let max = self.params.outlier_px / self.rig.focal_px;
         let frames = &self.frames;
         let rig = self.rig;
+        let td = self.td_shift();
         for l in &mut self.landmarks {
             if !l.rho.is_finite() {
                 continue;
@@ -1217,7 +1473,7 @@ impl SlidingWindow {
                 continue;
             };
             let fa = &frames[a];
-            let (bearing, rho) = (l.bearing, l.rho);
+            let (bearing, rho) = (bearing_at_stamp(l, td.map(|t| t - fa.td())), l.rho);
             l.obs.retain(|o| {
                 let Ok(j) = frames.binary_search_by_key(&o.frame, |f| f.seq) else {
                     return true;
@@ -1240,7 +1496,8 @@ impl SlidingWindow {
                     &rig.t_b_c0,
                     &t_b_ck,
                 );
-                p.z > 1e-3 && (p.xy() / p.z - o.xy).norm() <= max
+                let xy = obs_at_stamp(o, td.map(|t| t - fj.td()));
+                p.z > 1e-3 && (p.xy() / p.z - xy).norm() <= max
             });
             let depth = 1.0 / l.rho;
             if depth < self.params.min_depth_m * 0.5 || depth > self.params.max_depth_m * 2.0 {
@@ -1315,13 +1572,19 @@ impl SlidingWindow {
         // Landmarks anchored in the oldest frame go with it: eliminate them, then the frame.
         self.schur(0.0);
         let keep: Vec<usize> = (1..n).collect();
-        let (h, g) = schur_blocks(&self.scratch.hs, &self.scratch.gs, &[0], &keep);
+        let gdim = self.layout.dim();
+        let (h, g) = schur_blocks_tail(&self.scratch.hs, &self.scratch.gs, &[0], &keep, gdim);
         let x0 = self.frames[1..].iter().map(Frame::lin_point).collect();
         self.prior = Some(Prior {
             frames: self.frames[1..].iter().map(|f| f.seq).collect(),
             x0,
             h,
             g0: g,
+            // The calibration is kept, linearised here like the frames.
+            calib: (gdim > 0).then_some(CalibPoint {
+                layout: self.layout,
+                x0: self.calib,
+            }),
         });
         let old = self.frames[0].seq;
         self.reanchor(old);
@@ -1400,7 +1663,8 @@ impl SlidingWindow {
         let rho = match self.slot(gone) {
             Some(a) if l.rho.is_finite() => {
                 let t_w_ca = self.frames[a].state.pose() * self.rig.t_b_c0;
-                let p_w = t_w_ca * nalgebra::Point3::from(l.bearing / l.rho);
+                let bearing = bearing_at_stamp(l, self.td_shift().map(|t| t - self.frames[a].td()));
+                let p_w = t_w_ca * nalgebra::Point3::from(bearing / l.rho);
                 let t_w_c = self.frames[slot].state.pose() * self.rig.t_b_c0;
                 let p_c = t_w_c.inverse_transform_point(&p_w);
                 (p_c.z > self.params.min_depth_m).then(|| 1.0 / p_c.z)
@@ -1410,6 +1674,7 @@ impl SlidingWindow {
         let l = &mut self.landmarks[k];
         l.anchor = next.frame;
         l.bearing = Vector3::new(next.xy.x, next.xy.y, 1.0);
+        l.bearing_vel = next.vel;
         l.rho = rho.unwrap_or(f64::NAN);
         l.obs
             .retain(|o| o.frame != gone && !(o.frame == next.frame && o.cam == 0));
@@ -1458,6 +1723,105 @@ fn start_information(
         }
     }
     info
+}
+
+/// A landmark's anchor bearing at its frame's time: moved by `td - td_k` (`td` the current
+/// estimate, `td_k` the frame's shift) when the time offset is on.
+fn bearing_at_stamp(l: &Landmark, td: Option<f64>) -> Vector3<f64> {
+    match td {
+        Some(td) => {
+            let xy = shift_to_stamp(&l.bearing.xy(), &l.bearing_vel, td);
+            Vector3::new(xy.x, xy.y, 1.0)
+        }
+        None => l.bearing,
+    }
+}
+
+/// An observation at its frame's stamp (see [`bearing_at_stamp`]).
+fn obs_at_stamp(o: &Obs, td: Option<f64>) -> Vector2<f64> {
+    match td {
+        Some(td) => shift_to_stamp(&o.xy, &o.vel, td),
+        None => o.xy,
+    }
+}
+
+/// The marginalisation prior's calibration rows: its global block and its coupling to the
+/// frames (the lower triangle; `mirror_lower` completes it), and the gradient's global part.
+fn add_prior_calib(
+    prior: &Prior,
+    grad: &DVector<f64>,
+    frames: &[Frame],
+    h: &mut DMatrix<f64>,
+    g: &mut DVector<f64>,
+    goff: usize,
+) {
+    let (cd, pk) = (prior.calib_dim(), prior.frames.len() * FRAME_DOF);
+    let mut hb = h.view_mut((goff, goff), (cd, cd));
+    hb += prior.h.view((pk, pk), (cd, cd));
+    let mut gb = g.rows_mut(goff, cd);
+    gb += grad.rows(pk, cd);
+    for (bi, &fi) in prior.frames.iter().enumerate() {
+        let si = frames
+            .binary_search_by_key(&fi, |f| f.seq)
+            .expect("window frame");
+        let mut hb = h.view_mut((goff, si * FRAME_DOF), (cd, FRAME_DOF));
+        hb += prior.h.view((pk, bi * FRAME_DOF), (cd, FRAME_DOF));
+    }
+}
+
+/// One visual residual's calibration terms: the global block, its coupling to the anchor and
+/// observing frames' poses (`poses`: their offsets; `None` in the anchor frame), the gradient,
+/// and the landmark's coupling `hlg` (all Huber-weighted by `w`). `(goff, gdim)`: where the
+/// global block is and how large.
+#[allow(clippy::too_many_arguments)]
+fn accumulate_calib(
+    h: &mut DMatrix<f64>,
+    g: &mut DVector<f64>,
+    (goff, gdim): (usize, usize),
+    jg: &GlobalJacobian,
+    w: f64,
+    lin: &ReprojectionLinearisation,
+    poses: Option<(usize, usize)>,
+    hlg: &mut GlobalVector,
+) {
+    for i in 0..gdim {
+        let ci = jg.column(i) * w;
+        g[goff + i] += ci.dot(&lin.residual);
+        hlg[i] += ci.dot(&lin.d_rho);
+        for k in 0..gdim {
+            h[(goff + i, goff + k)] += ci.dot(&jg.column(k));
+        }
+        if let Some((oa, ot)) = poses {
+            let (ra, rt) = (ci.transpose() * lin.d_anchor, ci.transpose() * lin.d_target);
+            for c in 0..6 {
+                h[(goff + i, oa + c)] += ra[c];
+                h[(goff + i, ot + c)] += rt[c];
+            }
+        }
+    }
+}
+
+/// The landmarks' elimination from the calibration rows of `scratch.hs`, `scratch.gs` (damped as
+/// in `schur`): `H_gg -= hlg hlg^T / hll`, `H_gp -= hlg hpl^T / hll`, `g_g -= hlg gl / hll`.
+fn schur_calib(sc: &mut Scratch, lambda: f64, gdim: usize) {
+    let goff = sc.hs.nrows() - gdim;
+    for (b, c) in sc.blocks.iter().zip(&sc.hlg) {
+        let inv = 1.0 / (b.hll * (1.0 + lambda) + 1e-9);
+        let cs = c * inv;
+        for i in 0..gdim {
+            sc.gs[goff + i] -= cs[i] * b.gl;
+            for k in 0..gdim {
+                sc.hs[(goff + i, goff + k)] -= cs[i] * c[k];
+            }
+        }
+        for &(slot, v) in &sc.hpl[b.start..b.start + b.len] {
+            for i in 0..gdim {
+                for k in 0..6 {
+                    sc.hs[(goff + i, slot * FRAME_DOF + k)] -= cs[i] * v[k];
+                }
+            }
+        }
+    }
 }
 
 fn mirror_lower(m: &mut DMatrix<f64>) {

@@ -75,6 +75,14 @@ pub struct SimOptions {
     pub rate_imu_hz: f64,
     /// Folder with the CC0 photos used as textures (procedural textures otherwise).
     pub photos: Option<PathBuf>,
+    /// Camera-IMU time offset `td`, s: every camera (and depth) stamp is written as the true
+    /// capture time minus `td`, so an estimator needs `t_imu = t_cam + td` (the images are those
+    /// of `td = 0`; IMU, ground truth and the target's track stay on the true clock).
+    pub time_offset_s: f64,
+    /// Calibration error written into cam0/cam1's `T_BS` (the images are rendered with the true
+    /// mounting): see [`perturb_extrinsics`]. Rotation, deg, and translation, m.
+    pub extrinsic_error_deg: f64,
+    pub extrinsic_error_m: f64,
 }
 
 impl Default for SimOptions {
@@ -91,6 +99,9 @@ impl Default for SimOptions {
             rate_cam_hz: 20.0,
             rate_imu_hz: 200.0,
             photos: crate::shared::shared_path("data/images"),
+            time_offset_s: 0.0,
+            extrinsic_error_deg: 0.0,
+            extrinsic_error_m: 0.0,
         }
     }
 }
@@ -106,6 +117,34 @@ pub struct SimReport {
     pub path_length_m: f64,
     pub max_speed_mps: f64,
     pub elapsed_s: f64,
+}
+
+/// Axis of the simulator's extrinsic rotation error, in the camera frame (unit).
+pub const EXTRINSIC_ERROR_AXIS: [f64; 3] = [1.0 / 3.0, 2.0 / 3.0, -2.0 / 3.0];
+/// Direction of its translation error, in the body frame (unit).
+pub const EXTRINSIC_ERROR_DIRECTION: [f64; 3] = [2.0 / 3.0, -2.0 / 3.0, 1.0 / 3.0];
+
+/// The stereo pair as written with a calibration error: cam0's `T_BS` becomes
+/// `R Exp(deg * EXTRINSIC_ERROR_AXIS)`, `t + m * EXTRINSIC_ERROR_DIRECTION` (the estimator's
+/// extrinsic perturbation), and cam1 keeps its true mounting on cam0 (`T_c0_c1`), so the pair
+/// moves rigidly.
+pub fn perturb_extrinsics(
+    cams: &[CameraCalibration; 2],
+    deg: f64,
+    m: f64,
+) -> [CameraCalibration; 2] {
+    let axis = Vector3::from(EXTRINSIC_ERROR_AXIS);
+    let dir = Vector3::from(EXTRINSIC_ERROR_DIRECTION);
+    let t0 = cams[0].t_b_s;
+    let t0_err = Isometry3::from_parts(
+        (t0.translation.vector + dir * m).into(),
+        t0.rotation * crate::geometry::so3::exp(&(axis * deg.to_radians())),
+    );
+    let t_c0_c1 = t0.inverse() * cams[1].t_b_s;
+    let mut out = cams.clone();
+    out[0].t_b_s = t0_err;
+    out[1].t_b_s = t0_err * t_c0_c1;
+    out
 }
 
 /// First timestamp of simulated sequences (an epoch-like value, like EuRoC's).
@@ -387,6 +426,21 @@ pub fn simulate(
             "rates must satisfy 0 < camera rate <= IMU rate <= 10000 Hz".into(),
         ));
     }
+    if !(opts.time_offset_s.is_finite() && opts.time_offset_s.abs() <= 0.5) {
+        return Err(SimError::Invalid(
+            "--time-offset-ms must be between -500 and 500".into(),
+        ));
+    }
+    if !(opts.extrinsic_error_deg.is_finite()
+        && opts.extrinsic_error_m.is_finite()
+        && opts.extrinsic_error_deg.abs() <= 30.0
+        && opts.extrinsic_error_m.abs() <= 0.5)
+    {
+        return Err(SimError::Invalid(
+            "--extrinsic-error-deg must be within 30 deg and --extrinsic-error-m within 0.5 m"
+                .into(),
+        ));
+    }
     // Motion.
     let (motion, room, t0_ns, label): (Box<dyn Motion>, Room, TimestampNs, String) =
         match &opts.motion {
@@ -517,13 +571,24 @@ pub fn simulate(
         rate_hz: opts.rate_imu_hz,
         ..ImuCalibration::euroc_default()
     };
+    // What the calibration files say (the truth unless an error is asked for).
+    let written = if opts.extrinsic_error_deg != 0.0 || opts.extrinsic_error_m != 0.0 {
+        perturb_extrinsics(&cams, opts.extrinsic_error_deg, opts.extrinsic_error_m)
+    } else {
+        cams.clone()
+    };
+    let td_ns = (opts.time_offset_s * 1e9).round() as TimestampNs;
     let mut w = EurocWriter::create(
         out,
         &WriterSetup {
-            cameras: &cams,
+            cameras: &written,
             imu: Some(&imu_calib),
             groundtruth: true,
-            comment: &format!("rpeod simulator: {label}, seed {}", opts.seed),
+            comment: &format!(
+                "rpeod simulator: {label}, seed {}{}",
+                opts.seed,
+                calibration_note(opts)
+            ),
         },
     )?;
     let state_at =
@@ -616,7 +681,7 @@ pub fn simulate(
             depth_dir.join("sensor.yaml"),
             crate::dataset::sensor_yaml::camera_yaml(
                 "depth aligned with cam0, 16-bit millimetres",
-                &cams[0],
+                &written[0],
             ),
         )
         .map_err(|e| DatasetError::Io {
@@ -692,7 +757,9 @@ pub fn simulate(
                 opts.seed ^ ((j as u64) << 8) ^ c as u64,
                 want_depth,
             );
-            w.write_frame(c, t_ns, &img)?;
+            // Stamped `td` early: the camera's clock (t_imu = t_cam + td).
+            let stamp = t_ns - td_ns;
+            w.write_frame(c, stamp, &img)?;
             if let (Some(d), Some((path, f))) = (depth, &mut depth_csv) {
                 let mm = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
                     rig.camera.width,
@@ -702,12 +769,12 @@ pub fn simulate(
                         .collect(),
                 )
                 .expect("sized buffer");
-                let png = depth_dir.join("data").join(format!("{t_ns}.png"));
+                let png = depth_dir.join("data").join(format!("{stamp}.png"));
                 mm.save(&png).map_err(|e| DatasetError::Image {
                     path: png.clone(),
                     msg: e.to_string(),
                 })?;
-                writeln!(f, "{t_ns},{t_ns}.png").map_err(|e| DatasetError::Io {
+                writeln!(f, "{stamp},{stamp}.png").map_err(|e| DatasetError::Io {
                     path: path.clone(),
                     err: e,
                 })?;
@@ -729,6 +796,24 @@ pub fn simulate(
         max_speed_mps: vmax,
         elapsed_s: start.elapsed().as_secs_f64(),
     })
+}
+
+/// What the written calibration hides, for the sensor.yaml comments (empty when nothing).
+fn calibration_note(opts: &SimOptions) -> String {
+    let mut note = String::new();
+    if opts.time_offset_s != 0.0 {
+        note += &format!(
+            "; camera stamps = capture time - {} s (t_imu = t_cam + td)",
+            opts.time_offset_s
+        );
+    }
+    if opts.extrinsic_error_deg != 0.0 || opts.extrinsic_error_m != 0.0 {
+        note += &format!(
+            "; T_BS off by {} deg, {} m (sim::perturb_extrinsics)",
+            opts.extrinsic_error_deg, opts.extrinsic_error_m
+        );
+    }
+    note
 }
 
 /// Ground-truth biases at `t`, linearly interpolated (None when the recording has none).
