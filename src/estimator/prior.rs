@@ -201,6 +201,30 @@ mod tests {
         }
     }
 
+    #[test]
+    fn schur_keeps_the_calibration_tail() {
+        // Two frames and a 7-dof global tail: eliminating frame 0 keeps frame 1 and the tail,
+        // and their marginal covariance is the kept block of H^-1.
+        let n = 2 * FRAME_DOF + 7;
+        let m = DMatrix::<f64>::from_fn(n, n, |i, j| (((i * 13 + j * 29) % 19) as f64 - 9.0) * 0.1);
+        let h = &m * m.transpose() + DMatrix::identity(n, n);
+        let g = DVector::<f64>::from_fn(n, |i, _| (i as f64 * 0.37).sin());
+        let (hs, gs) = schur_blocks_tail(&h, &g, &[0], &[1], 7);
+        assert_eq!(hs.nrows(), FRAME_DOF + 7);
+        let cov = h.clone().try_inverse().unwrap();
+        let kept = cov.view((FRAME_DOF, FRAME_DOF), (FRAME_DOF + 7, FRAME_DOF + 7));
+        assert!((hs.clone().try_inverse().unwrap() - kept).abs().max() < 1e-9);
+        let x = -(cov * &g);
+        let xs = -(hs.try_inverse().unwrap() * gs);
+        for i in 0..FRAME_DOF + 7 {
+            assert!((x[FRAME_DOF + i] - xs[i]).abs() < 1e-9);
+        }
+        // Without a tail it is the plain block Schur complement.
+        let (a, b) = schur_blocks(&h, &g, &[0], &[1]);
+        let (c, d) = schur_blocks_tail(&h, &g, &[0], &[1], 0);
+        assert_eq!((a, b), (c, d));
+    }
+
     fn hs_inv_of(h: &DMatrix<f64>) -> DMatrix<f64> {
         h.clone().try_inverse().unwrap()
     }

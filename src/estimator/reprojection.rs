@@ -339,8 +339,9 @@ impl AnchoredCalib {
         }
     }
 
-    /// The `td` column and the extrinsic columns of [`AnchoredPoint::observe`]'s residual
-    /// (`obs_vel`: the observation's image velocity; `r_ck_c0`: camera `k` from cam0).
+    /// The `td` column and (with `extrinsics`, else zeros) the extrinsic columns of
+    /// [`AnchoredPoint::observe`]'s residual (`obs_vel`: the observation's image velocity;
+    /// `r_ck_c0`: the rotation from cam0 to camera `k`).
     #[allow(clippy::too_many_arguments)]
     pub fn observe(
         &self,
@@ -350,6 +351,7 @@ impl AnchoredCalib {
         cam: &CameraExtrinsics,
         cam0: &CameraExtrinsics,
         r_ck_c0: &nalgebra::Matrix3<f64>,
+        extrinsics: bool,
         scale: f64,
     ) -> (Vector2<f64>, Matrix2x6) {
         let (p_bj, dpbj_dtd) = match target {
@@ -363,7 +365,7 @@ impl AnchoredCalib {
         let dc = d_proj * cam.r_c_b;
         let d_td = dc * dpbj_dtd + obs_vel * scale;
         let mut d_ext = Matrix2x6::zeros();
-        if let Some((rjt, _)) = target {
+        if let Some((rjt, _)) = target.filter(|_| extrinsics) {
             let q = cam0.r_c_b * (p_bj - cam0.t_b_c);
             d_ext
                 .fixed_view_mut::<2, 3>(0, 0)
@@ -706,7 +708,9 @@ mod tests {
             let tgt = target.then_some((&rjt, &pj));
             let xy = shift_to_stamp(&obs, &obs_vel, td - frames_td.0);
             let fast = ap.observe(&xy, tgt, &cam, s);
-            let (d_td, d_ext) = ac.observe(&ap, &obs_vel, tgt, &cam, &e0, &r_ck_c0, s);
+            let (d_td, d_ext) = ac.observe(&ap, &obs_vel, tgt, &cam, &e0, &r_ck_c0, true, s);
+            let (td_only, zero) = ac.observe(&ap, &obs_vel, tgt, &cam, &e0, &r_ck_c0, false, s);
+            assert_eq!((td_only, zero), (d_td, Matrix2x6::zeros()));
             assert!((reference.base.residual - fast.residual).abs().max() < 1e-9);
             assert!((reference.base.d_target - fast.d_target).abs().max() < 1e-9);
             assert!((reference.d_td - d_td).abs().max() < 1e-9);

@@ -21,11 +21,14 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, UnitQuaternion, Vector2, Vector3, Vector6};
+use nalgebra::{
+    DMatrix, DVector, Isometry3, Matrix3, SMatrix, UnitQuaternion, Vector2, Vector3, Vector6,
+};
 
 use super::cholesky::DenseCholesky;
 use super::online_calib::{
-    CalibEstimate, CalibLayout, CalibPoint, CalibState, GlobalJacobian, GlobalVector, add_priors,
+    CalibEstimate, CalibLayout, CalibPoint, CalibState, GlobalJacobian, GlobalVector, MAX_GLOBAL,
+    add_priors,
 };
 use super::output::EstimatorOutput;
 use super::params::EstimatorParams;
@@ -240,6 +243,47 @@ struct Scratch {
     /// calibration), and the calibration before a step.
     hlg: Vec<GlobalVector>,
     backup_calib: Option<CalibState>,
+    /// The calibration rows while they are accumulated (contiguous, added to `h` / `hs` once):
+    /// per slot the coupling with its `[dtheta, dp]`, the global block and gradient.
+    calib_rows: CalibRows,
+}
+
+/// See [`Scratch::calib_rows`].
+#[derive(Default)]
+struct CalibRows {
+    per_slot: Vec<GlobalPose>,
+    hgg: SMatrix<f64, MAX_GLOBAL, MAX_GLOBAL>,
+    gg: GlobalVector,
+}
+
+/// A calibration-pose coupling block (rows: the global states; columns: `[dtheta, dp]`).
+type GlobalPose = SMatrix<f64, MAX_GLOBAL, 6>;
+
+impl CalibRows {
+    fn clear(&mut self, slots: usize) {
+        self.per_slot.clear();
+        self.per_slot.resize(slots, GlobalPose::zeros());
+        self.hgg = SMatrix::zeros();
+        self.gg = GlobalVector::zeros();
+    }
+
+    /// Adds the rows into the lower triangle of `h` and into `g` at `goff`.
+    fn add_to(&self, h: &mut DMatrix<f64>, g: &mut DVector<f64>, goff: usize, gdim: usize) {
+        // Only the lower triangle goes in (`mirror_lower` completes `h`).
+        for i in 0..gdim {
+            g[goff + i] += self.gg[i];
+            for k in 0..=i {
+                h[(goff + i, goff + k)] += self.hgg[(i, k)];
+            }
+        }
+        for (slot, b) in self.per_slot.iter().enumerate() {
+            for c in 0..6 {
+                for i in 0..gdim {
+                    h[(goff + i, slot * FRAME_DOF + c)] += b[(i, c)];
+                }
+            }
+        }
+    }
 }
 
 enum Selection {
@@ -1072,6 +1116,9 @@ impl SlidingWindow {
         sc.blocks.clear();
         sc.hpl.clear();
         sc.hlg.clear();
+        if gdim > 0 {
+            sc.calib_rows.clear(n);
+        }
         sc.per_slot.clear();
         sc.per_slot.resize(n, None);
         let mut cost = 0.0;
@@ -1256,11 +1303,13 @@ impl SlidingWindow {
                 }
                 if let Some(c) = &calib {
                     let rc = &r_ck_c0[usize::from(o.cam == 1)];
-                    let (d_td, d_ext) = c.observe(&point, &o.vel, target, cam, &cam0, rc, scale);
+                    let ext = self.layout.extrinsics;
+                    let (d_td, d_ext) =
+                        c.observe(&point, &o.vel, target, cam, &cam0, rc, ext, scale);
                     let jg = self.layout.pack(&d_td, &d_ext);
-                    let poses = target.map(|_| (a * FRAME_DOF, j * FRAME_DOF));
-                    let (h, g) = (&mut sc.h, &mut sc.g);
-                    accumulate_calib(h, g, (goff, gdim), &jg, w, &lin, poses, &mut hlg);
+                    let poses = target.map(|_| (a, j));
+                    let rows = &mut sc.calib_rows;
+                    accumulate_calib(rows, (&jg, gdim), w, &lin, poses, &mut hlg);
                 }
             }
             if !touched {
@@ -1282,6 +1331,9 @@ impl SlidingWindow {
             if gdim > 0 {
                 sc.hlg.push(hlg);
             }
+        }
+        if gdim > 0 {
+            sc.calib_rows.add_to(&mut sc.h, &mut sc.g, goff, gdim);
         }
         mirror_lower(&mut sc.h);
         cost
@@ -1769,35 +1821,46 @@ fn add_prior_calib(
     }
 }
 
-/// One visual residual's calibration terms: the global block, its coupling to the anchor and
-/// observing frames' poses (`poses`: their offsets; `None` in the anchor frame), the gradient,
-/// and the landmark's coupling `hlg` (all Huber-weighted by `w`). `(goff, gdim)`: where the
-/// global block is and how large.
-#[allow(clippy::too_many_arguments)]
+/// One visual residual's calibration terms, Huber-weighted by `w`, into `rows`: the global
+/// block, its coupling to the anchor and observing frames' poses (`poses`: their slots; `None`
+/// in the anchor frame), the gradient; and the landmark's coupling `hlg`. `jg` holds `gdim`
+/// columns (1, 6 or 7: fixed-size code for each).
 fn accumulate_calib(
-    h: &mut DMatrix<f64>,
-    g: &mut DVector<f64>,
-    (goff, gdim): (usize, usize),
+    rows: &mut CalibRows,
+    (jg, gdim): (&GlobalJacobian, usize),
+    w: f64,
+    lin: &ReprojectionLinearisation,
+    poses: Option<(usize, usize)>,
+    hlg: &mut GlobalVector,
+) {
+    match gdim {
+        1 => accumulate_fixed::<1>(rows, jg, w, lin, poses, hlg),
+        6 => accumulate_fixed::<6>(rows, jg, w, lin, poses, hlg),
+        _ => accumulate_fixed::<MAX_GLOBAL>(rows, jg, w, lin, poses, hlg),
+    }
+}
+
+fn accumulate_fixed<const G: usize>(
+    rows: &mut CalibRows,
     jg: &GlobalJacobian,
     w: f64,
     lin: &ReprojectionLinearisation,
     poses: Option<(usize, usize)>,
     hlg: &mut GlobalVector,
 ) {
-    for i in 0..gdim {
-        let ci = jg.column(i) * w;
-        g[goff + i] += ci.dot(&lin.residual);
-        hlg[i] += ci.dot(&lin.d_rho);
-        for k in 0..gdim {
-            h[(goff + i, goff + k)] += ci.dot(&jg.column(k));
-        }
-        if let Some((oa, ot)) = poses {
-            let (ra, rt) = (ci.transpose() * lin.d_anchor, ci.transpose() * lin.d_target);
-            for c in 0..6 {
-                h[(goff + i, oa + c)] += ra[c];
-                h[(goff + i, ot + c)] += rt[c];
-            }
-        }
+    let j = jg.fixed_columns::<G>(0);
+    let wjt = j.transpose() * w;
+    let mut hgg = rows.hgg.fixed_view_mut::<G, G>(0, 0);
+    hgg += wjt * j;
+    let mut gg = rows.gg.fixed_rows_mut::<G>(0);
+    gg += wjt * lin.residual;
+    let mut hl = hlg.fixed_rows_mut::<G>(0);
+    hl += wjt * lin.d_rho;
+    if let Some((a, t)) = poses {
+        let mut ra = rows.per_slot[a].fixed_rows_mut::<G>(0);
+        ra += wjt * lin.d_anchor;
+        let mut rt = rows.per_slot[t].fixed_rows_mut::<G>(0);
+        rt += wjt * lin.d_target;
     }
 }
 
@@ -1805,21 +1868,27 @@ fn accumulate_calib(
 /// in `schur`): `H_gg -= hlg hlg^T / hll`, `H_gp -= hlg hpl^T / hll`, `g_g -= hlg gl / hll`.
 fn schur_calib(sc: &mut Scratch, lambda: f64, gdim: usize) {
     let goff = sc.hs.nrows() - gdim;
+    sc.calib_rows.clear(goff / FRAME_DOF);
+    match gdim {
+        1 => schur_calib_fixed::<1>(sc, lambda),
+        6 => schur_calib_fixed::<6>(sc, lambda),
+        _ => schur_calib_fixed::<MAX_GLOBAL>(sc, lambda),
+    }
+    sc.calib_rows.add_to(&mut sc.hs, &mut sc.gs, goff, gdim);
+}
+
+fn schur_calib_fixed<const G: usize>(sc: &mut Scratch, lambda: f64) {
+    let rows = &mut sc.calib_rows;
     for (b, c) in sc.blocks.iter().zip(&sc.hlg) {
-        let inv = 1.0 / (b.hll * (1.0 + lambda) + 1e-9);
-        let cs = c * inv;
-        for i in 0..gdim {
-            sc.gs[goff + i] -= cs[i] * b.gl;
-            for k in 0..gdim {
-                sc.hs[(goff + i, goff + k)] -= cs[i] * c[k];
-            }
-        }
+        let c = c.fixed_rows::<G>(0);
+        let cs = c * (-1.0 / (b.hll * (1.0 + lambda) + 1e-9));
+        let mut hgg = rows.hgg.fixed_view_mut::<G, G>(0, 0);
+        hgg += cs * c.transpose();
+        let mut gg = rows.gg.fixed_rows_mut::<G>(0);
+        gg += cs * b.gl;
         for &(slot, v) in &sc.hpl[b.start..b.start + b.len] {
-            for i in 0..gdim {
-                for k in 0..6 {
-                    sc.hs[(goff + i, slot * FRAME_DOF + k)] -= cs[i] * v[k];
-                }
-            }
+            let mut r = rows.per_slot[slot].fixed_rows_mut::<G>(0);
+            r += cs * v.transpose();
         }
     }
 }
