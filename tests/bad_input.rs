@@ -197,6 +197,24 @@ fn bad_config() {
         seq.to_str().unwrap(),
     ]);
     assert_clean_failure(&o, &["bad.toml", "eval.max_diff_s"]);
+    // The online calibration's keys are validated too.
+    for (toml, key) in [
+        ("time_offset_s = 2.0", "estimator.time_offset_s"),
+        ("extrinsic_prior_deg = 0.0", "estimator.extrinsic_prior_deg"),
+        (
+            "time_offset_prior_s = -1.0",
+            "estimator.time_offset_prior_s",
+        ),
+    ] {
+        std::fs::write(&cfg, format!("[estimator]\n{toml}\n")).unwrap();
+        let o = rpeod(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "info",
+            seq.to_str().unwrap(),
+        ]);
+        assert_clean_failure(&o, &["bad.toml", key]);
+    }
     let o = rpeod(&[
         "--config",
         d.path().join("none.toml").to_str().unwrap(),

@@ -1,0 +1,150 @@
+//! Online calibration end to end (`[estimator] estimate_time_offset`, `estimate_extrinsics`):
+//! short simulated flights written with a known camera-IMU time offset or a known error in the
+//! cameras' `T_BS`, estimated against the simulator's truth.
+
+mod common;
+
+use nalgebra::Isometry3;
+use rpeod::dataset::{EurocSequence, ReadOptions};
+use rpeod::estimator::EstimatorParams;
+use rpeod::eval::{AlignMode, EvalOptions, evaluate};
+use rpeod::frontend::TrackerParams;
+use rpeod::sim::scenarios::Scenario;
+use rpeod::sim::{MotionSource, SimOptions, euroc_stereo, simulate};
+use rpeod::vio::{RunOptions, RunResult, run_sequence};
+
+/// vicon-fast: it turns and accelerates enough to observe both within seconds.
+fn flight(dir: &std::path::Path, photos: std::path::PathBuf, opts: SimOptions) {
+    simulate(
+        dir,
+        &SimOptions {
+            motion: MotionSource::Scenario(Scenario::ViconFast),
+            seconds: 10.0,
+            photos: Some(photos),
+            ..opts
+        },
+        &|_, _| {},
+    )
+    .unwrap();
+}
+
+fn run(seq: &EurocSequence, estimator: EstimatorParams) -> (RunResult, f64) {
+    let opts = RunOptions {
+        tracker: TrackerParams::default(),
+        estimator,
+        max_frames: None,
+    };
+    let r = run_sequence(seq, &opts, |_, _| {}).unwrap();
+    let eval = EvalOptions {
+        align: AlignMode::Se3,
+        ..EvalOptions::default()
+    };
+    let ate = evaluate(&seq.groundtruth_trajectory(), &r.trajectory, &eval)
+        .unwrap()
+        .report
+        .ate_rmse_m;
+    assert_eq!(r.resets, 0);
+    (r, ate)
+}
+
+/// Rotation angle (deg) and translation (m) between two extrinsics.
+fn extrinsic_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
+    (
+        a.rotation.angle_to(&b.rotation).to_degrees(),
+        (a.translation.vector - b.translation.vector).norm(),
+    )
+}
+
+#[test]
+fn time_offset_of_10_ms_is_recovered() {
+    let Some(photos) = common::shared("data/images") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let td = 0.010;
+    flight(
+        dir.path(),
+        photos,
+        SimOptions {
+            time_offset_s: td,
+            ..SimOptions::default()
+        },
+    );
+    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
+    // Sign convention: the camera is stamped td early (t_imu = t_cam + td).
+    let first_cam = seq.stereo_pairs[0].t_ns;
+    let first_imu = seq.imu.as_ref().unwrap().samples[0].t_ns;
+    assert_eq!(first_imu - first_cam, 10_000_000);
+
+    let (off, ate_off) = run(&seq, EstimatorParams::default());
+    assert_eq!(off.calibration.time_offset_s, None);
+    let (on, ate_on) = run(
+        &seq,
+        EstimatorParams {
+            estimate_time_offset: true,
+            ..EstimatorParams::default()
+        },
+    );
+    let est = on.calibration.time_offset_s.unwrap();
+    eprintln!(
+        "10 s vicon-fast, td 10 ms: estimated {:.3} ms; ATE {:.4} m estimated, {:.4} m not",
+        est * 1e3,
+        ate_on,
+        ate_off
+    );
+    assert!((est - td).abs() < 1e-3, "td estimated {est} s, true {td} s");
+    assert!(ate_on < 0.5 * ate_off, "ATE {ate_on} m on, {ate_off} m off");
+}
+
+#[test]
+fn extrinsic_error_of_1_deg_1_cm_is_reduced() {
+    let Some(photos) = common::shared("data/images") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    flight(
+        dir.path(),
+        photos,
+        SimOptions {
+            extrinsic_error_deg: 1.0,
+            extrinsic_error_m: 0.01,
+            ..SimOptions::default()
+        },
+    );
+    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
+    let truth = euroc_stereo().map(|c| c.t_b_s);
+    let written = [
+        seq.cam0.as_ref().unwrap().calib.t_b_s,
+        seq.cam1.as_ref().unwrap().calib.t_b_s,
+    ];
+    let (deg0, m0) = extrinsic_error(&written[0], &truth[0]);
+    assert!((deg0 - 1.0).abs() < 1e-6 && (m0 - 0.01).abs() < 1e-9);
+    // cam1 is written rigidly attached to cam0 (the estimator's model).
+    let rigid = extrinsic_error(
+        &(written[0].inverse() * written[1]),
+        &(truth[0].inverse() * truth[1]),
+    );
+    assert!(rigid.0 < 1e-6 && rigid.1 < 1e-9);
+
+    let (off, ate_off) = run(&seq, EstimatorParams::default());
+    assert_eq!(off.calibration.t_b_c0, None);
+    let (on, ate_on) = run(
+        &seq,
+        EstimatorParams {
+            estimate_extrinsics: true,
+            ..EstimatorParams::default()
+        },
+    );
+    let refined = on.calibration.t_b_c0.unwrap();
+    let (deg, m) = extrinsic_error(&refined, &truth[0]);
+    eprintln!(
+        "10 s vicon-fast, T_BS off by 1 deg / 10 mm: refined to {deg:.4} deg / {:.2} mm from the \
+         truth (moved {:.3} deg / {:.2} mm); ATE {ate_on:.4} m refined, {ate_off:.4} m not",
+        m * 1e3,
+        on.calibration.extrinsic_correction_deg.unwrap(),
+        on.calibration.extrinsic_correction_m.unwrap() * 1e3
+    );
+    assert!(deg < 0.25 * deg0, "rotation error {deg} deg (was {deg0})");
+    assert!(m < 0.5 * m0, "translation error {m} m (was {m0})");
+    assert!(ate_on < ate_off, "ATE {ate_on} m on, {ate_off} m off");
+}
