@@ -5,6 +5,12 @@
 //! `rpeod euroc` on the same folder separates front-end errors from estimator errors.
 //! Run: `cargo run --release --example oracle_vio -- DIR NOISE_PX [WINDOW]` (writes
 //! `oracle.tum` in the working directory; evaluate it with `rpeod eval --gt DIR --est oracle.tum`).
+//!
+//! Online calibration (`estimator::online_calib`): `ORACLE_TIME_OFFSET_S=0.01` projects each
+//! observation at the pose `td` after its stamp (a camera stamped `td` early) and
+//! `ORACLE_ESTIMATE=td|ext|both` turns the estimation on; with either, the features' velocities
+//! are the backward differences of the oracle's own positions (as the front end computes them
+//! from its tracks), and the final calibration estimate is printed.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -48,6 +54,16 @@ fn main() -> anyhow::Result<()> {
     if let Some(w) = args.get(3) {
         params.window_size = w.parse()?;
     }
+    let td_ns = match std::env::var("ORACLE_TIME_OFFSET_S") {
+        Ok(v) => (v.parse::<f64>()? * 1e9).round() as i64,
+        Err(_) => 0,
+    };
+    let estimate = std::env::var("ORACLE_ESTIMATE").unwrap_or_default();
+    params.estimate_time_offset = matches!(estimate.as_str(), "td" | "both");
+    params.estimate_extrinsics = matches!(estimate.as_str(), "ext" | "both");
+    let calibrating = td_ns != 0 || !estimate.is_empty();
+    // cam0 positions of the previous frame, for the velocities.
+    let mut previous: (i64, HashMap<u64, (f64, f64)>) = (0, HashMap::new());
     let mut tracker = Tracker::new(TrackerParams::default(), &cals[0], Some(&cals[1]));
     let mut core = VioCore::new(
         params,
@@ -96,7 +112,10 @@ fn main() -> anyhow::Result<()> {
                     });
                     let Some(p_w) = p_w else { continue };
                     let c = o.cam as usize;
-                    let p = (t_w_b * cals[c].t_b_s).inverse() * Point3::from(p_w);
+                    let Some(t_w_b_seen) = pose(f.t_ns + td_ns) else {
+                        continue;
+                    };
+                    let p = (t_w_b_seen * cals[c].t_b_s).inverse() * Point3::from(p_w);
                     let Some(uv) = cams[c].project(&p.coords) else {
                         continue;
                     };
@@ -110,13 +129,28 @@ fn main() -> anyhow::Result<()> {
                     };
                     let mut q = *o;
                     (q.u, q.v, q.x, q.y) = (uv.x as f32, uv.y as f32, n.x, n.y);
+                    if calibrating {
+                        let dt = (f.t_ns - previous.0) as f64 * 1e-9;
+                        (q.vx, q.vy) = match previous.1.get(&o.id) {
+                            Some(&(px, py)) if o.cam == 0 => ((n.x - px) / dt, (n.y - py) / dt),
+                            _ => (0.0, 0.0),
+                        };
+                    }
                     oracle.obs.push(q);
+                }
+                previous.0 = f.t_ns;
+                previous.1.clear();
+                for q in oracle.obs.iter().filter(|q| q.cam == 0) {
+                    previous.1.insert(q.id, (q.x, q.y));
                 }
                 if let Some(o) = core.push_frame(&oracle)? {
                     traj.push(o.t_ns, o.state.pose());
                 }
             }
         }
+    }
+    if calibrating {
+        println!("calibration: {:?}", core.estimator().calibration());
     }
     rpeod::dataset::trajectory::write_tum(std::path::Path::new("oracle.tum"), &traj)?;
     println!(

@@ -4,6 +4,10 @@
 //! Frames can arrive before the IMU sample that closes their interval (the player delivers
 //! events in time order, and the sample at or after a frame's time may come next): the frame's
 //! features wait in `pending` until the IMU covers it, so the estimator never extrapolates.
+//! With a camera-IMU time offset `td > 0` a frame needs IMU up to `stamp + td`, which may come
+//! after the next frame: up to [`MAX_PENDING`] frames wait, in order.
+
+use std::collections::VecDeque;
 
 use std::path::Path;
 use std::time::Instant;
@@ -45,8 +49,8 @@ pub struct FrameTimes {
 /// front of it; the service's estimator thread drives it directly (`service::VioOdometry`).
 pub struct VioCore {
     estimator: SlidingWindow,
-    pending: Option<FrameFeatures>,
-    pending_spare: FrameFeatures,
+    pending: VecDeque<FrameFeatures>,
+    pending_spare: Vec<FrameFeatures>,
     propagator: Option<ImuPropagator>,
     gravity: nalgebra::Vector3<f64>,
     last: Option<EstimatorOutput>,
@@ -56,8 +60,8 @@ impl VioCore {
     pub fn new(params: EstimatorParams, rig: Rig, imu: PreintegrationParams) -> Self {
         VioCore {
             estimator: SlidingWindow::new(params, rig, imu),
-            pending: None,
-            pending_spare: FrameFeatures::default(),
+            pending: VecDeque::with_capacity(MAX_PENDING),
+            pending_spare: Vec::new(),
             propagator: None,
             gravity: imu.gravity,
             last: None,
@@ -82,12 +86,12 @@ impl VioCore {
         let mut frame = None;
         if self
             .pending
-            .as_ref()
+            .front()
             .is_some_and(|f| self.estimator.imu_covers(f.t_ns))
         {
-            let f = self.pending.take().expect("checked");
+            let f = self.pending.pop_front().expect("checked");
             frame = self.optimise(&f);
-            self.pending_spare = f;
+            self.pending_spare.push(f);
         }
         let propagated = match (&mut self.propagator, self.last) {
             (Some(p), Some(last)) => p.push(s).ok().flatten().map(|p| EstimatorOutput {
@@ -109,24 +113,28 @@ impl VioCore {
         &mut self,
         ff: &FrameFeatures,
     ) -> Result<Option<EstimatorOutput>, EstimatorError> {
-        if self.estimator.imu_covers(ff.t_ns) {
+        if self.pending.is_empty() && self.estimator.imu_covers(ff.t_ns) {
             return self.optimise(ff).transpose();
         }
-        if self.pending.is_some() {
-            tracing::debug!("vio: a frame waiting for IMU was replaced by a newer one");
+        if self.pending.len() >= MAX_PENDING {
+            tracing::debug!("vio: the oldest frame waiting for IMU was dropped");
+            let old = self.pending.pop_front().expect("full");
+            self.pending_spare.push(old);
         }
-        let mut f = self
-            .pending
-            .take()
-            .unwrap_or(std::mem::take(&mut self.pending_spare));
+        let mut f = self.pending_spare.pop().unwrap_or_default();
         f.clone_from(ff);
-        self.pending = Some(f);
+        self.pending.push_back(f);
         Ok(None)
     }
 
     /// Whether a frame is waiting for IMU.
     pub fn has_pending(&self) -> bool {
-        self.pending.is_some()
+        !self.pending.is_empty()
+    }
+
+    /// How many frames wait for IMU.
+    pub fn pending_len(&self) -> usize {
+        self.pending.len()
     }
 
     fn optimise(&mut self, f: &FrameFeatures) -> Option<Result<EstimatorOutput, EstimatorError>> {
@@ -147,6 +155,10 @@ impl VioCore {
         Some(Ok(o))
     }
 }
+
+/// Frames that may wait for the IMU sample that closes them (a time offset of up to three frame
+/// intervals); past that the oldest is dropped.
+pub const MAX_PENDING: usize = 4;
 
 /// The IMU noise model of a sequence: its `imu0/sensor.yaml` (read on its own when the folder
 /// has no `imu0/data.csv`, as a camera-only folder for the MAVLink IMU), else EuRoC's
@@ -181,8 +193,8 @@ pub struct Vio {
     tracker: Tracker,
     core: VioCore,
     features: FrameFeatures,
-    /// Time and front-end time of the frame waiting in the core.
-    pending: (TimestampNs, f64),
+    /// Time and front-end time of the frames waiting in the core, in the same order.
+    pending: VecDeque<(TimestampNs, f64)>,
     last_times: FrameTimes,
 }
 
@@ -201,7 +213,7 @@ impl Vio {
             tracker: Tracker::new(tp, cam0, cam1),
             core: VioCore::new(estimator_params, Rig::from_calibration(cam0, cam1), imu),
             features: FrameFeatures::default(),
-            pending: (0, 0.0),
+            pending: VecDeque::with_capacity(MAX_PENDING),
             last_times: FrameTimes::default(),
         }
     }
@@ -230,10 +242,12 @@ impl Vio {
         &mut self,
         s: &ImuSample,
     ) -> Result<(Option<EstimatorOutput>, Option<EstimatorOutput>), VioError> {
-        let had_pending = self.core.has_pending();
+        let before = self.core.pending_len();
         let (frame, propagated) = self.core.push_imu(s)?;
-        if had_pending && !self.core.has_pending() {
-            self.record_times(self.pending.0, self.pending.1);
+        if self.core.pending_len() < before
+            && let Some((t_ns, frontend_ms)) = self.pending.pop_front()
+        {
+            self.record_times(t_ns, frontend_ms);
         }
         Ok((frame, propagated))
     }
@@ -250,11 +264,17 @@ impl Vio {
         self.tracker
             .process(t_ns, left, right, &mut self.features)?;
         let frontend_ms = start.elapsed().as_secs_f64() * 1e3;
+        let before = self.core.pending_len();
         let out = self.core.push_frame(&self.features)?;
-        if self.core.has_pending() {
-            self.pending = (t_ns, frontend_ms);
-        } else {
-            self.record_times(t_ns, frontend_ms);
+        match self.core.pending_len() {
+            0 => self.record_times(t_ns, frontend_ms),
+            after => {
+                if after == before {
+                    // The core dropped its oldest waiting frame.
+                    self.pending.pop_front();
+                }
+                self.pending.push_back((t_ns, frontend_ms));
+            }
         }
         Ok(out)
     }

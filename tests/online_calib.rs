@@ -15,10 +15,19 @@ use rpeod::vio::{RunOptions, RunResult, run_sequence};
 
 /// vicon-fast: it turns and accelerates enough to observe both within seconds.
 fn flight(dir: &std::path::Path, photos: std::path::PathBuf, opts: SimOptions) {
+    flight_of(Scenario::ViconFast, dir, photos, opts)
+}
+
+fn flight_of(
+    scenario: Scenario,
+    dir: &std::path::Path,
+    photos: std::path::PathBuf,
+    opts: SimOptions,
+) {
     simulate(
         dir,
         &SimOptions {
-            motion: MotionSource::Scenario(Scenario::ViconFast),
+            motion: MotionSource::Scenario(scenario),
             seconds: 10.0,
             photos: Some(photos),
             ..opts
@@ -39,11 +48,9 @@ fn run(seq: &EurocSequence, estimator: EstimatorParams) -> (RunResult, f64) {
         align: AlignMode::Se3,
         ..EvalOptions::default()
     };
+    // Too few estimates to evaluate count as infinitely wrong.
     let ate = evaluate(&seq.groundtruth_trajectory(), &r.trajectory, &eval)
-        .unwrap()
-        .report
-        .ate_rmse_m;
-    assert_eq!(r.resets, 0);
+        .map_or(f64::INFINITY, |e| e.report.ate_rmse_m);
     (r, ate)
 }
 
@@ -85,6 +92,7 @@ fn time_offset_of_10_ms_is_recovered() {
             ..EstimatorParams::default()
         },
     );
+    assert_eq!((off.resets, on.resets), (0, 0));
     let est = on.calibration.time_offset_s.unwrap();
     eprintln!(
         "10 s vicon-fast, td 10 ms: estimated {:.3} ms; ATE {:.4} m estimated, {:.4} m not",
@@ -94,6 +102,75 @@ fn time_offset_of_10_ms_is_recovered() {
     );
     assert!((est - td).abs() < 1e-3, "td estimated {est} s, true {td} s");
     assert!(ate_on < 0.5 * ate_off, "ATE {ate_on} m on, {ate_off} m off");
+
+    // The offset configured, not estimated: frames move to the IMU clock by it.
+    let (fixed, ate_fixed) = run(
+        &seq,
+        EstimatorParams {
+            time_offset_s: td,
+            ..EstimatorParams::default()
+        },
+    );
+    eprintln!("... with time_offset_s = 0.010 fixed: ATE {ate_fixed:.4} m");
+    assert_eq!(fixed.resets, 0);
+    assert!(ate_fixed < 0.5 * ate_off, "ATE {ate_fixed} m fixed");
+    // An offset beyond the frame interval (wrong: the window may reset): frames wait for their
+    // IMU, in order, rather than being replaced by the next.
+    let (far, _) = run(
+        &seq,
+        EstimatorParams {
+            time_offset_s: 0.08,
+            ..EstimatorParams::default()
+        },
+    );
+    eprintln!(
+        "... with time_offset_s = 0.080 fixed: {} frames estimated, {} resets",
+        far.trajectory.len(),
+        far.resets
+    );
+    assert!(
+        far.trajectory.len() + 40 >= on.trajectory.len(),
+        "{} of {} frames estimated with an 80 ms offset",
+        far.trajectory.len(),
+        on.trajectory.len()
+    );
+}
+
+#[test]
+fn time_offset_survives_a_gentle_start() {
+    // vicon-easy starts moving slowly: where the image barely moves the offset is held (it ran
+    // to 54 ms there before), and recovered once the tracks are fast enough.
+    let Some(photos) = common::shared("data/images") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    flight_of(
+        Scenario::ViconEasy,
+        dir.path(),
+        photos,
+        SimOptions {
+            time_offset_s: 0.010,
+            ..SimOptions::default()
+        },
+    );
+    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
+    let (on, ate_on) = run(
+        &seq,
+        EstimatorParams {
+            estimate_time_offset: true,
+            ..EstimatorParams::default()
+        },
+    );
+    assert_eq!(on.resets, 0);
+    let est = on.calibration.time_offset_s.unwrap();
+    eprintln!(
+        "10 s vicon-easy, td 10 ms: estimated {:.3} ms over {} of {} frames; ATE {ate_on:.4} m",
+        est * 1e3,
+        on.trajectory.len(),
+        seq.stereo_pairs.len()
+    );
+    assert!(on.trajectory.len() + 15 >= seq.stereo_pairs.len());
+    assert!((est - 0.010).abs() < 1.5e-3, "td estimated {est} s");
 }
 
 #[test]
@@ -135,6 +212,7 @@ fn extrinsic_error_of_1_deg_1_cm_is_reduced() {
             ..EstimatorParams::default()
         },
     );
+    assert_eq!((off.resets, on.resets), (0, 0));
     let refined = on.calibration.t_b_c0.unwrap();
     let (deg, m) = extrinsic_error(&refined, &truth[0]);
     eprintln!(

@@ -2,17 +2,32 @@
 //! `T_b_c0`, both off by default (`[estimator] estimate_time_offset`, `estimate_extrinsics`).
 //!
 //! Conventions:
-//! - `t_imu = t_cam + td`: an image stamped `t` was taken at IMU time `t + td`. Frame states stay
-//!   at their stamps (the IMU is integrated to the stamp, never re-integrated when `td` moves);
-//!   instead every observation is moved to its stamp along its image velocity on the normalised
-//!   plane, `xy(td) = xy - td * v` (VINS-Fusion's `pts - (td - td_i) v` with `td_i = 0`: no
-//!   frame time is ever shifted). The anchor's bearing moves the same way.
-//! - Velocities: the front end's per-feature velocity (backward difference to the previous frame,
-//!   already on the normalised plane, 1/s). A feature's first sighting has none (0): a landmark
-//!   anchored there takes the velocity of its next cam0 observation (the forward difference).
-//!   cam1 observations take the velocity of the same feature in cam0 (the front end tracks cam1
-//!   by stereo only): exact for a rotation of parallel cameras, the difference being the rate of
-//!   the stereo disparity.
+//! - `t_imu = t_cam + td`: an image stamped `t` was taken at IMU time `t + td`. As in
+//!   VINS-Fusion, a frame enters the window at IMU time `stamp + td_k`, `td_k` the estimate when
+//!   it arrived (the IMU is integrated to that time and never re-integrated), and each of its
+//!   observations is moved along its image velocity on the normalised plane by what `td` has moved
+//!   since: `xy(td) = xy - (td - td_k) v` (the anchor's bearing likewise). Once `td` settles the
+//!   shifts vanish, and with them the velocities' errors: a time shift is mostly absorbed by the
+//!   poses, `td` being seen only through second-order effects (angular acceleration, jerk), so
+//!   with the whole offset carried by `v` (frames at their stamps) velocity errors of `a dt`
+//!   biased it: 6.1 ms for a true 10 ms with exact projections and central differences (1.2 ms
+//!   with backward differences), 10.02 ms with this scheme (noise-free exact projections:
+//!   `examples/oracle_vio.rs` with `ORACLE_TIME_OFFSET_S`). Outputs carry the frames' IMU-clock
+//!   times.
+//! - Velocities: from the front end's per-feature velocity (backward difference to the previous
+//!   frame, on the normalised plane, 1/s), chosen so that an observation's velocity never contains
+//!   its own position noise (which biases `td`: see `Landmark::observe_velocity` in
+//!   `sliding_window`): the central difference once the next frame is in, the previous
+//!   sighting's for the newest, two frames on for a first sighting. cam1 observations take the
+//!   velocity of the same feature in cam0 (the front end tracks cam1 by stereo only): exact for a
+//!   rotation of parallel cameras, the difference being the rate of the stereo disparity.
+//! - `td` is held (its step pinned to zero) while the newest frame's median track speed is under
+//!   40 px/s: below that `td v` is under the tracks' own errors, and where the simulated flights
+//!   start moving it wandered to 54 ms.
+//! - What remains: with white noise on exact projections the estimate stays short of the truth,
+//!   towards where it started (oracle, 10 ms: 8.8 ms at 0.5 and at 1 px of noise; 0.005 ms for a
+//!   true 0), the early, less certain linearisations staying in the marginalisation prior. The
+//!   front end's tracks on the simulator's images did better (10.0-10.5 ms, `BENCHMARKS.md`).
 //! - Extrinsics: `R_b_c0 <- R_b_c0 Exp(dtheta)` (right, in the camera frame, as every rotation in
 //!   the estimator), `t_b_c0 <- t_b_c0 + dt` (body frame). cam1 is rigidly attached to cam0
 //!   through the calibrated `T_c0_c1` (`T_b_c1 = T_b_c0 T_c0_c1`): the stereo baseline is known
@@ -85,6 +100,7 @@ impl CalibLayout {
 pub struct CalibState {
     /// `t_imu = t_cam + td`, s.
     pub td: f64,
+    /// cam0's mounting in the body (IMU) frame.
     pub t_b_c0: Isometry3<f64>,
 }
 
@@ -130,11 +146,15 @@ pub struct CalibPoint {
     pub x0: CalibState,
 }
 
+/// Weight that pins the `td` step to zero while `td` is held (s^-2).
+const HOLD_WEIGHT: f64 = 1e12;
+
 /// Adds the calibration priors (`(td - td_c) / s_td`, `Log(R_c^T R) / s_r`, `(t - t_c) / s_t`
 /// around the configured `x_cfg`) to the global block of `(h, g)` at `offset`; returns their cost
-/// (squared whitened norm). The rotation's Jacobian is `Jr^-1(Log(R_c^T R)) / s_r`.
+/// (squared whitened norm). The rotation's Jacobian is `Jr^-1(Log(R_c^T R)) / s_r`. With
+/// `hold_td` the `td` step is also pinned to zero (a stiff term at the current value, no cost).
 pub fn add_priors(
-    layout: &CalibLayout,
+    (layout, hold_td): (&CalibLayout, bool),
     x: &CalibState,
     x_cfg: &CalibState,
     p: &EstimatorParams,
@@ -147,7 +167,7 @@ pub fn add_priors(
         let w = 1.0 / (p.time_offset_prior_s * p.time_offset_prior_s);
         let r = x.td - x_cfg.td;
         cost += w * r * r;
-        h[(offset, offset)] += w;
+        h[(offset, offset)] += w + if hold_td { HOLD_WEIGHT } else { 0.0 };
         g[offset] += w * r;
     }
     if layout.extrinsics {
@@ -246,11 +266,11 @@ mod tests {
         let cost = |x: &CalibState| {
             let mut h = DMatrix::zeros(n, n);
             let mut g = DVector::zeros(n);
-            add_priors(&layout, x, &x_cfg, &p, &mut h, &mut g, 0)
+            add_priors((&layout, false), x, &x_cfg, &p, &mut h, &mut g, 0)
         };
         let mut h = DMatrix::zeros(n, n);
         let mut g = DVector::zeros(n);
-        add_priors(&layout, &x, &x_cfg, &p, &mut h, &mut g, 0);
+        add_priors((&layout, false), &x, &x_cfg, &p, &mut h, &mut g, 0);
         for i in 0..n {
             let eps = 1e-7;
             let mut d = vec![0.0; n];

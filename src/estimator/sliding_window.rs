@@ -174,20 +174,27 @@ impl Landmark {
     /// Velocities for the time offset, from the front end's backward differences `u_k =
     /// (x_k - x_{k-1}) / dt`, chosen never to contain the observation's own position noise (a
     /// velocity that does makes `x - td v` a blend towards the previous position, and the
-    /// least-squares `td` drifts positive to average the noise: 13 ms at 0.5 px, measured):
-    /// a sighting gets the central `(u_k + u_{k+1}) / 2 = (x_{k+1} - x_{k-1}) / 2 dt` once the
-    /// next one comes, the newest the previous one's `u_{k-1}`, and a first sighting (no `u_k`)
-    /// `u_{k+2}` (meanwhile `u_{k+1}`). `u` is the new cam0 sighting's at `seq`; returns the
-    /// newest one's velocity.
+    /// least-squares `td` drifts positive to average the noise: 13 ms at 0.5 px, measured with
+    /// frames at their stamps): a sighting gets the central `(u_k + u_{k+1}) / 2 =
+    /// (x_{k+1} - x_{k-1}) / 2 dt` once the next one comes, and a first sighting (no `u_k`)
+    /// `u_{k+2}` two frames on (0 until then: it stays at its frame's time and does not inform
+    /// `td`). The newest takes the previous sighting's `u_{k-1}` (1.5 frames old; with none, 0):
+    /// on the simulated flights it beat 0 (8.6 ms instead of 10.2 for a true 10 ms on vicon-fast,
+    /// 4.0 instead of 10.1 on hall-hard), its own `u_k` (+0.3 ms of noise bias) and the linear
+    /// extrapolation `2.5 u_{k-1} - 1.5 u_{k-2}`. `u` is the new cam0 sighting's at `seq`; returns
+    /// the newest one's velocity.
     fn observe_velocity(&mut self, seq: u64, u: Vector2<f64>, valid: bool) -> Vector2<f64> {
+        // The newest sighting: the previous one's velocity.
         let newest = if self.last_valid {
-            self.set_velocity_at(self.last_seq, (self.last_u + u) * 0.5);
             self.last_u
         } else {
-            self.set_velocity_at(self.last_seq, u);
-            self.first_fix = Some(self.last_seq);
-            u
+            Vector2::zeros()
         };
+        if self.last_valid {
+            self.set_velocity_at(self.last_seq, (self.last_u + u) * 0.5);
+        } else {
+            self.first_fix = Some(self.last_seq);
+        }
         if let Some(f) = self.first_fix
             && f != self.last_seq
         {
@@ -330,6 +337,8 @@ pub struct SlidingWindow {
     t_c0_c1: Option<Isometry3<f64>>,
     /// The shift of the frame being processed (see [`Frame::td_ns`]).
     shift_ns: i64,
+    /// The time offset is held for this frame (the image moves too slowly to tell it).
+    td_hold: bool,
 }
 
 /// What [`SlidingWindow::initialise`] did.
@@ -343,6 +352,11 @@ enum Init {
     Window,
 }
 
+/// Median cam0 track speed below which the time offset is held (not updated), px/s: `td` shows
+/// only as `td * v`, 0.05-0.2 px at 5-20 px/s for 10 ms, under the tracks' own errors; where the
+/// simulated flights start moving it ran from 0 to 54 ms at those speeds (vicon-easy) before
+/// coming back to 10 ms above 40 px/s.
+const TD_MIN_FLOW_PX_S: f64 = 40.0;
 /// Median track speed above which a monocular start is not at rest whatever the IMU says, px/s:
 /// at rest it is the tracking noise (a few px/s at 20 Hz), 1 m/s at 5 m is about 90 px/s.
 const STILL_FLOW_PX_S: f64 = 20.0;
@@ -396,6 +410,7 @@ impl SlidingWindow {
             calib_cfg,
             t_c0_c1: rig.t_b_c1.map(|t1| rig.t_b_c0.inverse() * t1),
             shift_ns: 0,
+            td_hold: false,
         }
     }
 
@@ -537,6 +552,9 @@ impl SlidingWindow {
         }
         self.first_frame_ns.get_or_insert(ff.t_ns);
         self.observed_in_newest = ff.obs.iter().filter(|o| o.cam == 0).count();
+        if self.layout.time_offset {
+            self.td_hold = median_flow_px_s(ff, self.rig.focal_px) < TD_MIN_FLOW_PX_S;
+        }
         if self.reset_requested {
             self.reset_requested = false;
             self.reset(ResetReason::Requested);
@@ -579,10 +597,11 @@ impl SlidingWindow {
         if self.layout.dim() > 0 {
             let (deg, m) = self.calib.extrinsic_change(&self.calib_cfg);
             tracing::debug!(
-                "estimator: calibration at {} ns: td {:.3} ms, extrinsics moved {deg:.3} deg, \
+                "estimator: calibration at {} ns: td {:.3} ms{}, extrinsics moved {deg:.3} deg, \
                  {:.2} mm",
                 ff.t_ns,
                 self.calib.td * 1e3,
+                if self.td_hold { " (held)" } else { "" },
                 m * 1e3
             );
         }
@@ -1159,7 +1178,7 @@ impl SlidingWindow {
         }
         if gdim > 0 && matches!(sel, Selection::All) {
             cost += add_priors(
-                &self.layout,
+                (&self.layout, self.td_hold),
                 &self.calib,
                 &self.calib_cfg,
                 &self.params,
@@ -1775,6 +1794,21 @@ fn start_information(
         }
     }
     info
+}
+
+/// Median image speed of a frame's tracked cam0 features, px/s (0 without any).
+fn median_flow_px_s(ff: &FrameFeatures, focal_px: f64) -> f64 {
+    let mut v: Vec<f64> = ff
+        .obs
+        .iter()
+        .filter(|o| o.cam == 0 && o.track_len > 1)
+        .map(|o| o.vx.hypot(o.vy) * focal_px)
+        .collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mid = v.len() / 2;
+    *v.select_nth_unstable_by(mid, f64::total_cmp).1
 }
 
 /// A landmark's anchor bearing at its frame's time: moved by `td - td_k` (`td` the current
