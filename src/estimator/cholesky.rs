@@ -73,15 +73,18 @@ impl DenseCholesky {
         .map_err(|_| NotPositiveDefinite)
     }
 
-    /// The diagonal of the trailing `k x k` block of `A^-1` for the last factored `A = L L^T`:
-    /// `L^-1` is lower triangular, so that block is `(L22 L22^T)^-1` with `L22` the trailing
-    /// block of `L`, and no full solve is needed.
-    pub fn trailing_inverse_diagonal<const K: usize>(&self) -> [f64; K] {
+    /// The diagonal of the trailing `k x k` block of `A^-1` for the last factored `A = L L^T`
+    /// (`k <= K`; entries past `k` are 1): `L^-1` is lower triangular, so that block is
+    /// `(L22 L22^T)^-1` with `L22` the trailing block of `L`, and no full solve is needed.
+    pub fn trailing_inverse_diagonal<const K: usize>(&self, k: usize) -> [f64; K] {
         let n = self.dim;
-        debug_assert!(K <= n);
-        let o = n - K;
-        let l22 = nalgebra::SMatrix::<f64, K, K>::from_fn(|i, j| {
-            if i >= j { self.l[(o + i, o + j)] } else { 0.0 }
+        debug_assert!(k <= K && k <= n);
+        let o = n - k;
+        // L22 padded with the identity to K x K: the padding inverts to itself.
+        let l22 = nalgebra::SMatrix::<f64, K, K>::from_fn(|i, j| match (i < k, j < k) {
+            (true, true) if i >= j => self.l[(o + i, o + j)],
+            (false, false) if i == j => 1.0,
+            _ => 0.0,
         });
         let mut x = nalgebra::SMatrix::<f64, K, K>::identity();
         let mut out = [f64::NAN; K];
@@ -127,7 +130,8 @@ mod tests {
         let a = &b * b.transpose() + DMatrix::identity(n, n);
         let mut c = DenseCholesky::default();
         c.factor(&a, n).unwrap();
-        let d: [f64; 4] = c.trailing_inverse_diagonal();
+        let d6: [f64; 6] = c.trailing_inverse_diagonal(4);
+        let d = &d6[..4];
         let inv = a.clone().try_inverse().unwrap();
         for (i, v) in d.iter().enumerate() {
             let want = inv[(n - 4 + i, n - 4 + i)];

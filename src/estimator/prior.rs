@@ -9,9 +9,14 @@
 //! update is taken as the identity: exact at `x0` for every block, and for the rotation block off
 //! by `Jr^-1(dtheta) - I = O(|dtheta|)`, a fraction of a percent for the few milliradians a
 //! frame moves while it stays in the window (VINS-Fusion makes the same approximation).
+//!
+//! With online calibration (`estimator::online_calib`) the prior also holds the global block
+//! `[td, dtheta_bc, dt_bc]` after the frames, with its own linearisation point: kept through
+//! every marginalisation, never marginalised itself.
 
 use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 
+use super::online_calib::CalibPoint;
 use crate::geometry::so3;
 use crate::imu::{ImuBias, NavState};
 
@@ -51,6 +56,8 @@ pub struct Prior {
     pub g0: DVector<f64>,
     /// Buffers for marginalising a frame out of the prior.
     pub scratch: SchurScratch,
+    /// The global calibration block after the frames' blocks, when the prior holds one.
+    pub calib: Option<CalibPoint>,
 }
 
 impl Prior {
@@ -64,11 +71,26 @@ impl Prior {
             h,
             g0: DVector::zeros(FRAME_DOF),
             scratch: SchurScratch::default(),
+            calib: None,
         }
     }
 
     pub fn dim(&self) -> usize {
-        self.frames.len() * FRAME_DOF
+        self.frames.len() * FRAME_DOF + self.calib_dim()
+    }
+
+    /// Size of the global calibration block (0 without one).
+    pub fn calib_dim(&self) -> usize {
+        self.calib.map_or(0, |c| c.layout.dim())
+    }
+
+    /// Fills the calibration block of `out` (sized by [`Prior::difference`]) with
+    /// `x [-] x0` at the current calibration.
+    pub fn calib_difference(&self, x: &super::online_calib::CalibState, out: &mut DVector<f64>) {
+        if let Some(c) = &self.calib {
+            let k = self.frames.len() * FRAME_DOF;
+            x.difference(&c.x0, &c.layout, &mut out.as_mut_slice()[k..]);
+        }
     }
 
     pub fn block_of(&self, frame: u64) -> Option<usize> {
@@ -239,6 +261,28 @@ mod tests {
         let ptr = s.out_h.as_ptr();
         schur_block_into(&h, &g, 0, &mut s);
         assert_eq!(ptr, s.out_h.as_ptr());
+    }
+
+    #[test]
+    fn schur_keeps_the_calibration_tail() {
+        // Two frames and a 7-dof global tail: eliminating frame 0 keeps frame 1 and the tail,
+        // and their marginal covariance is the kept block of H^-1.
+        let n = 2 * FRAME_DOF + 7;
+        let m = DMatrix::<f64>::from_fn(n, n, |i, j| (((i * 13 + j * 29) % 19) as f64 - 9.0) * 0.1);
+        let h = &m * m.transpose() + DMatrix::identity(n, n);
+        let g = DVector::<f64>::from_fn(n, |i, _| (i as f64 * 0.37).sin());
+        let mut s = SchurScratch::default();
+        schur_block_into(&h, &g, 0, &mut s);
+        let (hs, gs) = (s.out_h.clone(), s.out_g.clone());
+        assert_eq!(hs.nrows(), FRAME_DOF + 7);
+        let cov = h.clone().try_inverse().unwrap();
+        let kept = cov.view((FRAME_DOF, FRAME_DOF), (FRAME_DOF + 7, FRAME_DOF + 7));
+        assert!((hs.clone().try_inverse().unwrap() - kept).abs().max() < 1e-9);
+        let x = -(cov * &g);
+        let xs = -(hs.try_inverse().unwrap() * gs);
+        for i in 0..FRAME_DOF + 7 {
+            assert!((x[FRAME_DOF + i] - xs[i]).abs() < 1e-9);
+        }
     }
 
     fn hs_inv_of(h: &DMatrix<f64>) -> DMatrix<f64> {

@@ -14,19 +14,30 @@
 //! tracked are re-anchored in their next observing frame); otherwise the second-newest frame's
 //! visual terms are dropped and its IMU factor merged into the next (re-integrated from the
 //! raw samples), and the frame is eliminated from the prior if the prior holds it.
+//!
+//! Optionally (off by default) the camera-IMU time offset and cam0's extrinsics are estimated
+//! too: global states after the frames' blocks (`online_calib`), kept by the prior.
 
 use std::collections::HashMap;
 use std::time::Instant;
 
 use nalgebra::{
-    DMatrix, DVector, Isometry3, Matrix3, Matrix6, UnitQuaternion, Vector2, Vector3, Vector6,
+    DMatrix, DVector, Isometry3, Matrix3, Matrix6, SMatrix, UnitQuaternion, Vector2, Vector3,
+    Vector6,
 };
 
 use super::cholesky::DenseCholesky;
+use super::online_calib::{
+    CalibEstimate, CalibLayout, CalibPoint, CalibState, GlobalJacobian, GlobalVector, MAX_GLOBAL,
+    add_priors,
+};
 use super::output::EstimatorOutput;
 use super::params::EstimatorParams;
 use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_block_into};
-use super::reprojection::{AnchoredPoint, CameraExtrinsics, Matrix2x6, huber_cost, huber_weight};
+use super::reprojection::{
+    AnchoredCalib, AnchoredPoint, CameraExtrinsics, Matrix2x6, ReprojectionLinearisation,
+    huber_cost, huber_weight, shift_to_stamp,
+};
 use super::static_init::{StillnessParams, static_init};
 use super::vi_align::{AlignFrame, AlignParams, Alignment, align};
 use crate::frontend::FrameFeatures;
@@ -108,9 +119,17 @@ struct Frame {
     preint: Option<Preintegration>,
     /// Inverse of `preint`'s covariance, cached.
     info: Matrix15,
+    /// The time offset this frame's time was shifted by (`t_ns` = stamp + this, on the IMU's
+    /// clock), ns: its observations are moved by `td - td_ns` (`online_calib`).
+    td_ns: i64,
 }
 
 impl Frame {
+    /// [`Frame::td_ns`] in seconds.
+    fn td(&self) -> f64 {
+        self.td_ns as f64 * 1e-9
+    }
+
     fn lin_point(&self) -> LinPoint {
         LinPoint {
             state: self.state,
@@ -124,6 +143,8 @@ struct Obs {
     frame: u64,
     cam: u8,
     xy: Vector2<f64>,
+    /// Image velocity of `xy`, 1/s (the online time offset's; see `online_calib`).
+    vel: Vector2<f64>,
 }
 
 #[derive(Debug, Clone)]
@@ -135,11 +156,67 @@ struct Landmark {
     rho: f64,
     /// Observations other than the anchor's own cam0 one.
     obs: Vec<Obs>,
+    /// Image velocity of the anchor's bearing, 1/s (see [`Landmark::observe_velocity`]).
+    bearing_vel: Vector2<f64>,
+    /// The last cam0 sighting: its frame, the front end's velocity there (backward difference)
+    /// and whether it had one (not the feature's first sighting).
+    last_seq: u64,
+    last_u: Vector2<f64>,
+    last_valid: bool,
+    /// A first sighting still waiting for the velocity two frames later.
+    first_fix: Option<u64>,
 }
 
 impl Landmark {
     fn ready(&self) -> bool {
         self.rho.is_finite() && !self.obs.is_empty()
+    }
+
+    /// Velocities for the time offset, from the front end's backward differences `u_k =
+    /// (x_k - x_{k-1}) / dt`, chosen never to contain the observation's own position noise (a
+    /// velocity that does makes `x - td v` a blend towards the previous position, and the
+    /// least-squares `td` drifts positive to average the noise: 13 ms at 0.5 px, measured with
+    /// frames at their stamps): a sighting gets the central `(u_k + u_{k+1}) / 2 =
+    /// (x_{k+1} - x_{k-1}) / 2 dt` once the next one comes, and a first sighting (no `u_k`)
+    /// `u_{k+2}` two frames on (0 until then: it stays at its frame's time and does not inform
+    /// `td`). The newest takes the previous sighting's `u_{k-1}` (1.5 frames old; with none, 0):
+    /// on the simulated flights it beat 0 (8.6 ms instead of 10.2 for a true 10 ms on vicon-fast,
+    /// 4.0 instead of 10.1 on hall-hard), its own `u_k` (+0.3 ms of noise bias) and the linear
+    /// extrapolation `2.5 u_{k-1} - 1.5 u_{k-2}`. `u` is the new cam0 sighting's at `seq`; returns
+    /// the newest one's velocity.
+    fn observe_velocity(&mut self, seq: u64, u: Vector2<f64>, valid: bool) -> Vector2<f64> {
+        // The newest sighting: the previous one's velocity.
+        let newest = if self.last_valid {
+            self.last_u
+        } else {
+            Vector2::zeros()
+        };
+        if self.last_valid {
+            self.set_velocity_at(self.last_seq, (self.last_u + u) * 0.5);
+        } else {
+            self.first_fix = Some(self.last_seq);
+        }
+        if let Some(f) = self.first_fix
+            && f != self.last_seq
+        {
+            self.set_velocity_at(f, u);
+            self.first_fix = None;
+        }
+        (self.last_seq, self.last_u, self.last_valid) = (seq, u, valid);
+        newest
+    }
+
+    /// Sets the velocity of the sighting in frame `frame` (the anchor bearing or observations,
+    /// cam1's twin included: it moves as cam0).
+    fn set_velocity_at(&mut self, frame: u64, v: Vector2<f64>) {
+        if self.anchor == frame {
+            self.bearing_vel = v;
+        }
+        for o in self.obs.iter_mut().rev().take_while(|o| o.frame >= frame) {
+            if o.frame == frame {
+                o.vel = v;
+            }
+        }
     }
 }
 
@@ -178,6 +255,51 @@ struct Scratch {
     backup_frames: Vec<(NavState, ImuBias)>,
     backup_rho: Vec<f64>,
     merged: Vec<ImuSample>,
+    /// Landmark-to-calibration couplings, one per entry of `blocks` (empty without online
+    /// calibration), and the calibration before a step.
+    hlg: Vec<GlobalVector>,
+    backup_calib: Option<CalibState>,
+    /// The calibration rows while they are accumulated (contiguous, added to `h` / `hs` once):
+    /// per slot the coupling with its `[dtheta, dp]`, the global block and gradient.
+    calib_rows: CalibRows,
+}
+
+/// See [`Scratch::calib_rows`].
+#[derive(Default)]
+struct CalibRows {
+    per_slot: Vec<GlobalPose>,
+    hgg: SMatrix<f64, MAX_GLOBAL, MAX_GLOBAL>,
+    gg: GlobalVector,
+}
+
+/// A calibration-pose coupling block (rows: the global states; columns: `[dtheta, dp]`).
+type GlobalPose = SMatrix<f64, MAX_GLOBAL, 6>;
+
+impl CalibRows {
+    fn clear(&mut self, slots: usize) {
+        self.per_slot.clear();
+        self.per_slot.resize(slots, GlobalPose::zeros());
+        self.hgg = SMatrix::zeros();
+        self.gg = GlobalVector::zeros();
+    }
+
+    /// Adds the rows into the lower triangle of `h` and into `g` at `goff`.
+    fn add_to(&self, h: &mut DMatrix<f64>, g: &mut DVector<f64>, goff: usize, gdim: usize) {
+        // Only the lower triangle goes in (`mirror_lower` completes `h`).
+        for i in 0..gdim {
+            g[goff + i] += self.gg[i];
+            for k in 0..=i {
+                h[(goff + i, goff + k)] += self.hgg[(i, k)];
+            }
+        }
+        for (slot, b) in self.per_slot.iter().enumerate() {
+            for c in 0..6 {
+                for i in 0..gdim {
+                    h[(goff + i, slot * FRAME_DOF + c)] += b[(i, c)];
+                }
+            }
+        }
+    }
 }
 
 enum Selection {
@@ -220,6 +342,16 @@ pub struct SlidingWindow {
     /// does not allocate for them.
     spare_samples: Vec<Vec<ImuSample>>,
     spare_obs: Vec<Vec<Obs>>,
+    /// Online calibration: which global states, their estimate (`rig` follows its extrinsics),
+    /// the configured values (prior centre, reset value) and cam1's calibrated mounting on cam0.
+    layout: CalibLayout,
+    calib: CalibState,
+    calib_cfg: CalibState,
+    t_c0_c1: Option<Isometry3<f64>>,
+    /// The shift of the frame being processed (see [`Frame::td_ns`]).
+    shift_ns: i64,
+    /// The time offset is held for this frame (the image moves too slowly to tell it).
+    td_hold: bool,
 }
 
 /// What [`SlidingWindow::initialise`] did.
@@ -233,6 +365,11 @@ enum Init {
     Window,
 }
 
+/// Median cam0 track speed below which the time offset is held (not updated), px/s: `td` shows
+/// only as `td * v`, 0.05-0.2 px at 5-20 px/s for 10 ms, under the tracks' own errors; where the
+/// simulated flights start moving it ran from 0 to 54 ms at those speeds (vicon-easy) before
+/// coming back to 10 ms above 40 px/s.
+const TD_MIN_FLOW_PX_S: f64 = 40.0;
 /// Median track speed above which a monocular start is not at rest whatever the IMU says, px/s:
 /// at rest it is the tracking noise (a few px/s at 20 Hz), 1 m/s at 5 m is about 90 px/s.
 const STILL_FLOW_PX_S: f64 = 20.0;
@@ -254,6 +391,10 @@ impl SlidingWindow {
         if params.mono {
             rig.t_b_c1 = None;
         }
+        let calib_cfg = CalibState {
+            td: params.time_offset_s,
+            t_b_c0: rig.t_b_c0,
+        };
         SlidingWindow {
             params,
             rig,
@@ -279,6 +420,51 @@ impl SlidingWindow {
             align_since_ns: None,
             spare_samples: Vec::new(),
             spare_obs: Vec::new(),
+            layout: CalibLayout::from_params(&params),
+            calib: calib_cfg,
+            calib_cfg,
+            t_c0_c1: rig.t_b_c1.map(|t1| rig.t_b_c0.inverse() * t1),
+            shift_ns: 0,
+            td_hold: false,
+        }
+    }
+
+    /// The IMU-clock time of a frame stamped `stamp` (`stamp + td`; kept after the last frame
+    /// if `td` moved back further than the frames are apart), or `None` when the time offset
+    /// is off.
+    fn frame_time(&self, stamp: TimestampNs) -> Option<TimestampNs> {
+        let td = self.td_shift()?;
+        let t = stamp + (td * 1e9).round() as TimestampNs;
+        Some(match self.frames.last() {
+            Some(last) if stamp > last.t_ns - last.td_ns && t <= last.t_ns => last.t_ns + 1,
+            _ => t,
+        })
+    }
+
+    /// The online calibration's current estimate (`None` for what is not estimated).
+    pub fn calibration(&self) -> CalibEstimate {
+        let (deg, m) = self.calib.extrinsic_change(&self.calib_cfg);
+        let ext = self.layout.extrinsics;
+        CalibEstimate {
+            time_offset_s: self.layout.time_offset.then_some(self.calib.td),
+            t_b_c0: ext.then_some(self.calib.t_b_c0),
+            extrinsic_correction_deg: ext.then_some(deg),
+            extrinsic_correction_m: ext.then_some(m),
+        }
+    }
+
+    /// The time offset observations are moved by, when they are (estimated, or configured
+    /// non-zero): `None` keeps the measured positions untouched.
+    fn td_shift(&self) -> Option<f64> {
+        (self.layout.time_offset || self.calib.td != 0.0).then_some(self.calib.td)
+    }
+
+    /// Sets the calibration and the rig's extrinsics that follow it.
+    fn set_calib(&mut self, c: CalibState) {
+        self.calib = c;
+        if self.layout.extrinsics {
+            self.rig.t_b_c0 = c.t_b_c0;
+            self.rig.t_b_c1 = self.t_c0_c1.map(|t| c.t_b_c0 * t);
         }
     }
 
@@ -341,8 +527,14 @@ impl SlidingWindow {
         self.imu.push(*s);
     }
 
-    /// Whether the IMU buffer reaches `t_ns` (a frame can only be processed once it does).
+    /// Whether the IMU buffer reaches the frame stamped `t_ns` (a frame can only be processed
+    /// once it does; with a time offset, its time on the IMU clock, `t_ns + td`).
     pub fn imu_covers(&self, t_ns: TimestampNs) -> bool {
+        self.imu_reaches(self.frame_time(t_ns).unwrap_or(t_ns))
+    }
+
+    /// Whether the IMU buffer reaches `t_ns` (IMU clock).
+    fn imu_reaches(&self, t_ns: TimestampNs) -> bool {
         self.imu.last().is_some_and(|s| s.t_ns >= t_ns)
     }
 
@@ -352,6 +544,19 @@ impl SlidingWindow {
         &mut self,
         ff: &FrameFeatures,
     ) -> Result<Option<EstimatorOutput>, EstimatorError> {
+        // With a time offset the frame lives at its IMU-clock time from here on.
+        let shifted;
+        let ff = match self.frame_time(ff.t_ns) {
+            Some(t) => {
+                self.shift_ns = t - ff.t_ns;
+                shifted = FrameFeatures {
+                    t_ns: t,
+                    ..ff.clone()
+                };
+                &shifted
+            }
+            None => ff,
+        };
         if let Some(last) = self.frames.last()
             && ff.t_ns <= last.t_ns
         {
@@ -362,6 +567,9 @@ impl SlidingWindow {
         }
         self.first_frame_ns.get_or_insert(ff.t_ns);
         self.observed_in_newest = ff.obs.iter().filter(|o| o.cam == 0).count();
+        if self.layout.time_offset {
+            self.td_hold = median_flow_px_s(ff, self.rig.focal_px) < TD_MIN_FLOW_PX_S;
+        }
         if self.reset_requested {
             self.reset_requested = false;
             self.reset(ResetReason::Requested);
@@ -394,6 +602,7 @@ impl SlidingWindow {
             bias: prev.bias,
             info: information(&pre),
             preint: Some(pre),
+            td_ns: self.shift_ns,
         };
         self.next_seq += 1;
         self.frames.push(frame);
@@ -407,6 +616,17 @@ impl SlidingWindow {
             self.newest_covariance();
         }
         self.timing.solve_ms = start.elapsed().as_secs_f64() * 1e3;
+        if self.layout.dim() > 0 {
+            let (deg, m) = self.calib.extrinsic_change(&self.calib_cfg);
+            tracing::debug!(
+                "estimator: calibration at {} ns: td {:.3} ms{}, extrinsics moved {deg:.3} deg, \
+                 {:.2} mm",
+                ff.t_ns,
+                self.calib.td * 1e3,
+                if self.td_hold { " (held)" } else { "" },
+                m * 1e3
+            );
+        }
 
         if let Some(reason) = self.failure() {
             tracing::warn!("estimator: reset ({reason:?}) at {} ns", ff.t_ns);
@@ -492,6 +712,10 @@ impl SlidingWindow {
         self.newest_cov = [f64::NAN; 9];
         self.align_buffer.clear();
         self.align_since_ns = None;
+        if self.layout.dim() > 0 {
+            // The estimate may be what failed: start again from the configuration.
+            self.set_calib(self.calib_cfg);
+        }
     }
 
     /// Gravity (and, at rest, the gyro bias) from the IMU before the first frame; for a
@@ -509,7 +733,7 @@ impl SlidingWindow {
         let Some(first) = self.imu.first() else {
             return Init::Waiting;
         };
-        if first.t_ns > t0 || !self.imu_covers(ff.t_ns) {
+        if first.t_ns > t0 || !self.imu_reaches(ff.t_ns) {
             return Init::Waiting;
         }
         let samples: Vec<ImuSample> = self
@@ -613,6 +837,7 @@ impl SlidingWindow {
             bias,
             preint: None,
             info: Matrix15::zeros(),
+            td_ns: self.shift_ns,
         };
         self.prior = Some(Prior::on_frame(seq, frame.lin_point(), info));
         self.frames.push(frame);
@@ -758,6 +983,7 @@ impl SlidingWindow {
                 bias,
                 info: preint.as_ref().map_or(Matrix15::zeros(), information),
                 preint,
+                td_ns: self.shift_ns,
             });
             self.add_observations(ff);
         }
@@ -802,14 +1028,25 @@ impl SlidingWindow {
 
     fn add_observations(&mut self, ff: &FrameFeatures) {
         let seq = self.frames.last().expect("frame added").seq;
+        let velocities = self.layout.time_offset;
         for o in ff.obs.iter().filter(|o| o.cam == 0) {
             let xy = Vector2::new(o.x, o.y);
+            let u = Vector2::new(o.vx, o.vy);
             match self.index.get(&o.id) {
-                Some(&k) => self.landmarks[k].obs.push(Obs {
-                    frame: seq,
-                    cam: 0,
-                    xy,
-                }),
+                Some(&k) => {
+                    let l = &mut self.landmarks[k];
+                    let vel = if velocities {
+                        l.observe_velocity(seq, u, o.track_len > 1)
+                    } else {
+                        u
+                    };
+                    l.obs.push(Obs {
+                        frame: seq,
+                        cam: 0,
+                        xy,
+                        vel,
+                    })
+                }
                 None => {
                     self.index.insert(o.id, self.landmarks.len());
                     // Room for a cam0 and a cam1 observation in every frame of the window.
@@ -823,6 +1060,11 @@ impl SlidingWindow {
                         bearing: Vector3::new(o.x, o.y, 1.0),
                         rho: f64::NAN,
                         obs,
+                        bearing_vel: u,
+                        last_seq: seq,
+                        last_u: u,
+                        last_valid: o.track_len > 1,
+                        first_fix: None,
                     });
                 }
             }
@@ -832,10 +1074,22 @@ impl SlidingWindow {
         }
         for o in ff.obs.iter().filter(|o| o.cam == 1) {
             if let Some(&k) = self.index.get(&o.id) {
-                self.landmarks[k].obs.push(Obs {
+                let l = &mut self.landmarks[k];
+                // cam1 is tracked by stereo only: it moves as its cam0 twin (`online_calib`).
+                let vel = if l.anchor == seq {
+                    l.bearing_vel
+                } else {
+                    l.obs
+                        .iter()
+                        .rev()
+                        .find(|ob| ob.frame == seq && ob.cam == 0)
+                        .map_or(Vector2::zeros(), |ob| ob.vel)
+                };
+                l.obs.push(Obs {
                     frame: seq,
                     cam: 1,
                     xy: Vector2::new(o.x, o.y),
+                    vel,
                 });
             }
         }
@@ -857,6 +1111,7 @@ impl SlidingWindow {
     /// baseline among the window's observations (the current pose estimates give the scale).
     fn triangulate_new(&mut self) {
         let min_cos = self.params.min_triangulation_deg.to_radians().cos();
+        let td = self.td_shift();
         for k in 0..self.landmarks.len() {
             let l = &self.landmarks[k];
             if l.rho.is_finite() || l.obs.is_empty() {
@@ -865,13 +1120,14 @@ impl SlidingWindow {
             let Some(a) = self.slot(l.anchor) else {
                 continue;
             };
-            let (ca, da) = self.ray(a, 0, &l.bearing.xy());
+            let dtd = |s: usize| td.map(|t| t - self.frames[s].td());
+            let (ca, da) = self.ray(a, 0, &bearing_at_stamp(l, dtd(a)).xy());
             let mut best: Option<(f64, f64)> = None; // (cos, depth)
             for o in &l.obs {
                 let Some(s) = self.slot(o.frame) else {
                     continue;
                 };
-                let (cb, db) = self.ray(s, o.cam, &o.xy);
+                let (cb, db) = self.ray(s, o.cam, &obs_at_stamp(o, dtd(s)));
                 let cos = da.normalize().dot(&db.normalize());
                 let stereo_pair = o.frame == l.anchor;
                 if !stereo_pair && cos > min_cos {
@@ -896,7 +1152,9 @@ impl SlidingWindow {
     /// landmark blocks) and returns the cost.
     fn linearise(&mut self, sel: Selection) -> f64 {
         let n = self.frames.len();
-        let dim = n * FRAME_DOF;
+        let (gdim, td) = (self.layout.dim(), self.td_shift());
+        let goff = n * FRAME_DOF;
+        let dim = n * FRAME_DOF + gdim;
         let scale = residual_scale(&self.params, &self.rig);
         let delta = self.params.huber_delta;
         let sc = &mut self.scratch;
@@ -916,6 +1174,10 @@ impl SlidingWindow {
         sc.g.fill(0.0);
         sc.blocks.clear();
         sc.hpl.clear();
+        sc.hlg.clear();
+        if gdim > 0 {
+            sc.calib_rows.clear(n);
+        }
         sc.per_slot.clear();
         sc.per_slot.resize(n, [0.0; 6]);
         sc.touched.clear();
@@ -943,6 +1205,7 @@ impl SlidingWindow {
                 frames[s].lin_point()
             };
             prior.difference(lookup, &mut sc.dx);
+            prior.calib_difference(&self.calib, &mut sc.dx);
             if sc.prior_hdx.len() != sc.dx.len() {
                 sc.prior_hdx = DVector::zeros(sc.dx.len());
             }
@@ -970,6 +1233,20 @@ impl SlidingWindow {
                 let mut gdst = sc.g.rows_mut(si * FRAME_DOF, FRAME_DOF);
                 gdst += grad.rows(bi * FRAME_DOF, FRAME_DOF);
             }
+            if prior.calib.is_some() {
+                add_prior_calib(prior, &grad, frames, &mut sc.h, &mut sc.g, goff);
+            }
+        }
+        if gdim > 0 && matches!(sel, Selection::All) {
+            cost += add_priors(
+                (&self.layout, self.td_hold),
+                &self.calib,
+                &self.calib_cfg,
+                &self.params,
+                &mut sc.h,
+                &mut sc.g,
+                goff,
+            );
         }
 
         // IMU factors.
@@ -1034,6 +1311,13 @@ impl SlidingWindow {
         }));
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
+        // cam1 from cam0 (identity for cam0), for the extrinsic columns.
+        let r_ck_c0 = [
+            Matrix3::identity(),
+            self.t_c0_c1.map_or(Matrix3::identity(), |t| {
+                t.rotation.to_rotation_matrix().into_inner().transpose()
+            }),
+        ];
         let oldest = self.frames[0].seq;
         let h = sc.h.as_mut_slice();
         let g = sc.g.as_mut_slice();
@@ -1049,7 +1333,11 @@ impl SlidingWindow {
             };
             let fa = &self.frames[a];
             let ra = sc.rot_t[a].transpose();
-            let point = AnchoredPoint::new(&l.bearing, l.rho, &ra, &fa.state.position, &cam0);
+            let bearing = bearing_at_stamp(l, td.map(|t| t - fa.td()));
+            let point = AnchoredPoint::new(&bearing, l.rho, &ra, &fa.state.position, &cam0);
+            let calib =
+                (gdim > 0).then(|| AnchoredCalib::new(&bearing, &l.bearing_vel, l.rho, &ra, &cam0));
+            let mut hlg = GlobalVector::zeros();
             let oa = a * FRAME_DOF;
             let mut hll = 0.0;
             let mut gl = 0.0;
@@ -1068,7 +1356,8 @@ impl SlidingWindow {
                 };
                 let target = (j != a).then(|| (&sc.rot_t[j], &self.frames[j].state.position));
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
-                let lin = point.observe(&o.xy, target, cam, scale);
+                let xy = obs_at_stamp(o, td.map(|t| t - self.frames[j].td()));
+                let lin = point.observe(&xy, target, cam, scale);
                 if lin.depth <= 1e-3 || !lin.residual.iter().all(|x| x.is_finite()) {
                     continue;
                 }
@@ -1082,6 +1371,16 @@ impl SlidingWindow {
                 hll += jr[0] * jr[0] + jr[1] * jr[1];
                 gl += jr[0] * r[0] + jr[1] * r[1];
                 touched = true;
+                if let Some(c) = &calib {
+                    let rc = &r_ck_c0[usize::from(o.cam == 1)];
+                    let ext = self.layout.extrinsics;
+                    let (d_td, d_ext) =
+                        c.observe(&point, &o.vel, target, cam, &cam0, rc, ext, scale);
+                    let jg = self.layout.pack(&d_td, &d_ext);
+                    let poses = target.map(|_| (a, j));
+                    let rows = &mut sc.calib_rows;
+                    accumulate_calib(rows, (&jg, gdim), w, &lin, poses, &mut hlg);
+                }
                 if target.is_none() {
                     continue;
                 }
@@ -1150,6 +1449,12 @@ impl SlidingWindow {
                 start,
                 len: sc.hpl.len() - start,
             });
+            if gdim > 0 {
+                sc.hlg.push(hlg);
+            }
+        }
+        if gdim > 0 {
+            sc.calib_rows.add_to(&mut sc.h, &mut sc.g, goff, gdim);
         }
         sc.slot_of = slots;
         cost
@@ -1158,6 +1463,12 @@ impl SlidingWindow {
     /// The cost `linearise(Selection::All)` would return, without the linear system: for the
     /// last iteration's accept/reject test, whose system nobody solves.
     fn cost(&mut self) -> f64 {
+        debug_assert_eq!(
+            self.layout.dim(),
+            0,
+            "the calibration priors are not costed here"
+        );
+        let td = self.td_shift();
         let scale = residual_scale(&self.params, &self.rig);
         let delta = self.params.huber_delta;
         let mut cost = 0.0;
@@ -1206,20 +1517,17 @@ impl SlidingWindow {
                 continue;
             };
             let ra = rot_t[a].transpose();
-            let point = AnchoredPoint::new(
-                &l.bearing,
-                l.rho,
-                &ra,
-                &self.frames[a].state.position,
-                &cam0,
-            );
+            let fa = &self.frames[a];
+            let bearing = bearing_at_stamp(l, td.map(|t| t - fa.td()));
+            let point = AnchoredPoint::new(&bearing, l.rho, &ra, &fa.state.position, &cam0);
             for o in &l.obs {
                 let Ok(j) = self.frames.binary_search_by_key(&o.frame, |f| f.seq) else {
                     continue;
                 };
                 let target = (j != a).then(|| (&rot_t[j], &self.frames[j].state.position));
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
-                let Some(r) = point.residual(&o.xy, target, cam, scale) else {
+                let xy = obs_at_stamp(o, td.map(|t| t - self.frames[j].td()));
+                let Some(r) = point.residual(&xy, target, cam, scale) else {
                     continue;
                 };
                 cost += huber_cost(r.norm_squared(), delta);
@@ -1231,6 +1539,7 @@ impl SlidingWindow {
     /// Eliminates the landmarks (damped by `lambda`) into `scratch.hs`, `scratch.gs`. Only the
     /// lower triangle of `hs` is valid unless `full` (the marginalisation reads both).
     fn schur(&mut self, lambda: f64, full: bool) {
+        let gdim = self.layout.dim();
         let sc = &mut self.scratch;
         let dim = sc.h.nrows();
         if sc.hs.nrows() != dim {
@@ -1280,6 +1589,9 @@ impl SlidingWindow {
                 }
             }
         }
+        if !sc.hlg.is_empty() {
+            schur_calib(sc, lambda, gdim);
+        }
         if full {
             mirror_lower(&mut sc.hs);
         }
@@ -1292,6 +1604,9 @@ impl SlidingWindow {
             .extend(self.frames.iter().map(|f| (f.state, f.bias)));
         sc.backup_rho.clear();
         sc.backup_rho.extend(self.landmarks.iter().map(|l| l.rho));
+        if self.layout.dim() > 0 {
+            sc.backup_calib = Some(self.calib);
+        }
     }
 
     fn restore(&mut self) {
@@ -1301,6 +1616,9 @@ impl SlidingWindow {
         }
         for (l, r) in self.landmarks.iter_mut().zip(&self.scratch.backup_rho) {
             l.rho = *r;
+        }
+        if let Some(c) = self.scratch.backup_calib {
+            self.set_calib(c);
         }
     }
 
@@ -1325,17 +1643,27 @@ impl SlidingWindow {
             f.bias.gyro += Vector3::new(d[9], d[10], d[11]);
             f.bias.accel += Vector3::new(d[12], d[13], d[14]);
         }
-        for b in &sc.blocks {
+        let (gdim, goff) = (self.layout.dim(), self.frames.len() * FRAME_DOF);
+        for (bi, b) in sc.blocks.iter().enumerate() {
             let hll = b.hll * (1.0 + lambda) + 1e-9;
             let mut rhs = b.gl;
             for &(s, v) in &sc.hpl[b.start..b.start + b.len] {
                 let d = &sc.delta[s * FRAME_DOF..s * FRAME_DOF + 6];
                 rhs += v.iter().zip(d).map(|(a, b)| a * b).sum::<f64>();
             }
+            if let Some(c) = sc.hlg.get(bi) {
+                let d = &sc.delta[goff..goff + gdim];
+                rhs += c.iter().zip(d).map(|(a, b)| a * b).sum::<f64>();
+            }
             let l = &mut self.landmarks[b.landmark];
             let new = l.rho - rhs / hll;
             // Keep depths positive: a point pushed behind the camera is re-triangulated.
             l.rho = if new > 1e-4 { new } else { f64::NAN };
+        }
+        if gdim > 0 {
+            let mut c = self.calib;
+            c.retract(&self.layout, &self.scratch.delta[goff..goff + gdim]);
+            self.set_calib(c);
         }
         Some(norm.sqrt())
     }
@@ -1358,8 +1686,9 @@ impl SlidingWindow {
         let mut iterations = 0;
         while iterations < self.params.max_iterations {
             iterations += 1;
-            // The last iteration only needs the new cost: nothing solves its system.
-            let last = iterations == self.params.max_iterations;
+            // The last iteration only needs the new cost: nothing solves its system (with
+            // online calibration the full linearisation also costs its priors).
+            let last = iterations == self.params.max_iterations && self.layout.dim() == 0;
             self.backup();
             let Some(norm) = self.step(lambda) else {
                 self.restore();
@@ -1411,7 +1740,9 @@ impl SlidingWindow {
                 return;
             }
         }
-        let diag: [f64; FRAME_DOF] = self.scratch.chol.trailing_inverse_diagonal();
+        // The newest frame is followed by the calibration states when there are any.
+        let k = FRAME_DOF + self.layout.dim();
+        let diag: [f64; FRAME_DOF + MAX_GLOBAL] = self.scratch.chol.trailing_inverse_diagonal(k);
         self.newest_cov.copy_from_slice(&diag[..9]);
     }
 
@@ -1422,6 +1753,7 @@ impl SlidingWindow {
         let scale = residual_scale(&self.params, &self.rig);
         let max = self.params.outlier_px / self.rig.focal_px * scale;
         let frames = &self.frames;
+        let td = self.td_shift();
         let rot_t = &mut self.scratch.rot_t;
         rot_t.clear();
         rot_t.extend(frames.iter().map(|f| {
@@ -1440,17 +1772,19 @@ impl SlidingWindow {
             let Ok(a) = frames.binary_search_by_key(&l.anchor, |f| f.seq) else {
                 continue;
             };
+            let fa = &frames[a];
+            let bearing = bearing_at_stamp(l, td.map(|t| t - fa.td()));
             let ra = rot_t[a].transpose();
-            let point =
-                AnchoredPoint::new(&l.bearing, l.rho, &ra, &frames[a].state.position, &cam0);
+            let point = AnchoredPoint::new(&bearing, l.rho, &ra, &fa.state.position, &cam0);
             l.obs.retain(|o| {
                 let Ok(j) = frames.binary_search_by_key(&o.frame, |f| f.seq) else {
                     return true;
                 };
                 let target = (j != a).then(|| (&rot_t[j], &frames[j].state.position));
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
+                let xy = obs_at_stamp(o, td.map(|t| t - frames[j].td()));
                 point
-                    .residual(&o.xy, target, cam, scale)
+                    .residual(&xy, target, cam, scale)
                     .is_some_and(|r| r.norm() <= max)
             });
             let depth = 1.0 / l.rho;
@@ -1531,6 +1865,7 @@ impl SlidingWindow {
             h: DMatrix::zeros(0, 0),
             g0: DVector::zeros(0),
             scratch: Default::default(),
+            calib: None,
         });
         schur_block_into(&self.scratch.hs, &self.scratch.gs, 0, &mut prior.scratch);
         std::mem::swap(&mut prior.h, &mut prior.scratch.out_h);
@@ -1541,6 +1876,12 @@ impl SlidingWindow {
         prior
             .x0
             .extend(self.frames[1..].iter().map(Frame::lin_point));
+        // The calibration is kept, linearised here like the frames.
+        let gdim = self.layout.dim();
+        prior.calib = (gdim > 0).then_some(CalibPoint {
+            layout: self.layout,
+            x0: self.calib,
+        });
         self.prior = Some(prior);
         let old = self.frames[0].seq;
         self.reanchor(old);
@@ -1638,7 +1979,8 @@ impl SlidingWindow {
         let rho = match self.slot(gone) {
             Some(a) if l.rho.is_finite() => {
                 let t_w_ca = self.frames[a].state.pose() * self.rig.t_b_c0;
-                let p_w = t_w_ca * nalgebra::Point3::from(l.bearing / l.rho);
+                let bearing = bearing_at_stamp(l, self.td_shift().map(|t| t - self.frames[a].td()));
+                let p_w = t_w_ca * nalgebra::Point3::from(bearing / l.rho);
                 let t_w_c = self.frames[slot].state.pose() * self.rig.t_b_c0;
                 let p_c = t_w_c.inverse_transform_point(&p_w);
                 (p_c.z > self.params.min_depth_m).then(|| 1.0 / p_c.z)
@@ -1648,6 +1990,7 @@ impl SlidingWindow {
         let l = &mut self.landmarks[k];
         l.anchor = next.frame;
         l.bearing = Vector3::new(next.xy.x, next.xy.y, 1.0);
+        l.bearing_vel = next.vel;
         l.rho = rho.unwrap_or(f64::NAN);
         l.obs
             .retain(|o| o.frame != gone && !(o.frame == next.frame && o.cam == 0));
@@ -1735,6 +2078,137 @@ fn add_outer(
     }
 }
 
+/// Median image speed of a frame's tracked cam0 features, px/s (0 without any).
+fn median_flow_px_s(ff: &FrameFeatures, focal_px: f64) -> f64 {
+    let mut v: Vec<f64> = ff
+        .obs
+        .iter()
+        .filter(|o| o.cam == 0 && o.track_len > 1)
+        .map(|o| o.vx.hypot(o.vy) * focal_px)
+        .collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mid = v.len() / 2;
+    *v.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
+/// A landmark's anchor bearing at its frame's time: moved by `td - td_k` (`td` the current
+/// estimate, `td_k` the frame's shift) when the time offset is on.
+fn bearing_at_stamp(l: &Landmark, td: Option<f64>) -> Vector3<f64> {
+    match td {
+        Some(td) => {
+            let xy = shift_to_stamp(&l.bearing.xy(), &l.bearing_vel, td);
+            Vector3::new(xy.x, xy.y, 1.0)
+        }
+        None => l.bearing,
+    }
+}
+
+/// An observation at its frame's stamp (see [`bearing_at_stamp`]).
+fn obs_at_stamp(o: &Obs, td: Option<f64>) -> Vector2<f64> {
+    match td {
+        Some(td) => shift_to_stamp(&o.xy, &o.vel, td),
+        None => o.xy,
+    }
+}
+
+/// The marginalisation prior's calibration rows: its global block and its coupling to the
+/// frames (the lower triangle; `mirror_lower` completes it), and the gradient's global part.
+fn add_prior_calib(
+    prior: &Prior,
+    grad: &DVector<f64>,
+    frames: &[Frame],
+    h: &mut DMatrix<f64>,
+    g: &mut DVector<f64>,
+    goff: usize,
+) {
+    let (cd, pk) = (prior.calib_dim(), prior.frames.len() * FRAME_DOF);
+    let mut hb = h.view_mut((goff, goff), (cd, cd));
+    hb += prior.h.view((pk, pk), (cd, cd));
+    let mut gb = g.rows_mut(goff, cd);
+    gb += grad.rows(pk, cd);
+    for (bi, &fi) in prior.frames.iter().enumerate() {
+        let si = frames
+            .binary_search_by_key(&fi, |f| f.seq)
+            .expect("window frame");
+        let mut hb = h.view_mut((goff, si * FRAME_DOF), (cd, FRAME_DOF));
+        hb += prior.h.view((pk, bi * FRAME_DOF), (cd, FRAME_DOF));
+    }
+}
+
+/// One visual residual's calibration terms, Huber-weighted by `w`, into `rows`: the global
+/// block, its coupling to the anchor and observing frames' poses (`poses`: their slots; `None`
+/// in the anchor frame), the gradient; and the landmark's coupling `hlg`. `jg` holds `gdim`
+/// columns (1, 6 or 7: fixed-size code for each).
+fn accumulate_calib(
+    rows: &mut CalibRows,
+    (jg, gdim): (&GlobalJacobian, usize),
+    w: f64,
+    lin: &ReprojectionLinearisation,
+    poses: Option<(usize, usize)>,
+    hlg: &mut GlobalVector,
+) {
+    match gdim {
+        1 => accumulate_fixed::<1>(rows, jg, w, lin, poses, hlg),
+        6 => accumulate_fixed::<6>(rows, jg, w, lin, poses, hlg),
+        _ => accumulate_fixed::<MAX_GLOBAL>(rows, jg, w, lin, poses, hlg),
+    }
+}
+
+fn accumulate_fixed<const G: usize>(
+    rows: &mut CalibRows,
+    jg: &GlobalJacobian,
+    w: f64,
+    lin: &ReprojectionLinearisation,
+    poses: Option<(usize, usize)>,
+    hlg: &mut GlobalVector,
+) {
+    let j = jg.fixed_columns::<G>(0);
+    let wjt = j.transpose() * w;
+    let mut hgg = rows.hgg.fixed_view_mut::<G, G>(0, 0);
+    hgg += wjt * j;
+    let mut gg = rows.gg.fixed_rows_mut::<G>(0);
+    gg += wjt * lin.residual;
+    let mut hl = hlg.fixed_rows_mut::<G>(0);
+    hl += wjt * lin.d_rho;
+    if let Some((a, t)) = poses {
+        let mut ra = rows.per_slot[a].fixed_rows_mut::<G>(0);
+        ra += wjt * lin.d_anchor;
+        let mut rt = rows.per_slot[t].fixed_rows_mut::<G>(0);
+        rt += wjt * lin.d_target;
+    }
+}
+
+/// The landmarks' elimination from the calibration rows of `scratch.hs`, `scratch.gs` (damped as
+/// in `schur`): `H_gg -= hlg hlg^T / hll`, `H_gp -= hlg hpl^T / hll`, `g_g -= hlg gl / hll`.
+fn schur_calib(sc: &mut Scratch, lambda: f64, gdim: usize) {
+    let goff = sc.hs.nrows() - gdim;
+    sc.calib_rows.clear(goff / FRAME_DOF);
+    match gdim {
+        1 => schur_calib_fixed::<1>(sc, lambda),
+        6 => schur_calib_fixed::<6>(sc, lambda),
+        _ => schur_calib_fixed::<MAX_GLOBAL>(sc, lambda),
+    }
+    sc.calib_rows.add_to(&mut sc.hs, &mut sc.gs, goff, gdim);
+}
+
+fn schur_calib_fixed<const G: usize>(sc: &mut Scratch, lambda: f64) {
+    let rows = &mut sc.calib_rows;
+    for (b, c) in sc.blocks.iter().zip(&sc.hlg) {
+        let c = c.fixed_rows::<G>(0);
+        let cs = c * (-1.0 / (b.hll * (1.0 + lambda) + 1e-9));
+        let mut hgg = rows.hgg.fixed_view_mut::<G, G>(0, 0);
+        hgg += cs * c.transpose();
+        let mut gg = rows.gg.fixed_rows_mut::<G>(0);
+        gg += cs * b.gl;
+        for &(slot, v) in &sc.hpl[b.start..b.start + b.len] {
+            let mut r = rows.per_slot[slot].fixed_rows_mut::<G>(0);
+            r += cs * v.transpose();
+        }
+    }
+}
+
 fn mirror_lower(m: &mut DMatrix<f64>) {
     let n = m.nrows();
     let s = m.as_mut_slice();
@@ -1810,6 +2284,7 @@ mod tests {
                 bias,
                 preint,
                 info,
+                td_ns: 0,
             });
         }
         let x0 = w.frames[0].lin_point();
@@ -1849,6 +2324,7 @@ mod tests {
                         frame: f.seq,
                         cam,
                         xy: seen(f, cam) + n,
+                        vel: Vector2::zeros(),
                     });
                 }
             }
@@ -1858,6 +2334,11 @@ mod tests {
                 bearing: Vector3::new(xy.x, xy.y, 1.0),
                 rho: 1.0 / depth * 1.05,
                 obs,
+                bearing_vel: Vector2::zeros(),
+                last_seq: 0,
+                last_u: Vector2::zeros(),
+                last_valid: false,
+                first_fix: None,
             });
         }
         w
