@@ -226,3 +226,34 @@ fn extrinsic_error_of_1_deg_1_cm_is_reduced() {
     assert!(m < 0.5 * m0, "translation error {m} m (was {m0})");
     assert!(ate_on < ate_off, "ATE {ate_on} m on, {ate_off} m off");
 }
+
+#[test]
+fn calibration_is_held_at_rest() {
+    // The real V1_01_micro, held still: neither is observable, and the extrinsics drifted 2.4 deg
+    // / 27 mm from the calibration in 4 s before they were held without rotation.
+    let Some(dir) = common::shared("data/euroc/V1_01_micro") else {
+        return;
+    };
+    let seq = EurocSequence::open(&dir, &ReadOptions::default()).unwrap();
+    let (r, _) = run(
+        &seq,
+        EstimatorParams {
+            estimate_time_offset: true,
+            estimate_extrinsics: true,
+            ..EstimatorParams::default()
+        },
+    );
+    assert_eq!(r.resets, 0);
+    let c = r.calibration;
+    let (td, deg, m) = (
+        c.time_offset_s.unwrap(),
+        c.extrinsic_correction_deg.unwrap(),
+        c.extrinsic_correction_m.unwrap(),
+    );
+    eprintln!(
+        "V1_01_micro at rest: td {:.4} ms, extrinsics moved {deg:.4} deg / {:.3} mm",
+        td * 1e3,
+        m * 1e3
+    );
+    assert!(td.abs() < 1e-4 && deg < 0.01 && m < 1e-4);
+}

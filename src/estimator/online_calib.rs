@@ -146,15 +146,16 @@ pub struct CalibPoint {
     pub x0: CalibState,
 }
 
-/// Weight that pins the `td` step to zero while `td` is held (s^-2).
+/// Weight that pins a held state's step to zero (s^-2, rad^-2, m^-2).
 const HOLD_WEIGHT: f64 = 1e12;
 
 /// Adds the calibration priors (`(td - td_c) / s_td`, `Log(R_c^T R) / s_r`, `(t - t_c) / s_t`
 /// around the configured `x_cfg`) to the global block of `(h, g)` at `offset`; returns their cost
 /// (squared whitened norm). The rotation's Jacobian is `Jr^-1(Log(R_c^T R)) / s_r`. With
-/// `hold_td` the `td` step is also pinned to zero (a stiff term at the current value, no cost).
+/// `hold_td` / `hold_ext` those steps are also pinned to zero (a stiff term at the current value,
+/// no cost).
 pub fn add_priors(
-    (layout, hold_td): (&CalibLayout, bool),
+    (layout, hold_td, hold_ext): (&CalibLayout, bool, bool),
     x: &CalibState,
     x_cfg: &CalibState,
     p: &EstimatorParams,
@@ -190,6 +191,11 @@ pub fn add_priors(
         for i in 0..3 {
             h[(k + 3 + i, k + 3 + i)] += wt;
             g[k + 3 + i] += wt * dt[i];
+        }
+        if hold_ext {
+            for i in 0..6 {
+                h[(k + i, k + i)] += HOLD_WEIGHT;
+            }
         }
     }
     cost
@@ -266,11 +272,11 @@ mod tests {
         let cost = |x: &CalibState| {
             let mut h = DMatrix::zeros(n, n);
             let mut g = DVector::zeros(n);
-            add_priors((&layout, false), x, &x_cfg, &p, &mut h, &mut g, 0)
+            add_priors((&layout, false, false), x, &x_cfg, &p, &mut h, &mut g, 0)
         };
         let mut h = DMatrix::zeros(n, n);
         let mut g = DVector::zeros(n);
-        add_priors((&layout, false), &x, &x_cfg, &p, &mut h, &mut g, 0);
+        add_priors((&layout, false, false), &x, &x_cfg, &p, &mut h, &mut g, 0);
         for i in 0..n {
             let eps = 1e-7;
             let mut d = vec![0.0; n];

@@ -339,6 +339,8 @@ pub struct SlidingWindow {
     shift_ns: i64,
     /// The time offset is held for this frame (the image moves too slowly to tell it).
     td_hold: bool,
+    /// The extrinsics are held for this frame (the window has not rotated enough).
+    ext_hold: bool,
 }
 
 /// What [`SlidingWindow::initialise`] did.
@@ -357,6 +359,10 @@ enum Init {
 /// simulated flights start moving it ran from 0 to 54 ms at those speeds (vicon-easy) before
 /// coming back to 10 ms above 40 px/s.
 const TD_MIN_FLOW_PX_S: f64 = 40.0;
+/// Rotation between the window's oldest and newest frames below which the extrinsics are held,
+/// deg: without rotation they are unobservable (VINS-Mono waits for rotation too), and on the
+/// real V1_01_micro, held still, they drifted 2.4 deg / 27 mm from the calibration in 4 s.
+const EXT_MIN_ROTATION_DEG: f64 = 5.0;
 /// Median track speed above which a monocular start is not at rest whatever the IMU says, px/s:
 /// at rest it is the tracking noise (a few px/s at 20 Hz), 1 m/s at 5 m is about 90 px/s.
 const STILL_FLOW_PX_S: f64 = 20.0;
@@ -411,6 +417,7 @@ impl SlidingWindow {
             t_c0_c1: rig.t_b_c1.map(|t1| rig.t_b_c0.inverse() * t1),
             shift_ns: 0,
             td_hold: false,
+            ext_hold: false,
         }
     }
 
@@ -586,6 +593,13 @@ impl SlidingWindow {
         self.frames.push(frame);
         self.add_observations(ff);
         self.triangulate_new();
+        if self.layout.extrinsics {
+            let (a, b) = (
+                &self.frames[0].state.rotation,
+                &frame_rotation(&self.frames),
+            );
+            self.ext_hold = a.angle_to(b).to_degrees() < EXT_MIN_ROTATION_DEG;
+        }
 
         let start = Instant::now();
         self.timing.iterations = self.optimise();
@@ -598,11 +612,12 @@ impl SlidingWindow {
             let (deg, m) = self.calib.extrinsic_change(&self.calib_cfg);
             tracing::debug!(
                 "estimator: calibration at {} ns: td {:.3} ms{}, extrinsics moved {deg:.3} deg, \
-                 {:.2} mm",
+                 {:.2} mm{}",
                 ff.t_ns,
                 self.calib.td * 1e3,
                 if self.td_hold { " (held)" } else { "" },
-                m * 1e3
+                m * 1e3,
+                if self.ext_hold { " (held)" } else { "" },
             );
         }
 
@@ -1178,7 +1193,7 @@ impl SlidingWindow {
         }
         if gdim > 0 && matches!(sel, Selection::All) {
             cost += add_priors(
-                (&self.layout, self.td_hold),
+                (&self.layout, self.td_hold, self.ext_hold),
                 &self.calib,
                 &self.calib_cfg,
                 &self.params,
@@ -1794,6 +1809,11 @@ fn start_information(
         }
     }
     info
+}
+
+/// The newest frame's rotation.
+fn frame_rotation(frames: &[Frame]) -> UnitQuaternion<f64> {
+    frames.last().expect("non-empty window").state.rotation
 }
 
 /// Median image speed of a frame's tracked cam0 features, px/s (0 without any).
