@@ -23,7 +23,9 @@
 //!   rotation of parallel cameras, the difference being the rate of the stereo disparity.
 //! - `td` is held (its step pinned to zero) while the newest frame's median track speed is under
 //!   40 px/s: below that `td v` is under the tracks' own errors, and where the simulated flights
-//!   start moving it wandered to 54 ms.
+//!   start moving it wandered to 54 ms. The extrinsics are held while the window's oldest and
+//!   newest frames are less than 5 deg apart: without rotation they are unobservable, and at
+//!   rest (real V1_01_micro) they drifted 2.4 deg / 27 mm in 4 s.
 //! - What remains: with white noise on exact projections the estimate stays short of the truth,
 //!   towards where it started (oracle, 10 ms: 8.8 ms at 0.5 and at 1 px of noise; 0.005 ms for a
 //!   true 0), the early, less certain linearisations staying in the marginalisation prior. The
