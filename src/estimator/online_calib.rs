@@ -23,7 +23,9 @@
 //!   rotation of parallel cameras, the difference being the rate of the stereo disparity.
 //! - `td` is held (its step pinned to zero) while the newest frame's median track speed is under
 //!   40 px/s: below that `td v` is under the tracks' own errors, and where the simulated flights
-//!   start moving it wandered to 54 ms.
+//!   start moving it wandered to 54 ms. The extrinsics are held while the window's oldest and
+//!   newest frames are less than 5 deg apart: without rotation they are unobservable, and at
+//!   rest (real V1_01_micro) they drifted 2.4 deg / 27 mm in 4 s.
 //! - What remains: with white noise on exact projections the estimate stays short of the truth,
 //!   towards where it started (oracle, 10 ms: 8.8 ms at 0.5 and at 1 px of noise; 0.005 ms for a
 //!   true 0), the early, less certain linearisations staying in the marginalisation prior. The
@@ -146,15 +148,16 @@ pub struct CalibPoint {
     pub x0: CalibState,
 }
 
-/// Weight that pins the `td` step to zero while `td` is held (s^-2).
+/// Weight that pins a held state's step to zero (s^-2, rad^-2, m^-2).
 const HOLD_WEIGHT: f64 = 1e12;
 
 /// Adds the calibration priors (`(td - td_c) / s_td`, `Log(R_c^T R) / s_r`, `(t - t_c) / s_t`
 /// around the configured `x_cfg`) to the global block of `(h, g)` at `offset`; returns their cost
 /// (squared whitened norm). The rotation's Jacobian is `Jr^-1(Log(R_c^T R)) / s_r`. With
-/// `hold_td` the `td` step is also pinned to zero (a stiff term at the current value, no cost).
+/// `hold_td` / `hold_ext` those steps are also pinned to zero (a stiff term at the current value,
+/// no cost).
 pub fn add_priors(
-    (layout, hold_td): (&CalibLayout, bool),
+    (layout, hold_td, hold_ext): (&CalibLayout, bool, bool),
     x: &CalibState,
     x_cfg: &CalibState,
     p: &EstimatorParams,
@@ -190,6 +193,11 @@ pub fn add_priors(
         for i in 0..3 {
             h[(k + 3 + i, k + 3 + i)] += wt;
             g[k + 3 + i] += wt * dt[i];
+        }
+        if hold_ext {
+            for i in 0..6 {
+                h[(k + i, k + i)] += HOLD_WEIGHT;
+            }
         }
     }
     cost
@@ -266,11 +274,11 @@ mod tests {
         let cost = |x: &CalibState| {
             let mut h = DMatrix::zeros(n, n);
             let mut g = DVector::zeros(n);
-            add_priors((&layout, false), x, &x_cfg, &p, &mut h, &mut g, 0)
+            add_priors((&layout, false, false), x, &x_cfg, &p, &mut h, &mut g, 0)
         };
         let mut h = DMatrix::zeros(n, n);
         let mut g = DVector::zeros(n);
-        add_priors((&layout, false), &x, &x_cfg, &p, &mut h, &mut g, 0);
+        add_priors((&layout, false, false), &x, &x_cfg, &p, &mut h, &mut g, 0);
         for i in 0..n {
             let eps = 1e-7;
             let mut d = vec![0.0; n];
