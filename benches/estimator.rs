@@ -8,13 +8,12 @@
 //!
 //! Run: `cargo bench --bench estimator` (a 20 s simulated hall-easy flight is rendered into
 //! `target/bench-estimator/` on the first run), or set `RPEOD_BENCH_SEQ` to an ASL folder.
-//! `RPEOD_BENCH_WINDOWS=10,12,15` picks the window sizes, `RPEOD_BENCH_REPS` the repetitions. The replay figures
-//! cover everything the estimator does per frame, preintegration included; "CPU" is the
-//! thread's CPU time (the minimum over the runs).
+//! `RPEOD_BENCH_WINDOWS=10,12,15` picks the window sizes, `RPEOD_BENCH_REPS` the repetitions.
+//! The replay figures cover everything the estimator does per frame, preintegration included;
+//! "CPU" is the thread's CPU time (the minimum over the runs); allocations are counted by a
+//! counting global allocator.
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use rpeod::dataset::player::{Event, Player, PlayerOptions};
@@ -26,31 +25,8 @@ use rpeod::sim::{SimOptions, simulate};
 use rpeod::types::ImuSample;
 use rpeod::vio::{VioCore, imu_params};
 
-/// Counts heap allocations (and reallocations), to report the estimator's per frame.
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator, only counting calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
-#[global_allocator]
-static A: Counting = Counting;
+#[path = "../tests/common/counting_alloc.rs"]
+mod counting_alloc;
 
 /// One replay: per-frame median and p95, replay wall and CPU ms, ATE m, allocations per frame.
 type Run = (f64, f64, f64, f64, f64, f64);
@@ -174,7 +150,7 @@ fn main() {
             };
             let start = Instant::now();
             let cpu0 = thread_cpu_ms();
-            let allocs0 = ALLOCS.load(Ordering::Relaxed);
+            let allocs0 = counting_alloc::allocations();
             for r in &recorded {
                 match r {
                     Recorded::Imu(s) => {
@@ -191,7 +167,7 @@ fn main() {
             }
             let wall = start.elapsed().as_secs_f64() * 1e3;
             let cpu = thread_cpu_ms() - cpu0;
-            let allocs = (ALLOCS.load(Ordering::Relaxed) - allocs0) as f64 / frames as f64;
+            let allocs = (counting_alloc::allocations() - allocs0) as f64 / frames as f64;
             let ate = evaluate(
                 &gt,
                 &traj,

@@ -1213,12 +1213,7 @@ impl SlidingWindow {
         // Prior.
         if let Some(prior) = &self.prior {
             let frames = &self.frames;
-            let lookup = |seq: u64| {
-                let s = frames
-                    .binary_search_by_key(&seq, |f| f.seq)
-                    .expect("the prior only holds window frames");
-                frames[s].lin_point()
-            };
+            let lookup = |seq: u64| prior_lin_point(frames, seq);
             prior.difference(lookup, &mut sc.dx);
             prior.calib_difference(&self.calib, &mut sc.dx);
             if sc.prior_hdx.len() != sc.dx.len() {
@@ -1276,12 +1271,7 @@ impl SlidingWindow {
                 .as_ref()
                 .expect("every frame but the first has one");
             let (r9, jac) = pre.residual_with_jacobians(&fi.state, &fj.state, &fi.bias);
-            let mut r = Vector15::zeros();
-            r.fixed_rows_mut::<9>(0).copy_from(&r9);
-            r.fixed_rows_mut::<3>(9)
-                .copy_from(&(fj.bias.gyro - fi.bias.gyro));
-            r.fixed_rows_mut::<3>(12)
-                .copy_from(&(fj.bias.accel - fi.bias.accel));
+            let r = imu_residual(&r9, fi, fj);
             let mut ji = Matrix15::zeros();
             let mut jj = Matrix15::zeros();
             ji.fixed_view_mut::<9, 3>(0, 0).copy_from(&jac.rot_i);
@@ -1316,14 +1306,7 @@ impl SlidingWindow {
         // Visual factors. Only the lower triangle of the pose-pose blocks is accumulated (the
         // Cholesky reads no more; `schur` completes the matrix when the marginalisation needs
         // it). The anchor's blocks are summed per landmark and added once.
-        sc.rot_t.clear();
-        sc.rot_t.extend(self.frames.iter().map(|f| {
-            f.state
-                .rotation
-                .to_rotation_matrix()
-                .into_inner()
-                .transpose()
-        }));
+        transposed_rotations(&self.frames, &mut sc.rot_t);
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         // cam1 from cam0 (identity for cam0), for the extrinsic columns.
@@ -1489,12 +1472,7 @@ impl SlidingWindow {
         let mut cost = 0.0;
         if let Some(prior) = &self.prior {
             let frames = &self.frames;
-            let lookup = |seq: u64| {
-                let s = frames
-                    .binary_search_by_key(&seq, |f| f.seq)
-                    .expect("the prior only holds window frames");
-                frames[s].lin_point()
-            };
+            let lookup = |seq: u64| prior_lin_point(frames, seq);
             prior.difference(lookup, &mut self.scratch.dx);
             cost += 2.0 * prior.energy(&self.scratch.dx);
         }
@@ -1504,24 +1482,11 @@ impl SlidingWindow {
                 .preint
                 .as_ref()
                 .expect("every frame but the first has one");
-            let mut r = Vector15::zeros();
-            r.fixed_rows_mut::<9>(0)
-                .copy_from(&pre.residual(&fi.state, &fj.state, &fi.bias));
-            r.fixed_rows_mut::<3>(9)
-                .copy_from(&(fj.bias.gyro - fi.bias.gyro));
-            r.fixed_rows_mut::<3>(12)
-                .copy_from(&(fj.bias.accel - fi.bias.accel));
+            let r = imu_residual(&pre.residual(&fi.state, &fj.state, &fi.bias), fi, fj);
             cost += r.dot(&(fj.info * r));
         }
         let rot_t = &mut self.scratch.rot_t;
-        rot_t.clear();
-        rot_t.extend(self.frames.iter().map(|f| {
-            f.state
-                .rotation
-                .to_rotation_matrix()
-                .into_inner()
-                .transpose()
-        }));
+        transposed_rotations(&self.frames, rot_t);
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         for l in &self.landmarks {
@@ -1770,14 +1735,7 @@ impl SlidingWindow {
         let frames = &self.frames;
         let td = self.td_shift();
         let rot_t = &mut self.scratch.rot_t;
-        rot_t.clear();
-        rot_t.extend(frames.iter().map(|f| {
-            f.state
-                .rotation
-                .to_rotation_matrix()
-                .into_inner()
-                .transpose()
-        }));
+        transposed_rotations(frames, rot_t);
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         for l in &mut self.landmarks {
@@ -2054,6 +2012,37 @@ fn start_information(
         }
     }
     info
+}
+
+/// `R_w_b^T` of every frame, in window order (the visual factors' per-frame rotations).
+fn transposed_rotations(frames: &[Frame], out: &mut Vec<Matrix3<f64>>) {
+    out.clear();
+    out.extend(frames.iter().map(|f| {
+        f.state
+            .rotation
+            .to_rotation_matrix()
+            .into_inner()
+            .transpose()
+    }));
+}
+
+/// The linearisation point of window frame `seq`, for the prior (which holds only window frames).
+fn prior_lin_point(frames: &[Frame], seq: u64) -> LinPoint {
+    let s = frames
+        .binary_search_by_key(&seq, |f| f.seq)
+        .expect("the prior only holds window frames");
+    frames[s].lin_point()
+}
+
+/// The IMU factor's 15-vector: the preintegration residual `r9` and the bias random walks.
+fn imu_residual(r9: &nalgebra::SVector<f64, 9>, fi: &Frame, fj: &Frame) -> Vector15 {
+    let mut r = Vector15::zeros();
+    r.fixed_rows_mut::<9>(0).copy_from(r9);
+    r.fixed_rows_mut::<3>(9)
+        .copy_from(&(fj.bias.gyro - fi.bias.gyro));
+    r.fixed_rows_mut::<3>(12)
+        .copy_from(&(fj.bias.accel - fi.bias.accel));
+    r
 }
 
 /// The part of a column-major `dim x dim` system the factors write and the solver reads: per
