@@ -781,6 +781,13 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("affine"), "{e}");
+        // 0 switches the solve's clock off; a negative budget is a mistake.
+        let e = Config::parse(p, "[estimator]\nmax_solve_ms = -1.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("estimator.max_solve_ms"), "{e}");
+        let c = Config::parse(p, "[estimator]\nmax_solve_ms = 0.0\n").unwrap();
+        assert_eq!(c.estimator.max_solve_ms, 0.0);
         assert_eq!(Config::parse(p, "").unwrap(), Config::default());
     }
 

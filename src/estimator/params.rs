@@ -8,7 +8,9 @@ pub struct EstimatorParams {
     pub window_size: usize,
     /// Levenberg-Marquardt iterations per frame at most.
     pub max_iterations: usize,
-    /// Time budget of one frame's optimisation, ms (checked between iterations).
+    /// Time budget of one frame's optimisation, ms (checked between iterations). 0 turns the
+    /// clock off: only `max_iterations` bounds a solve, so a run's trajectory no longer depends
+    /// on the machine's load (for A/B comparisons and reproducible benchmarks).
     pub max_solve_ms: f64,
     /// Pixel noise of a feature position, px (standard deviation).
     pub pixel_sigma: f64,
@@ -110,8 +112,13 @@ impl EstimatorParams {
         if self.max_iterations == 0 {
             return Some(("estimator.max_iterations", "must be positive"));
         }
+        if !(self.max_solve_ms.is_finite() && self.max_solve_ms >= 0.0) {
+            return Some((
+                "estimator.max_solve_ms",
+                "must be a finite number >= 0 (0: no time budget)",
+            ));
+        }
         for (k, v) in [
-            ("estimator.max_solve_ms", self.max_solve_ms),
             ("estimator.pixel_sigma", self.pixel_sigma),
             ("estimator.huber_delta", self.huber_delta),
             ("estimator.outlier_px", self.outlier_px),

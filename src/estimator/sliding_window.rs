@@ -1698,7 +1698,9 @@ impl SlidingWindow {
                     cost = self.linearise(Selection::All);
                 }
             }
-            if start.elapsed().as_secs_f64() * 1e3 > self.params.max_solve_ms {
+            if self.params.max_solve_ms > 0.0
+                && start.elapsed().as_secs_f64() * 1e3 > self.params.max_solve_ms
+            {
                 break;
             }
         }
