@@ -1,5 +1,7 @@
 //! The estimator's tuning, with the defaults `config.toml` documents.
 
+use super::reprojection::RobustLoss;
+
 /// Every knob of the sliding-window estimator: `[estimator]` in `config.toml`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -14,8 +16,13 @@ pub struct EstimatorParams {
     pub max_solve_ms: f64,
     /// Pixel noise of a feature position, px (standard deviation).
     pub pixel_sigma: f64,
+    /// Robust loss of the reprojection factors: `auto` (Cauchy with stereo, Huber with mono),
+    /// `huber` or `cauchy`.
+    pub robust_loss: RobustLoss,
     /// Huber threshold on the whitened reprojection residual, in standard deviations.
     pub huber_delta: f64,
+    /// Cauchy scale on the whitened reprojection residual, in standard deviations.
+    pub cauchy_scale: f64,
     /// Observations farther than this from their projection after a solve are dropped, px.
     pub outlier_px: f64,
     /// The second-newest frame becomes a keyframe (and the oldest is marginalised) when its
@@ -74,7 +81,9 @@ impl Default for EstimatorParams {
             max_iterations: 4,
             max_solve_ms: 25.0,
             pixel_sigma: 1.0,
+            robust_loss: RobustLoss::Auto,
             huber_delta: 2.0,
+            cauchy_scale: 0.7,
             outlier_px: 3.0,
             keyframe_parallax_px: 10.0,
             keyframe_min_common: 20,
@@ -103,6 +112,23 @@ impl Default for EstimatorParams {
 }
 
 impl EstimatorParams {
+    /// The reprojection factors' robust loss and its scale (standard deviations). `auto` is
+    /// Cauchy with stereo and Huber with `mono`: on the simulated flights Cauchy cut the stereo
+    /// ATE by a third to a half (tracks that slid off their landmark stop pulling), but made
+    /// the monocular runs worse on 5 of 8, where a redescending loss also discounts the large
+    /// residuals of landmarks whose depth is still poor.
+    pub fn loss(&self) -> (RobustLoss, f64) {
+        let loss = match self.robust_loss {
+            RobustLoss::Auto if self.mono => RobustLoss::Huber,
+            RobustLoss::Auto => RobustLoss::Cauchy,
+            l => l,
+        };
+        match loss {
+            RobustLoss::Cauchy => (loss, self.cauchy_scale),
+            _ => (loss, self.huber_delta),
+        }
+    }
+
     /// The first invalid key (`estimator.<key>`) and why.
     pub fn invalid(&self) -> Option<(&'static str, &'static str)> {
         let pos = |x: f64| x.is_finite() && x > 0.0;
@@ -121,6 +147,7 @@ impl EstimatorParams {
         for (k, v) in [
             ("estimator.pixel_sigma", self.pixel_sigma),
             ("estimator.huber_delta", self.huber_delta),
+            ("estimator.cauchy_scale", self.cauchy_scale),
             ("estimator.outlier_px", self.outlier_px),
             ("estimator.keyframe_parallax_px", self.keyframe_parallax_px),
             (

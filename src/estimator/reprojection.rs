@@ -406,6 +406,42 @@ impl AnchoredCalib {
     }
 }
 
+/// The robust loss of the reprojection factors (`[estimator] robust_loss`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RobustLoss {
+    /// Cauchy with stereo, Huber with `--mono` (see [`super::EstimatorParams::loss`]).
+    Auto,
+    /// Quadratic inside `huber_delta`, linear outside: every observation keeps some pull.
+    Huber,
+    /// `c^2 ln(1 + s / c^2)` with `c = cauchy_scale`: the pull of a residual falls off beyond
+    /// `c`, so a track that has slid a few pixels off its landmark stops bending the poses
+    /// long before the outlier gate drops it.
+    Cauchy,
+}
+
+impl RobustLoss {
+    /// The loss of a squared whitened norm, scaled so that it equals `squared` near zero.
+    pub fn cost(self, squared: f64, scale: f64) -> f64 {
+        match self {
+            RobustLoss::Huber | RobustLoss::Auto => huber_cost(squared, scale),
+            RobustLoss::Cauchy => {
+                let c2 = scale * scale;
+                c2 * (squared / c2).ln_1p()
+            }
+        }
+    }
+
+    /// The iteratively-reweighted least-squares weight of a squared norm: the derivative of
+    /// [`RobustLoss::cost`] by `squared`.
+    pub fn weight(self, squared: f64, scale: f64) -> f64 {
+        match self {
+            RobustLoss::Huber | RobustLoss::Auto => huber_weight(squared.sqrt(), scale),
+            RobustLoss::Cauchy => 1.0 / (1.0 + squared / (scale * scale)),
+        }
+    }
+}
+
 /// Huber weight for a whitened residual of norm `norm` (`delta` in the same units): the
 /// weight that turns least squares into Huber's loss by iterative reweighting.
 pub fn huber_weight(norm: f64, delta: f64) -> f64 {
@@ -765,6 +801,26 @@ mod tests {
         // The anchor seen by its own cam0 reprojects onto its bearing.
         let own = point_in_camera(&bearing, 0.25, a, None, &c0, &c0);
         assert!((own / own.z - bearing).norm() < 1e-12);
+    }
+
+    #[test]
+    fn robust_weights_are_the_derivatives_of_their_costs() {
+        for loss in [RobustLoss::Huber, RobustLoss::Cauchy] {
+            for s in [0.01, 0.5, 3.0, 40.0] {
+                let h = 1e-6 * s;
+                let fd = (loss.cost(s + h, 1.5) - loss.cost(s - h, 1.5)) / (2.0 * h);
+                let w = loss.weight(s, 1.5);
+                assert!(
+                    (fd - w).abs() < 1e-6 * w.max(1.0),
+                    "{loss:?} s={s}: {fd} vs {w}"
+                );
+            }
+            assert!((loss.cost(1e-8, 1.5) - 1e-8).abs() < 1e-14);
+        }
+        // Cauchy's pull (weight times residual) falls beyond the scale; Huber's stays.
+        let pull = |l: RobustLoss, r: f64| l.weight(r * r, 1.0) * r;
+        assert!(pull(RobustLoss::Cauchy, 4.0) < pull(RobustLoss::Cauchy, 1.0));
+        assert_eq!(pull(RobustLoss::Huber, 4.0), pull(RobustLoss::Huber, 1.0));
     }
 
     #[test]

@@ -3,8 +3,8 @@
 //! Each camera frame enters the window as a 15-dof state `[R_w_b, p, v, b_g, b_a]` (world
 //! z-up, body = IMU frame) joined to the previous frame by an IMU factor. Landmarks live in
 //! inverse depth anchored in the cam0 frame of their first observation in the window; every
-//! other observation (cam0 or cam1, any frame) is a reprojection factor with a Huber loss. One
-//! Levenberg-Marquardt step linearises everything, eliminates the landmarks by Schur complement
+//! other observation (cam0 or cam1, any frame) is a reprojection factor with a robust loss
+//! (Cauchy for stereo, Huber for mono). One Levenberg-Marquardt step linearises everything, eliminates the landmarks by Schur complement
 //! (their blocks are 1x1), solves the reduced `15 n` system with faer's dense Cholesky and
 //! back-substitutes the depths.
 //!
@@ -36,7 +36,7 @@ use super::params::EstimatorParams;
 use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_block_into};
 use super::reprojection::{
     AnchoredCalib, AnchoredPoint, CameraExtrinsics, Matrix2x6, ReprojectionLinearisation,
-    huber_cost, huber_weight, shift_to_stamp,
+    shift_to_stamp,
 };
 use super::static_init::{StillnessParams, static_init};
 use super::vi_align::{AlignFrame, AlignParams, Alignment, align};
@@ -1171,7 +1171,7 @@ impl SlidingWindow {
         let goff = n * FRAME_DOF;
         let dim = n * FRAME_DOF + gdim;
         let scale = residual_scale(&self.params, &self.rig);
-        let delta = self.params.huber_delta;
+        let (loss, delta) = self.params.loss();
         let sc = &mut self.scratch;
         if sc.h.nrows() != dim {
             sc.h.resize_mut(dim, dim, 0.0);
@@ -1360,9 +1360,9 @@ impl SlidingWindow {
                     continue;
                 }
                 let sq = lin.residual.norm_squared();
-                cost += huber_cost(sq, delta);
-                let w = huber_weight(sq.sqrt(), delta);
-                // Whitened by the Huber weight: J' = sqrt(w) J, r' = sqrt(w) r.
+                cost += loss.cost(sq, delta);
+                let w = loss.weight(sq, delta);
+                // Whitened by the robust weight: J' = sqrt(w) J, r' = sqrt(w) r.
                 let sw = w.sqrt();
                 let r = [lin.residual.x * sw, lin.residual.y * sw];
                 let jr = [lin.d_rho.x * sw, lin.d_rho.y * sw];
@@ -1468,7 +1468,7 @@ impl SlidingWindow {
         );
         let td = self.td_shift();
         let scale = residual_scale(&self.params, &self.rig);
-        let delta = self.params.huber_delta;
+        let (loss, delta) = self.params.loss();
         let mut cost = 0.0;
         if let Some(prior) = &self.prior {
             let frames = &self.frames;
@@ -1510,7 +1510,7 @@ impl SlidingWindow {
                 let Some(r) = point.residual(&xy, target, cam, scale) else {
                     continue;
                 };
-                cost += huber_cost(r.norm_squared(), delta);
+                cost += loss.cost(r.norm_squared(), delta);
             }
         }
         cost
@@ -2148,7 +2148,7 @@ fn add_prior_calib(
     }
 }
 
-/// One visual residual's calibration terms, Huber-weighted by `w`, into `rows`: the global
+/// One visual residual's calibration terms, weighted by the robust loss's `w`, into `rows`: the global
 /// block, its coupling to the anchor and observing frames' poses (`poses`: their slots; `None`
 /// in the anchor frame), the gradient; and the landmark's coupling `hlg`. `jg` holds `gdim`
 /// columns (1, 6 or 7: fixed-size code for each).
@@ -2244,11 +2244,16 @@ fn information(pre: &Preintegration) -> Matrix15 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::estimator::reprojection::RobustLoss;
     use nalgebra::Translation3;
 
     /// A four-frame window with a prior on its first frame, IMU factors and stereo landmarks
-    /// (a few observations far off, so that Huber's branch is exercised).
+    /// (a few observations far off, so that the robust loss's outer branch is exercised).
     fn window() -> SlidingWindow {
+        window_with(RobustLoss::Auto)
+    }
+
+    fn window_with(robust_loss: RobustLoss) -> SlidingWindow {
         let r_b_c = UnitQuaternion::from_euler_angles(-std::f64::consts::FRAC_PI_2, 0.0, -1.5);
         let t_b_c0 = Isometry3::from_parts(Translation3::new(0.05, 0.02, -0.01), r_b_c);
         let rig = Rig {
@@ -2257,7 +2262,10 @@ mod tests {
             focal_px: 450.0,
         };
         let mut w = SlidingWindow::new(
-            EstimatorParams::default(),
+            EstimatorParams {
+                robust_loss,
+                ..EstimatorParams::default()
+            },
             rig,
             PreintegrationParams::default(),
         );
@@ -2378,6 +2386,13 @@ mod tests {
     /// landmark's inverse depth: this checks the accumulation of all factors into the system.
     #[test]
     fn assembled_gradient_matches_central_differences_of_the_cost() {
+        for loss in [RobustLoss::Huber, RobustLoss::Cauchy] {
+            gradient_matches_central_differences(loss);
+        }
+    }
+
+    fn gradient_matches_central_differences(loss: RobustLoss) {
+        let window = || window_with(loss);
         let mut w = window();
         w.linearise(Selection::All);
         let g = w.scratch.g.clone();
@@ -2413,7 +2428,7 @@ mod tests {
         }
     }
 
-    /// Every visual residual, whitened by the Huber weights `w` (computed here when empty), in
+    /// Every visual residual, whitened by the robust loss's weights `w` (computed here when empty), in
     /// the order `linearise` visits them.
     fn visual_residuals(w: &SlidingWindow, weights: &mut Vec<f64>) -> Vec<Vector2<f64>> {
         let scale = residual_scale(&w.params, &w.rig);
@@ -2445,7 +2460,8 @@ mod tests {
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
                 let r = point.residual(&o.xy, target, cam, scale).unwrap();
                 if fill {
-                    weights.push(huber_weight(r.norm(), w.params.huber_delta));
+                    let (loss, delta) = w.params.loss();
+                    weights.push(loss.weight(r.norm_squared(), delta));
                 }
                 out.push(r * weights[out.len()].sqrt());
             }
@@ -2458,6 +2474,13 @@ mod tests {
     /// the whitened residuals.
     #[test]
     fn assembled_visual_system_matches_numeric_jacobians() {
+        for loss in [RobustLoss::Huber, RobustLoss::Cauchy] {
+            visual_system_matches_numeric_jacobians(loss);
+        }
+    }
+
+    fn visual_system_matches_numeric_jacobians(loss: RobustLoss) {
+        let window = || window_with(loss);
         let mut w = window();
         w.linearise(Selection::All);
         let h_all = w.scratch.h.clone();
