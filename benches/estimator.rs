@@ -8,7 +8,9 @@
 //!
 //! Run: `cargo bench --bench estimator` (a 20 s simulated hall-easy flight is rendered into
 //! `target/bench-estimator/` on the first run), or set `RPEOD_BENCH_SEQ` to an ASL folder.
-//! `RPEOD_BENCH_WINDOWS=10,12,15` picks the window sizes, `RPEOD_BENCH_REPS` the repetitions.
+//! `RPEOD_BENCH_WINDOWS=10,12,15` picks the window sizes, `RPEOD_BENCH_REPS` the repetitions,
+//! `RPEOD_BENCH_CONFIGS=a.toml,b.toml` runs each configuration's `[estimator]` (interleaved with
+//! the others) instead of the defaults.
 //! The replay figures cover everything the estimator does per frame, preintegration included;
 //! "CPU" is the thread's CPU time (the minimum over the runs); allocations are counted by a
 //! counting global allocator.
@@ -28,8 +30,10 @@ use rpeod::vio::{VioCore, imu_params};
 #[path = "../tests/common/counting_alloc.rs"]
 mod counting_alloc;
 
-/// One replay: per-frame median and p95, replay wall and CPU ms, ATE m, allocations per frame.
-type Run = (f64, f64, f64, f64, f64, f64);
+/// One replay: per-frame median and p95, replay wall and CPU ms, ATE m, allocations per frame
+/// over the whole replay and over its last three quarters (once the window and its buffers
+/// have reached their working size).
+type Run = (f64, f64, f64, f64, f64, f64, f64);
 
 enum Recorded {
     Imu(ImuSample),
@@ -129,16 +133,32 @@ fn main() {
         .ok()
         .and_then(|r| r.parse().ok())
         .unwrap_or(3);
+    // (label, estimator parameters) of every configuration to compare.
+    let configs: Vec<(String, EstimatorParams)> = match std::env::var("RPEOD_BENCH_CONFIGS") {
+        Ok(list) => list
+            .split(',')
+            .map(|p| {
+                let c = rpeod::config::Config::load(std::path::Path::new(p.trim()))
+                    .unwrap_or_else(|e| panic!("RPEOD_BENCH_CONFIGS: {e}"));
+                (p.trim().to_string(), c.estimator)
+            })
+            .collect(),
+        Err(_) => vec![("defaults".into(), EstimatorParams::default())],
+    };
     let rig = Rig::from_calibration(cam0, cam1.filter(|_| stereo));
     let imu = imu_params(&seq);
     let gt = seq.groundtruth_trajectory();
 
-    let mut results: Vec<Vec<Run>> = vec![Vec::new(); windows.len()];
+    let cases: Vec<(usize, usize)> = (0..configs.len())
+        .flat_map(|c| windows.iter().map(move |&w| (c, w)))
+        .collect();
+    let mut results: Vec<Vec<Run>> = vec![Vec::new(); cases.len()];
     for _ in 0..reps {
-        for (wi, &w) in windows.iter().enumerate() {
+        for (wi, &(ci, w)) in cases.iter().enumerate() {
             let params = EstimatorParams {
                 window_size: w,
-                ..EstimatorParams::default()
+                mono: !stereo,
+                ..configs[ci].1
             };
             let mut core = VioCore::new(params, rig, imu);
             let mut per_frame = Vec::with_capacity(frames);
@@ -151,6 +171,8 @@ fn main() {
             let start = Instant::now();
             let cpu0 = thread_cpu_ms();
             let allocs0 = counting_alloc::allocations();
+            let warm = frames / 4;
+            let (mut seen, mut allocs_warm) = (0, 0);
             for r in &recorded {
                 match r {
                     Recorded::Imu(s) => {
@@ -159,6 +181,10 @@ fn main() {
                         }
                     }
                     Recorded::Frame(f) => {
+                        seen += 1;
+                        if seen == warm + 1 {
+                            allocs_warm = counting_alloc::allocations();
+                        }
                         if let Some(o) = core.push_frame(f).expect("frame") {
                             record(&core, o);
                         }
@@ -167,7 +193,9 @@ fn main() {
             }
             let wall = start.elapsed().as_secs_f64() * 1e3;
             let cpu = thread_cpu_ms() - cpu0;
-            let allocs = (counting_alloc::allocations() - allocs0) as f64 / frames as f64;
+            let allocs_end = counting_alloc::allocations();
+            let allocs = (allocs_end - allocs0) as f64 / frames as f64;
+            let allocs_steady = (allocs_end - allocs_warm) as f64 / (frames - warm) as f64;
             let ate = evaluate(
                 &gt,
                 &traj,
@@ -179,23 +207,25 @@ fn main() {
             .map_or(f64::NAN, |e| e.report.ate_rmse_m);
             let median = percentile(&mut per_frame, 0.5);
             let p95 = percentile(&mut per_frame, 0.95);
-            results[wi].push((median, p95, wall, cpu, ate, allocs));
+            results[wi].push((median, p95, wall, cpu, ate, allocs, allocs_steady));
         }
     }
-    for (wi, &w) in windows.iter().enumerate() {
+    for (wi, &(ci, w)) in cases.iter().enumerate() {
         let r = &mut results[wi];
         let mut med: Vec<f64> = r.iter().map(|x| x.0).collect();
         let mut p95: Vec<f64> = r.iter().map(|x| x.1).collect();
         let mut wall: Vec<f64> = r.iter().map(|x| x.2).collect();
         let mut cpu: Vec<f64> = r.iter().map(|x| x.3).collect();
         println!(
-            "window {w:>2}: estimator median {:>6.3} ms  p95 {:>6.3} ms  replay {:>7.3} ms/frame wall, {:>7.3} ms/frame CPU (min)  ATE {:.4} m  {:.1} allocations/frame  ({reps} runs)",
+            "{}, window {w:>2}: estimator median {:>6.3} ms  p95 {:>6.3} ms  replay {:>7.3} ms/frame wall, {:>7.3} ms/frame CPU (min)  ATE {:.4} m  {:.1} allocations/frame ({:.2} after the first quarter)  ({reps} runs)",
+            configs[ci].0,
             percentile(&mut med, 0.5),
             percentile(&mut p95, 0.5),
             percentile(&mut wall, 0.5) / frames as f64,
             percentile(&mut cpu, 0.0) / frames as f64,
             r[0].4,
             r[0].5,
+            r[0].6,
         );
     }
 }

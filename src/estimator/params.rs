@@ -8,10 +8,14 @@ use super::reprojection::RobustLoss;
 pub struct EstimatorParams {
     /// Frames kept after marginalisation (the optimiser sees one more: the newest).
     pub window_size: usize,
-    /// Levenberg-Marquardt iterations per frame at most.
+    /// Levenberg-Marquardt iterations per frame at most, stereo...
     pub max_iterations: usize,
+    /// ... and monocular: its depths come from motion alone and keep improving over a 4th
+    /// iteration (hall-hard mono went 4.3 -> 17 cm at 3), where stereo's did not (within
+    /// 0.15 cm on seven flights, 8 % less estimator time).
+    pub mono_max_iterations: usize,
     /// Time budget of one frame's optimisation, ms (checked between iterations). 0 turns the
-    /// clock off: only `max_iterations` bounds a solve, so a run's trajectory no longer depends
+    /// clock off: only the iteration count bounds a solve, so a run's trajectory no longer depends
     /// on the machine's load (for A/B comparisons and reproducible benchmarks).
     pub max_solve_ms: f64,
     /// Pixel noise of a feature position, px (standard deviation).
@@ -78,7 +82,8 @@ impl Default for EstimatorParams {
     fn default() -> Self {
         EstimatorParams {
             window_size: 15,
-            max_iterations: 4,
+            max_iterations: 3,
+            mono_max_iterations: 4,
             max_solve_ms: 25.0,
             pixel_sigma: 1.0,
             robust_loss: RobustLoss::Auto,
@@ -112,6 +117,15 @@ impl Default for EstimatorParams {
 }
 
 impl EstimatorParams {
+    /// Levenberg-Marquardt iterations per frame at most, for this mode.
+    pub fn iterations(&self) -> usize {
+        if self.mono {
+            self.mono_max_iterations
+        } else {
+            self.max_iterations
+        }
+    }
+
     /// The reprojection factors' robust loss and its scale (standard deviations). `auto` is
     /// Cauchy with stereo and Huber with `mono`: on the simulated flights Cauchy cut the stereo
     /// ATE by a third to a half (tracks that slid off their landmark stop pulling), but made
@@ -137,6 +151,9 @@ impl EstimatorParams {
         }
         if self.max_iterations == 0 {
             return Some(("estimator.max_iterations", "must be positive"));
+        }
+        if self.mono_max_iterations == 0 {
+            return Some(("estimator.mono_max_iterations", "must be positive"));
         }
         if !(self.max_solve_ms.is_finite() && self.max_solve_ms >= 0.0) {
             return Some((

@@ -1664,11 +1664,12 @@ impl SlidingWindow {
         let mut cost = self.linearise(Selection::All);
         self.scratch.factored_lambda = None;
         let mut iterations = 0;
-        while iterations < self.params.max_iterations {
+        let max_iterations = self.params.iterations();
+        while iterations < max_iterations {
             iterations += 1;
             // The last iteration only needs the new cost: nothing solves its system (with
             // online calibration the full linearisation also costs its priors).
-            let last = iterations == self.params.max_iterations && self.layout.dim() == 0;
+            let last = iterations == max_iterations && self.layout.dim() == 0;
             self.backup();
             let Some(norm) = self.step(lambda) else {
                 self.restore();
