@@ -87,7 +87,7 @@ impl Default for EstimatorParams {
             max_solve_ms: 25.0,
             pixel_sigma: 1.0,
             robust_loss: RobustLoss::Auto,
-            huber_delta: 2.0,
+            huber_delta: 1.0,
             cauchy_scale: 0.7,
             outlier_px: 3.0,
             keyframe_parallax_px: 10.0,

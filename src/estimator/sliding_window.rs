@@ -2265,6 +2265,9 @@ mod tests {
         let mut w = SlidingWindow::new(
             EstimatorParams {
                 robust_loss,
+                // Away from the fixture's ~0.9-sigma residuals: central differences straddling
+                // Huber's kink (where its second derivative jumps) are off by ~h |J|^2 / 4.
+                huber_delta: 2.0,
                 ..EstimatorParams::default()
             },
             rig,
