@@ -10,7 +10,8 @@
 //! `target/bench-estimator/` on the first run), or set `RPEOD_BENCH_SEQ` to an ASL folder.
 //! `RPEOD_BENCH_WINDOWS=10,12,15` picks the window sizes, `RPEOD_BENCH_REPS` the repetitions,
 //! `RPEOD_BENCH_CONFIGS=a.toml,b.toml` runs each configuration's `[estimator]` (interleaved with
-//! the others) instead of the defaults.
+//! the others) instead of the defaults, and `RPEOD_BENCH_TRAP_ALLOCS=N` prints a backtrace of each
+//! of the first N allocations after the warm-up quarter.
 //! The replay figures cover everything the estimator does per frame, preintegration included;
 //! "CPU" is the thread's CPU time (the minimum over the runs); allocations are counted by a
 //! counting global allocator.
@@ -149,6 +150,10 @@ fn main() {
     let imu = imu_params(&seq);
     let gt = seq.groundtruth_trajectory();
 
+    // Backtraces of the first N allocations once warmed up (stderr), to find them.
+    let trap_allocs: Option<usize> = std::env::var("RPEOD_BENCH_TRAP_ALLOCS")
+        .ok()
+        .and_then(|n| n.parse().ok());
     let cases: Vec<(usize, usize)> = (0..configs.len())
         .flat_map(|c| windows.iter().map(move |&w| (c, w)))
         .collect();
@@ -184,6 +189,9 @@ fn main() {
                         seen += 1;
                         if seen == warm + 1 {
                             allocs_warm = counting_alloc::allocations();
+                            if let Some(n) = trap_allocs {
+                                counting_alloc::trap_next(n);
+                            }
                         }
                         if let Some(o) = core.push_frame(f).expect("frame") {
                             record(&core, o);

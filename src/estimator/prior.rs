@@ -99,9 +99,7 @@ impl Prior {
 
     /// Stacked `dx` at the given points (same order as `frames`), into `out`.
     pub fn difference(&self, points: impl Fn(u64) -> LinPoint, out: &mut DVector<f64>) {
-        if out.len() != self.dim() {
-            *out = DVector::zeros(self.dim());
-        }
+        ensure_len(out, self.dim());
         for (k, (&f, x0)) in self.frames.iter().zip(&self.x0).enumerate() {
             out.fixed_rows_mut::<FRAME_DOF>(k * FRAME_DOF)
                 .copy_from(&state_difference(&points(f), x0));
@@ -142,9 +140,26 @@ pub struct SchurScratch {
     k: DMatrix<f64>,
 }
 
-fn ensure(m: &mut DMatrix<f64>, r: usize, c: usize) {
+/// Makes `m` an `r x c` matrix, keeping its contents only if it already was one. A new shape
+/// reuses the old allocation when it fits: the prior's size alternates between the window's
+/// two frame counts, and a fresh `DMatrix::zeros` each time was most of the estimator's
+/// remaining per-frame allocations.
+pub(super) fn ensure(m: &mut DMatrix<f64>, r: usize, c: usize) {
     if m.shape() != (r, c) {
-        *m = DMatrix::zeros(r, c);
+        let mut v: Vec<f64> = std::mem::replace(m, DMatrix::zeros(0, 0)).data.into();
+        v.clear();
+        v.resize(r * c, 0.0);
+        *m = DMatrix::from_vec(r, c, v);
+    }
+}
+
+/// [`ensure`] for a vector.
+pub(super) fn ensure_len(x: &mut DVector<f64>, n: usize) {
+    if x.len() != n {
+        let mut v: Vec<f64> = std::mem::replace(x, DVector::zeros(0)).data.into();
+        v.clear();
+        v.resize(n, 0.0);
+        *x = DVector::from_vec(v);
     }
 }
 
@@ -182,9 +197,7 @@ pub fn schur_block_into(h: &DMatrix<f64>, g: &DVector<f64>, gone: usize, s: &mut
     s.out_h
         .view_mut((lo, lo), (hi, hi))
         .copy_from(&h.view((m0 + FRAME_DOF, m0 + FRAME_DOF), (hi, hi)));
-    if s.out_g.len() != r {
-        s.out_g = DVector::zeros(r);
-    }
+    ensure_len(&mut s.out_g, r);
     s.out_g.rows_mut(0, lo).copy_from(&g.rows(0, lo));
     s.out_g
         .rows_mut(lo, hi)
@@ -196,17 +209,29 @@ pub fn schur_block_into(h: &DMatrix<f64>, g: &DVector<f64>, gone: usize, s: &mut
     s.h_mr
         .columns_mut(lo, hi)
         .copy_from(&h.view((m0, m0 + FRAME_DOF), (FRAME_DOF, hi)));
-    // K = H_mm^+ H_mr;  H_rr - H_rm K;  g_r - K^T g_m.
+    // K = H_mm^+ H_mr;  H_rr - H_rm K;  g_r - K^T g_m. By 15-vectors, not a general GEMM:
+    // matrixmultiply allocates its packing buffers on every call, and this runs every frame.
     ensure(&mut s.k, FRAME_DOF, r);
-    s.k.gemm(1.0, &inv, &s.h_mr, 0.0);
-    s.out_h.gemm_tr(-1.0, &s.h_mr, &s.k, 1.0);
+    for c in 0..r {
+        let k_c: Vector15 = inv * s.h_mr.fixed_view::<FRAME_DOF, 1>(0, c);
+        s.k.fixed_view_mut::<FRAME_DOF, 1>(0, c).copy_from(&k_c);
+    }
     let g_m = g.fixed_rows::<FRAME_DOF>(m0);
     s.out_g.gemv_tr(-1.0, &s.k, &g_m, 1.0);
+    // The lower triangle, mirrored: the result is symmetric by construction.
+    let (h_mr, k) = (s.h_mr.as_slice(), s.k.as_slice());
+    let out = s.out_h.as_mut_slice();
+    for j in 0..r {
+        let k_j = &k[j * FRAME_DOF..(j + 1) * FRAME_DOF];
+        for i in j..r {
+            let h_i = &h_mr[i * FRAME_DOF..(i + 1) * FRAME_DOF];
+            let dot: f64 = h_i.iter().zip(k_j).map(|(a, b)| a * b).sum();
+            out[j * r + i] -= dot;
+        }
+    }
     for j in 0..r {
         for i in j + 1..r {
-            let v = 0.5 * (s.out_h[(i, j)] + s.out_h[(j, i)]);
-            s.out_h[(i, j)] = v;
-            s.out_h[(j, i)] = v;
+            out[i * r + j] = out[j * r + i];
         }
     }
 }

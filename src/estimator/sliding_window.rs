@@ -33,7 +33,7 @@ use super::online_calib::{
 };
 use super::output::EstimatorOutput;
 use super::params::EstimatorParams;
-use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, schur_block_into};
+use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, ensure_len, schur_block_into};
 use super::reprojection::{
     AnchoredCalib, AnchoredPoint, CameraExtrinsics, Matrix2x6, ReprojectionLinearisation,
     shift_to_stamp,
@@ -342,6 +342,9 @@ pub struct SlidingWindow {
     /// does not allocate for them.
     spare_samples: Vec<Vec<ImuSample>>,
     spare_obs: Vec<Vec<Obs>>,
+    /// The most samples one preintegration has held: every recycled buffer is given room for
+    /// it, so that a buffer of a short factor does not grow again when a merge reuses it.
+    max_samples: usize,
     /// Online calibration: which global states, their estimate (`rig` follows its extrinsics),
     /// the configured values (prior centre, reset value) and cam1's calibrated mounting on cam0.
     layout: CalibLayout,
@@ -425,6 +428,7 @@ impl SlidingWindow {
             align_buffer: Vec::new(),
             align_since_ns: None,
             spare_samples: Vec::new(),
+            max_samples: 0,
             spare_obs: Vec::new(),
             layout: CalibLayout::from_params(&params),
             calib: calib_cfg,
@@ -594,7 +598,7 @@ impl SlidingWindow {
         }
         let prev = self.frames.last().expect("non-empty window");
         let pre = Preintegration::with_buffer(
-            self.spare_samples.pop().unwrap_or_default(),
+            sample_buffer(&mut self.spare_samples, &mut self.max_samples, 0),
             &self.imu,
             prev.t_ns,
             ff.t_ns,
@@ -1216,9 +1220,7 @@ impl SlidingWindow {
             let lookup = |seq: u64| prior_lin_point(frames, seq);
             prior.difference(lookup, &mut sc.dx);
             prior.calib_difference(&self.calib, &mut sc.dx);
-            if sc.prior_hdx.len() != sc.dx.len() {
-                sc.prior_hdx = DVector::zeros(sc.dx.len());
-            }
+            ensure_len(&mut sc.prior_hdx, sc.dx.len());
             sc.prior_hdx.gemv(1.0, &prior.h, &sc.dx, 0.0);
             cost += 2.0 * (prior.g0.dot(&sc.dx) + 0.5 * sc.dx.dot(&sc.prior_hdx));
             sc.prior_hdx += &prior.g0;
@@ -1883,8 +1885,9 @@ impl SlidingWindow {
         }
         let (t_i, bias) = (self.frames[n - 3].t_ns, self.frames[n - 3].bias);
         let t_j = self.frames[n - 1].t_ns;
+        let needed = merged.len() + 2;
         let pre = Preintegration::with_buffer(
-            self.spare_samples.pop().unwrap_or_default(),
+            sample_buffer(&mut self.spare_samples, &mut self.max_samples, needed),
             merged,
             t_i,
             t_j,
@@ -2052,6 +2055,20 @@ fn imu_residual(r9: &nalgebra::SVector<f64, 9>, fi: &Frame, fj: &Frame) -> Vecto
 /// column, from the top of its diagonal block down (the block lower triangle).
 fn block_lower(dim: usize) -> impl Iterator<Item = std::ops::Range<usize>> {
     (0..dim).map(move |j| j * dim + j / FRAME_DOF * FRAME_DOF..(j + 1) * dim)
+}
+
+/// A recycled (or new) IMU sample buffer with room for `needed` samples and for the longest
+/// preintegration so far.
+fn sample_buffer(
+    spare: &mut Vec<Vec<ImuSample>>,
+    max_samples: &mut usize,
+    needed: usize,
+) -> Vec<ImuSample> {
+    *max_samples = (*max_samples).max(needed);
+    let mut b = spare.pop().unwrap_or_default();
+    b.clear();
+    b.reserve(*max_samples);
+    b
 }
 
 /// The rows of a 2x6 Jacobian scaled by `s`.
