@@ -36,7 +36,7 @@ use super::params::EstimatorParams;
 use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, ensure_len, schur_block_into};
 use super::reprojection::{
     AnchoredCalib, AnchoredPoint, CameraExtrinsics, Matrix2x6, ReprojectionLinearisation,
-    shift_to_stamp,
+    RobustLoss, shift_to_stamp,
 };
 use super::static_init::{StillnessParams, static_init};
 use super::vi_align::{AlignFrame, AlignParams, Alignment, align};
@@ -1175,7 +1175,7 @@ impl SlidingWindow {
         let goff = n * FRAME_DOF;
         let dim = n * FRAME_DOF + gdim;
         let scale = residual_scale(&self.params, &self.rig);
-        let (loss, delta) = self.params.loss();
+        let (loss, delta) = self.loss();
         let sc = &mut self.scratch;
         if sc.h.nrows() != dim {
             sc.h.resize_mut(dim, dim, 0.0);
@@ -1470,7 +1470,7 @@ impl SlidingWindow {
         );
         let td = self.td_shift();
         let scale = residual_scale(&self.params, &self.rig);
-        let (loss, delta) = self.params.loss();
+        let (loss, delta) = self.loss();
         let mut cost = 0.0;
         if let Some(prior) = &self.prior {
             let frames = &self.frames;
@@ -1648,6 +1648,20 @@ impl SlidingWindow {
             self.set_calib(c);
         }
         Some(norm.sqrt())
+    }
+
+    /// The reprojection loss of this solve: the configured one, except that Cauchy waits for a
+    /// full window. Right after a (re)initialisation the states are rough and many residuals
+    /// are large for that reason alone; a redescending loss would discount exactly the
+    /// observations that have to pull the states in (a reset mid-flight in `tests/service.rs`
+    /// left 0.6 m errors with Cauchy from the first frame, none with Huber until full).
+    fn loss(&self) -> (RobustLoss, f64) {
+        match self.params.loss() {
+            (RobustLoss::Cauchy, _) if self.frames.len() <= self.params.window_size => {
+                (RobustLoss::Huber, self.params.huber_delta)
+            }
+            l => l,
+        }
     }
 
     /// Levenberg-Marquardt within the iteration and time budget; returns iterations run.
@@ -2262,7 +2276,6 @@ fn information(pre: &Preintegration) -> Matrix15 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::estimator::reprojection::RobustLoss;
     use nalgebra::Translation3;
 
     /// A four-frame window with a prior on its first frame, IMU factors and stereo landmarks
@@ -2282,6 +2295,8 @@ mod tests {
         let mut w = SlidingWindow::new(
             EstimatorParams {
                 robust_loss,
+                // Its four frames are a full window (Cauchy applies from a full window on).
+                window_size: 3,
                 // Away from the fixture's ~0.9-sigma residuals: central differences straddling
                 // Huber's kink (where its second derivative jumps) are off by ~h |J|^2 / 4.
                 huber_delta: 2.0,
@@ -2393,6 +2408,15 @@ mod tests {
         f.state.velocity += Vector3::new(d[6], d[7], d[8]);
     }
 
+    /// Cauchy waits for a full window; until then the solve uses Huber.
+    #[test]
+    fn cauchy_starts_with_a_full_window() {
+        let mut w = window_with(RobustLoss::Cauchy);
+        assert_eq!(w.loss().0, RobustLoss::Cauchy);
+        w.params.window_size = w.frames.len();
+        assert_eq!(w.loss(), (RobustLoss::Huber, w.params.huber_delta));
+    }
+
     #[test]
     fn cost_alone_equals_the_linearisation_cost() {
         let mut w = window();
@@ -2415,6 +2439,7 @@ mod tests {
     fn gradient_matches_central_differences(loss: RobustLoss) {
         let window = || window_with(loss);
         let mut w = window();
+        assert_eq!(w.loss().0, loss, "the fixture must exercise {loss:?}");
         w.linearise(Selection::All);
         let g = w.scratch.g.clone();
         let h = 1e-6;
@@ -2481,7 +2506,7 @@ mod tests {
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
                 let r = point.residual(&o.xy, target, cam, scale).unwrap();
                 if fill {
-                    let (loss, delta) = w.params.loss();
+                    let (loss, delta) = w.loss();
                     weights.push(loss.weight(r.norm_squared(), delta));
                 }
                 out.push(r * weights[out.len()].sqrt());
