@@ -4,7 +4,8 @@
 //! z-up, body = IMU frame) joined to the previous frame by an IMU factor. Landmarks live in
 //! inverse depth anchored in the cam0 frame of their first observation in the window; every
 //! other observation (cam0 or cam1, any frame) is a reprojection factor with a robust loss
-//! (Cauchy for stereo, Huber for mono). One Levenberg-Marquardt step linearises everything, eliminates the landmarks by Schur complement
+//! (Cauchy for stereo once the window is full, Huber before that and for mono). One
+//! Levenberg-Marquardt step linearises everything, eliminates the landmarks by Schur complement
 //! (their blocks are 1x1), solves the reduced `15 n` system with faer's dense Cholesky and
 //! back-substitutes the depths.
 //!
@@ -33,7 +34,9 @@ use super::online_calib::{
 };
 use super::output::EstimatorOutput;
 use super::params::EstimatorParams;
-use super::prior::{FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, ensure_len, schur_block_into};
+use super::prior::{
+    FRAME_DOF, LinPoint, Matrix15, Prior, Vector15, ensure, ensure_len, schur_block_into,
+};
 use super::reprojection::{
     AnchoredCalib, AnchoredPoint, CameraExtrinsics, Matrix2x6, ReprojectionLinearisation,
     RobustLoss, shift_to_stamp,
@@ -1177,19 +1180,14 @@ impl SlidingWindow {
         let scale = residual_scale(&self.params, &self.rig);
         let (loss, delta) = self.loss();
         let sc = &mut self.scratch;
-        if sc.h.nrows() != dim {
-            sc.h.resize_mut(dim, dim, 0.0);
-        }
+        ensure(&mut sc.h, dim, dim);
         // Every factor adds into the block lower triangle only (blocks (i, j), i >= j): the
         // rest of `h` is never read (see `schur`).
         let h = sc.h.as_mut_slice();
         for r in block_lower(dim) {
             h[r].fill(0.0);
         }
-        // nalgebra's resize re-allocates even to the same size: resize only when it changes.
-        if sc.g.len() != dim {
-            sc.g = DVector::zeros(dim);
-        }
+        ensure_len(&mut sc.g, dim);
         sc.g.fill(0.0);
         sc.blocks.clear();
         sc.hpl.clear();
@@ -1524,16 +1522,12 @@ impl SlidingWindow {
         let gdim = self.layout.dim();
         let sc = &mut self.scratch;
         let dim = sc.h.nrows();
-        if sc.hs.nrows() != dim {
-            sc.hs.resize_mut(dim, dim, 0.0);
-        }
+        ensure(&mut sc.hs, dim, dim);
         let (h, hs) = (sc.h.as_slice(), sc.hs.as_mut_slice());
         for r in block_lower(dim) {
             hs[r.clone()].copy_from_slice(&h[r]);
         }
-        if sc.gs.len() != dim {
-            sc.gs = DVector::zeros(dim);
-        }
+        ensure_len(&mut sc.gs, dim);
         sc.gs.copy_from(&sc.g);
         if lambda > 0.0 {
             for i in 0..dim {
