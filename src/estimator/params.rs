@@ -29,6 +29,11 @@ pub struct EstimatorParams {
     pub cauchy_scale: f64,
     /// Observations farther than this from their projection after a solve are dropped, px.
     pub outlier_px: f64,
+    /// First-estimate Jacobians (Basalt's fixed linearisation points): once a frame is in a
+    /// marginalisation prior, every factor's Jacobians by that frame are evaluated at the
+    /// state the prior was linearised at (residuals still at the current state), so the prior
+    /// and the factors agree on the unobservable directions (yaw, position).
+    pub first_estimate_jacobians: bool,
     /// The second-newest frame becomes a keyframe (and the oldest is marginalised) when its
     /// mean parallax to the frame before exceeds this, px...
     pub keyframe_parallax_px: f64,
@@ -90,6 +95,7 @@ impl Default for EstimatorParams {
             huber_delta: 1.0,
             cauchy_scale: 0.7,
             outlier_px: 3.0,
+            first_estimate_jacobians: false,
             keyframe_parallax_px: 10.0,
             keyframe_min_common: 20,
             keyframe_max_interval_s: 0.5,

@@ -4,8 +4,9 @@
 //! `E(x) = g0^T dx + dx^T H dx / 2` with `dx = x [-] x0` per frame, in the frame order
 //! `[dtheta, dp, dv, dbg, dba]` (`dtheta = Log(R0^T R)`, the rest differences): its Hessian
 //! `H` is fixed, so the prior keeps the first-estimate Jacobians it was built with (the
-//! consistency that FEJ is about, applied to the prior; the window's other factors are
-//! relinearised every iteration, as VINS-Fusion does). The derivative of `dx` by the window's
+//! consistency that FEJ is about, applied to the prior; by default the window's other factors
+//! are relinearised every iteration, as VINS-Fusion does, and with `first_estimate_jacobians`
+//! they too are linearised at `x0`, as Basalt does). The derivative of `dx` by the window's
 //! update is taken as the identity: exact at `x0` for every block, and for the rotation block off
 //! by `Jr^-1(dtheta) - I = O(|dtheta|)`, a fraction of a percent for the few milliradians a
 //! frame moves while it stays in the window (VINS-Fusion makes the same approximation).

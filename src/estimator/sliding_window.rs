@@ -18,6 +18,13 @@
 //!
 //! Optionally (off by default) the camera-IMU time offset and cam0's extrinsics are estimated
 //! too: global states after the frames' blocks (`online_calib`), kept by the prior.
+//!
+//! `first_estimate_jacobians` (off by default) fixes a frame's linearisation point once it enters
+//! a marginalisation prior, as Basalt does: its IMU and visual factors then take their Jacobians
+//! at that point (the prior's `x0`) and their residuals at the current state, so no factor
+//! claims information along directions (yaw, position) the prior's linearisation holds
+//! unobservable. On 13 flights it changed stereo ATE by at most 0.01 cm, made 8 of 13 monocular
+//! runs worse (vicon-easy 2.05 -> 3.32 cm) and cost 16 % more estimator time, hence off.
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -125,6 +132,9 @@ struct Frame {
     /// The time offset this frame's time was shifted by (`t_ns` = stamp + this, on the IMU's
     /// clock), ns: its observations are moved by `td - td_ns` (`online_calib`).
     td_ns: i64,
+    /// With first-estimate Jacobians: the state its factors are linearised at, fixed when the
+    /// frame entered a marginalisation prior (the prior's `x0` for it).
+    fej: Option<LinPoint>,
 }
 
 impl Frame {
@@ -138,6 +148,11 @@ impl Frame {
             state: self.state,
             bias: self.bias,
         }
+    }
+
+    /// Where the factors' Jacobians by this frame are evaluated.
+    fn jacobian_point(&self) -> LinPoint {
+        self.fej.unwrap_or_else(|| self.lin_point())
     }
 }
 
@@ -248,6 +263,10 @@ struct Scratch {
     /// Window slot of a frame by `seq - frames[0].seq` (`u8::MAX`: not in the window).
     slot_of: Vec<u8>,
     rot_t: Vec<Matrix3<f64>>,
+    /// With fixed linearisation points: the current rotations (`rot_t` then holds those of the
+    /// Jacobians), and which slots have one.
+    rot_t_now: Vec<Matrix3<f64>>,
+    fixed: Vec<bool>,
     delta: Vec<f64>,
     chol: DenseCholesky,
     /// The damping `chol` holds a factorisation of, if it holds one of this frame's system.
@@ -617,6 +636,7 @@ impl SlidingWindow {
             info: information(&pre),
             preint: Some(pre),
             td_ns: self.shift_ns,
+            fej: None,
         };
         self.next_seq += 1;
         self.frames.push(frame);
@@ -860,6 +880,7 @@ impl SlidingWindow {
             preint: None,
             info: Matrix15::zeros(),
             td_ns: self.shift_ns,
+            fej: None,
         };
         self.prior = Some(Prior::on_frame(seq, frame.lin_point(), info));
         self.frames.push(frame);
@@ -1006,6 +1027,7 @@ impl SlidingWindow {
                 info: preint.as_ref().map_or(Matrix15::zeros(), information),
                 preint,
                 td_ns: self.shift_ns,
+                fej: None,
             });
             self.add_observations(ff);
         }
@@ -1270,7 +1292,13 @@ impl SlidingWindow {
                 .preint
                 .as_ref()
                 .expect("every frame but the first has one");
-            let (r9, jac) = pre.residual_with_jacobians(&fi.state, &fj.state, &fi.bias);
+            let (r9, jac) = if fi.fej.is_some() || fj.fej.is_some() {
+                let (li, lj) = (fi.jacobian_point(), fj.jacobian_point());
+                let (_, jac) = pre.residual_with_jacobians(&li.state, &lj.state, &li.bias);
+                (pre.residual(&fi.state, &fj.state, &fi.bias), jac)
+            } else {
+                pre.residual_with_jacobians(&fi.state, &fj.state, &fi.bias)
+            };
             let r = imu_residual(&r9, fi, fj);
             let mut ji = Matrix15::zeros();
             let mut jj = Matrix15::zeros();
@@ -1306,7 +1334,21 @@ impl SlidingWindow {
         // Visual factors. Only the lower triangle of the pose-pose blocks is accumulated (the
         // Cholesky reads no more; `schur` completes the matrix when the marginalisation needs
         // it). The anchor's blocks are summed per landmark and added once.
-        transposed_rotations(&self.frames, &mut sc.rot_t);
+        // With fixed linearisation points, `rot_t` and the positions below are the Jacobians'
+        // and the residuals are recomputed at the current states where they differ.
+        jacobian_rotations(&self.frames, &mut sc.rot_t);
+        sc.fixed.clear();
+        sc.fixed.extend(self.frames.iter().map(|f| f.fej.is_some()));
+        let any_fixed = sc.fixed.contains(&true);
+        if any_fixed {
+            transposed_rotations(&self.frames, &mut sc.rot_t_now);
+        }
+        let jac_pos = |slot: usize| -> &Vector3<f64> {
+            let f = &self.frames[slot];
+            f.fej
+                .as_ref()
+                .map_or(&f.state.position, |l| &l.state.position)
+        };
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         // cam1 from cam0 (identity for cam0), for the extrinsic columns.
@@ -1332,7 +1374,13 @@ impl SlidingWindow {
             let fa = &self.frames[a];
             let ra = sc.rot_t[a].transpose();
             let bearing = bearing_at_stamp(l, td.map(|t| t - fa.td()));
-            let point = AnchoredPoint::new(&bearing, l.rho, &ra, &fa.state.position, &cam0);
+            let point = AnchoredPoint::new(&bearing, l.rho, &ra, jac_pos(a), &cam0);
+            let point_now = if sc.fixed[a] {
+                let ra_now = sc.rot_t_now[a].transpose();
+                AnchoredPoint::new(&bearing, l.rho, &ra_now, &fa.state.position, &cam0)
+            } else {
+                point
+            };
             let calib =
                 (gdim > 0).then(|| AnchoredCalib::new(&bearing, &l.bearing_vel, l.rho, &ra, &cam0));
             let mut hlg = GlobalVector::zeros();
@@ -1352,12 +1400,19 @@ impl SlidingWindow {
                 let Some(j) = slot_of(o.frame) else {
                     continue;
                 };
-                let target = (j != a).then(|| (&sc.rot_t[j], &self.frames[j].state.position));
+                let target = (j != a).then(|| (&sc.rot_t[j], jac_pos(j)));
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
                 let xy = obs_at_stamp(o, td.map(|t| t - self.frames[j].td()));
-                let lin = point.observe(&xy, target, cam, scale);
+                let mut lin = point.observe(&xy, target, cam, scale);
                 if lin.depth <= 1e-3 || !lin.residual.iter().all(|x| x.is_finite()) {
                     continue;
+                }
+                if sc.fixed[a] || sc.fixed[j] {
+                    let now = (j != a).then(|| (&sc.rot_t_now[j], &self.frames[j].state.position));
+                    let Some(r) = point_now.residual(&xy, now, cam, scale) else {
+                        continue;
+                    };
+                    lin.residual = r;
                 }
                 let sq = lin.residual.norm_squared();
                 cost += loss.cost(sq, delta);
@@ -1861,13 +1916,30 @@ impl SlidingWindow {
         prior.x0.clear();
         prior
             .x0
-            .extend(self.frames[1..].iter().map(Frame::lin_point));
+            .extend(self.frames[1..].iter().map(Frame::jacobian_point));
         // The calibration is kept, linearised here like the frames.
         let gdim = self.layout.dim();
         prior.calib = (gdim > 0).then_some(CalibPoint {
             layout: self.layout,
             x0: self.calib,
         });
+        if self.frames[1..].iter().any(|f| f.fej.is_some()) {
+            // The Schur gradient is the prior's at the current states, `dx` from the fixed
+            // points `x0`: the prior's own gradient there is `g0 + H dx`.
+            let frames = &self.frames;
+            let dx = &mut self.scratch.dx;
+            prior.difference(|seq| prior_lin_point(frames, seq), dx);
+            prior.calib_difference(&self.calib, dx);
+            prior.g0.gemv(-1.0, &prior.h, dx, 1.0);
+        }
+        if self.params.first_estimate_jacobians {
+            for f in &mut self.frames[1..] {
+                f.fej.get_or_insert(LinPoint {
+                    state: f.state,
+                    bias: f.bias,
+                });
+            }
+        }
         self.prior = Some(prior);
         let old = self.frames[0].seq;
         self.reanchor(old);
@@ -2026,6 +2098,20 @@ fn start_information(
         }
     }
     info
+}
+
+/// [`transposed_rotations`] at the frames' Jacobian points ([`Frame::jacobian_point`]).
+fn jacobian_rotations(frames: &[Frame], out: &mut Vec<Matrix3<f64>>) {
+    out.clear();
+    out.extend(frames.iter().map(|f| {
+        f.fej
+            .as_ref()
+            .map_or(&f.state, |l| &l.state)
+            .rotation
+            .to_rotation_matrix()
+            .into_inner()
+            .transpose()
+    }));
 }
 
 /// `R_w_b^T` of every frame, in window order (the visual factors' per-frame rotations).
@@ -2334,6 +2420,7 @@ mod tests {
                 preint,
                 info,
                 td_ns: 0,
+                fej: None,
             });
         }
         let x0 = w.frames[0].lin_point();
@@ -2659,5 +2746,115 @@ mod tests {
                 "landmark {k}"
             );
         }
+    }
+
+    /// The fixture with every frame's linearisation point fixed at its state, weights 1 (so
+    /// that two linearisations' information compares exactly); `moved`: then frames 1 and 2
+    /// move by `dx` (returned stacked per frame, landmarks unmoved).
+    fn fixed_window(moved: bool) -> (SlidingWindow, DVector<f64>) {
+        let mut w = window_with(RobustLoss::Huber);
+        w.params.huber_delta = 1e6;
+        w.params.first_estimate_jacobians = true;
+        for f in &mut w.frames {
+            f.fej = Some(f.lin_point());
+        }
+        let mut dx = DVector::zeros(w.frames.len() * FRAME_DOF);
+        if moved {
+            for (slot, dof, h) in [(1, 0, 2e-4), (1, 4, 3e-4), (2, 2, -1e-4), (2, 3, 2e-4)] {
+                perturb(&mut w, slot, dof, h);
+                dx[slot * FRAME_DOF + dof] = h;
+            }
+            for (slot, dof, h) in [(2, 7, 5e-4), (1, 8, -2e-4)] {
+                perturb(&mut w, slot, dof, h);
+                dx[slot * FRAME_DOF + dof] = h;
+            }
+        }
+        (w, dx)
+    }
+
+    /// Fixed points: the Jacobians (hence the information) stay those of the fixed states while
+    /// the residuals, cost and gradient follow the current ones.
+    #[test]
+    fn fixed_linearisation_points_keep_the_jacobians_and_move_the_residuals() {
+        let (mut a, _) = fixed_window(false);
+        let (mut b, dx) = fixed_window(true);
+        let ca = a.linearise(Selection::All);
+        let cb = b.linearise(Selection::All);
+        assert!(
+            (cb - b.cost()).abs() <= 1e-12 * cb,
+            "cost at the current states"
+        );
+        assert!(
+            (cb - ca).abs() > 1e-6 * ca,
+            "the cost must move: {ca} vs {cb}"
+        );
+        let (sa, sb) = (&mut a.scratch, &mut b.scratch);
+        mirror_lower(&mut sa.h);
+        mirror_lower(&mut sb.h);
+        let scale = sa.h.amax();
+        assert!(
+            (&sa.h - &sb.h).amax() <= 1e-9 * scale,
+            "information differs by {:e} (of {scale:e})",
+            (&sa.h - &sb.h).amax()
+        );
+        assert_eq!(sa.blocks.len(), sb.blocks.len());
+        for (ba, bb) in sa.blocks.iter().zip(&sb.blocks) {
+            assert!((ba.hll - bb.hll).abs() <= 1e-9 * ba.hll);
+        }
+        for ((ka, va), (kb, vb)) in sa.hpl.iter().zip(&sb.hpl) {
+            assert_eq!(ka, kb);
+            assert!((va - vb).amax() <= 1e-9 * va.amax().max(1e-12));
+        }
+        // The gradient moves by the information times the step, to first order: poses...
+        let want = &sa.g + &sa.h * &dx;
+        let moved = (&want - &sa.g).norm();
+        assert!(moved > 1e-6 * sa.g.norm(), "a step the test can see");
+        let err = (&sb.g - &want).norm();
+        assert!(
+            err <= 1e-2 * moved,
+            "pose gradient off by {err:e} of {moved:e}"
+        );
+        // ... and landmarks (their coupling with the moved poses).
+        for (ba, bb) in sa.blocks.iter().zip(&sb.blocks) {
+            let mut want = ba.gl;
+            for (slot, v) in &sa.hpl[ba.start..ba.start + ba.len] {
+                want += v.dot(&dx.fixed_rows::<6>(slot * FRAME_DOF));
+            }
+            let step = (want - ba.gl).abs();
+            assert!((bb.gl - want).abs() <= 1e-2 * step + 1e-9 * ba.gl.abs());
+        }
+    }
+
+    /// After marginalising with fixed points, the prior sits at those points (`x0`) and its
+    /// gradient at the current states is the Schur complement's; a frame entering the prior
+    /// for the first time gets its current state fixed.
+    #[test]
+    fn marginalising_at_fixed_points_keeps_the_current_gradient() {
+        let (mut w, _) = fixed_window(true);
+        let newest = w.frames.len() - 1;
+        w.frames[newest].fej = None;
+        let fixed: Vec<LinPoint> = w.frames[1..newest].iter().map(|f| f.fej.unwrap()).collect();
+        let current = w.frames[newest].lin_point();
+        w.linearise(Selection::Oldest);
+        w.schur(0.0, true);
+        let mut want = super::super::prior::SchurScratch::default();
+        schur_block_into(&w.scratch.hs, &w.scratch.gs, 0, &mut want);
+        w.marginalise_oldest();
+        let p = w.prior.as_ref().expect("a prior");
+        for (x0, f) in p.x0.iter().zip(&fixed) {
+            assert_eq!(x0.state.position, f.state.position, "x0 at the fixed point");
+        }
+        let last = w.frames.last().unwrap();
+        assert_eq!(last.fej.unwrap().state.position, current.state.position);
+        let frames = &w.frames;
+        let mut dx = DVector::zeros(0);
+        p.difference(|seq| prior_lin_point(frames, seq), &mut dx);
+        assert!(dx.norm() > 1e-5, "the moved frames are away from x0");
+        let grad = &p.g0 + &p.h * &dx;
+        let err = (&grad - &want.out_g).amax();
+        assert!(
+            err <= 1e-9 * want.out_g.amax(),
+            "prior gradient off by {err:e}"
+        );
     }
 }
