@@ -136,6 +136,74 @@ fn time_offset_of_10_ms_is_recovered() {
     );
 }
 
+/// Real sensor data: the real V1_02 IMU (its noise, biases and timing), stereo rendered along its
+/// ground truth with the camera stamped 10 ms early. The ground truth itself is not quite on the
+/// IMU's clock: the same flight rendered without an offset estimates about -2 ms (-1.3 ms over
+/// 40 s; -0.02 ms with a simulated IMU), so the estimate here sits near 8 ms, not 10, and the
+/// test asks it to be where the data put it from two starts 10 ms apart.
+#[test]
+fn time_offset_on_the_real_imu() {
+    let (Some(photos), Some(v102)) = (
+        common::shared("data/images"),
+        common::shared("data/imu/V1_02_40s"),
+    ) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    simulate(
+        dir.path(),
+        &SimOptions {
+            motion: MotionSource::Trajectory(
+                v102.join("mav0/state_groundtruth_estimate0/data.csv"),
+            ),
+            imu_from: Some(v102),
+            seconds: 15.0,
+            time_offset_s: 0.010,
+            photos: Some(photos),
+            ..SimOptions::default()
+        },
+        &|_, _| {},
+    )
+    .unwrap();
+    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
+    // No solve clock: the same result on any machine.
+    let base = EstimatorParams {
+        max_solve_ms: 0.0,
+        ..EstimatorParams::default()
+    };
+    let estimating = EstimatorParams {
+        estimate_time_offset: true,
+        ..base
+    };
+    let (off, ate_off) = run(&seq, base);
+    let (on, ate_on) = run(&seq, estimating);
+    let (from10, _) = run(
+        &seq,
+        EstimatorParams {
+            time_offset_s: 0.010,
+            ..estimating
+        },
+    );
+    assert_eq!((off.resets, on.resets, from10.resets), (0, 0, 0));
+    let est = on.calibration.time_offset_s.unwrap();
+    let est10 = from10.calibration.time_offset_s.unwrap();
+    eprintln!(
+        "15 s real-IMU V1_02, td 10 ms: estimated {:.3} ms from 0, {:.3} ms from 10 ms; ATE {ate_on:.4} m estimated, {ate_off:.4} m not",
+        est * 1e3,
+        est10 * 1e3
+    );
+    // 7.98 / 7.98 ms measured; the ATE 0.84 cm against 2.96 cm.
+    assert!(
+        (est - est10).abs() < 0.5e-3,
+        "{est} s from 0, {est10} s from 10 ms"
+    );
+    assert!(
+        (est - 0.010).abs() < 3e-3,
+        "td estimated {est} s, 10 ms written"
+    );
+    assert!(ate_on < 0.5 * ate_off, "ATE {ate_on} m on, {ate_off} m off");
+}
+
 #[test]
 fn time_offset_survives_a_gentle_start() {
     // vicon-easy starts moving slowly: where the image barely moves the offset is held (it ran

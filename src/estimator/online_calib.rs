@@ -30,6 +30,10 @@
 //!   towards where it started (oracle, 10 ms: 8.8 ms at 0.5 and at 1 px of noise; 0.005 ms for a
 //!   true 0), the early, less certain linearisations staying in the marginalisation prior. The
 //!   front end's tracks on the simulator's images did better (10.0-10.5 ms, `BENCHMARKS.md`).
+//! - On the real V1_02 IMU with stereo rendered along its ground truth, the estimate follows a
+//!   written offset exactly (10.00 ms between renders 10 ms apart) and ends at the same value
+//!   from starts 10-20 ms apart. That ground truth sits 1.3-2 ms off the real IMU's clock, so a
+//!   written 10 ms reads as about 8 ms (`tests/online_calib.rs`, `BENCHMARKS.md`).
 //! - Extrinsics: `R_b_c0 <- R_b_c0 Exp(dtheta)` (right, in the camera frame, as every rotation in
 //!   the estimator), `t_b_c0 <- t_b_c0 + dt` (body frame). cam1 is rigidly attached to cam0
 //!   through the calibrated `T_c0_c1` (`T_b_c1 = T_b_c0 T_c0_c1`): the stereo baseline is known
