@@ -19,27 +19,22 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use rpeod::dataset::player::{Event, Player, PlayerOptions};
 use rpeod::dataset::{EurocSequence, ReadOptions, Trajectory};
-use rpeod::estimator::{EstimatorParams, Rig};
+use rpeod::estimator::EstimatorParams;
 use rpeod::eval::{AlignMode, EvalOptions, evaluate};
-use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
 use rpeod::sim::{SimOptions, simulate};
-use rpeod::types::ImuSample;
 use rpeod::vio::{VioCore, imu_params};
 
 #[path = "../tests/common/counting_alloc.rs"]
 mod counting_alloc;
+#[path = "../tests/common/recorded.rs"]
+mod recorded;
+use recorded::{Recorded, record_frontend};
 
 /// One replay: per-frame median and p95, replay wall and CPU ms, ATE m, allocations per frame
 /// over the whole replay and over its last three quarters (once the window and its buffers
 /// have reached their working size).
 type Run = (f64, f64, f64, f64, f64, f64, f64);
-
-enum Recorded {
-    Imu(ImuSample),
-    Frame(FrameFeatures),
-}
 
 fn sequence() -> PathBuf {
     if let Ok(p) = std::env::var("RPEOD_BENCH_SEQ") {
@@ -82,40 +77,9 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
 fn main() {
     let dir = sequence();
     let seq = EurocSequence::open(&dir, &ReadOptions::default()).expect("open the sequence");
-    let cam0 = &seq.cam0.as_ref().expect("cam0").calib;
-    let cam1 = seq.cam1.as_ref().map(|c| &c.calib);
-    let stereo = cam1.is_some() && !seq.stereo_pairs.is_empty();
-    let tp = TrackerParams {
-        stereo,
-        ..TrackerParams::default()
-    };
-    let mut tracker = Tracker::new(tp, cam0, cam1.filter(|_| stereo));
-    let player = Player::new(
-        &seq,
-        PlayerOptions {
-            speed: 0.0,
-            stereo,
-            load_images: true,
-        },
-    );
-    let mut recorded = Vec::new();
-    let mut ff = FrameFeatures::default();
-    for ev in player {
-        match ev.expect("sequence event") {
-            Event::Imu(s) => recorded.push(Recorded::Imu(s)),
-            Event::Frame(f) => {
-                let right = f.cam1.as_ref().map(|i| i.as_raw().as_slice());
-                tracker
-                    .process(f.t_ns, f.cam0.as_raw(), right, &mut ff)
-                    .expect("front end");
-                recorded.push(Recorded::Frame(ff.clone()));
-            }
-        }
-    }
-    let frames = recorded
-        .iter()
-        .filter(|r| matches!(r, Recorded::Frame(_)))
-        .count();
+    let recording = record_frontend(&seq);
+    let (stereo, rig) = (recording.stereo, recording.rig);
+    let frames = recording.frames();
     println!(
         "{}: {frames} frames of recorded features ({})",
         seq.name,
@@ -146,7 +110,6 @@ fn main() {
             .collect(),
         Err(_) => vec![("defaults".into(), EstimatorParams::default())],
     };
-    let rig = Rig::from_calibration(cam0, cam1.filter(|_| stereo));
     let imu = imu_params(&seq);
     let gt = seq.groundtruth_trajectory();
 
@@ -178,7 +141,7 @@ fn main() {
             let allocs0 = counting_alloc::allocations();
             let warm = frames / 4;
             let (mut seen, mut allocs_warm) = (0, 0);
-            for r in &recorded {
+            for r in &recording.inputs {
                 match r {
                     Recorded::Imu(s) => {
                         if let (Some(o), _) = core.push_imu(s).expect("imu") {

@@ -6,21 +6,16 @@
 
 mod common;
 
-use rpeod::dataset::player::{Event, Player, PlayerOptions};
 use rpeod::dataset::{EurocSequence, ReadOptions};
-use rpeod::estimator::{EstimatorParams, Rig};
-use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+use rpeod::estimator::EstimatorParams;
 use rpeod::sim::{SimOptions, simulate};
-use rpeod::types::ImuSample;
 use rpeod::vio::{VioCore, imu_params};
 
 #[path = "common/counting_alloc.rs"]
 mod counting_alloc;
-
-enum Recorded {
-    Imu(ImuSample),
-    Frame(FrameFeatures),
-}
+#[path = "common/recorded.rs"]
+mod recorded;
+use recorded::{Recorded, record_frontend};
 
 #[test]
 fn warm_estimator_allocates_less_than_once_per_frame() {
@@ -39,46 +34,19 @@ fn warm_estimator_allocates_less_than_once_per_frame() {
     )
     .unwrap();
     let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
-    let cam0 = &seq.cam0.as_ref().unwrap().calib;
-    let cam1 = seq.cam1.as_ref().map(|c| &c.calib);
-    let mut tracker = Tracker::new(TrackerParams::default(), cam0, cam1);
-    let player = Player::new(
-        &seq,
-        PlayerOptions {
-            speed: 0.0,
-            stereo: true,
-            load_images: true,
-        },
-    );
-    let mut recorded = Vec::new();
-    let mut ff = FrameFeatures::default();
-    for ev in player {
-        match ev.unwrap() {
-            Event::Imu(s) => recorded.push(Recorded::Imu(s)),
-            Event::Frame(f) => {
-                let right = f.cam1.as_ref().map(|i| i.as_raw().as_slice());
-                tracker
-                    .process(f.t_ns, f.cam0.as_raw(), right, &mut ff)
-                    .unwrap();
-                recorded.push(Recorded::Frame(ff.clone()));
-            }
-        }
-    }
-    let rig = Rig::from_calibration(cam0, cam1);
+    let recording = record_frontend(&seq);
+    assert!(recording.stereo);
     // No wall-clock budget: the same iterations, hence the same count, on any machine.
     let params = EstimatorParams {
         max_solve_ms: 0.0,
         ..EstimatorParams::default()
     };
-    let mut core = VioCore::new(params, rig, imu_params(&seq));
+    let mut core = VioCore::new(params, recording.rig, imu_params(&seq));
     // The window (16 frames) fills within the first second; count over the last two thirds.
-    let frames = recorded
-        .iter()
-        .filter(|r| matches!(r, Recorded::Frame(_)))
-        .count();
+    let frames = recording.frames();
     let warm = frames / 3;
     let (mut seen, mut before, mut outputs) = (0, 0, 0usize);
-    for r in &recorded {
+    for r in &recording.inputs {
         let out = match r {
             Recorded::Imu(s) => core.push_imu(s).unwrap().0,
             Recorded::Frame(f) => {
