@@ -327,7 +327,7 @@ pub struct FrontendConfig {
     pub fb_threshold_px: f32,
     /// RANSAC threshold (Sampson distance), pixels; 0 disables RANSAC.
     pub ransac_threshold_px: f64,
-    /// RANSAC iterations.
+    /// RANSAC samples at most (it stops once an all-inlier sample is 99.9 % certain).
     pub ransac_iterations: usize,
     /// Stereo matches farther from their epipolar line are rejected, pixels.
     pub epipolar_threshold_px: f64,
