@@ -10,7 +10,8 @@
 //! observation at the pose `td` after its stamp (a camera stamped `td` early) and
 //! `ORACLE_ESTIMATE=td|ext|both` turns the estimation on; with either, the features' velocities
 //! are the backward differences of the oracle's own positions (as the front end computes them
-//! from its tracks), and the final calibration estimate is printed.
+//! from its tracks), and the final calibration estimate is printed. `ORACLE_CONFIG=FILE` takes
+//! that configuration's `[estimator]`. It also prints the position NEES (`eval::consistency`).
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -50,7 +51,11 @@ fn main() -> anyhow::Result<()> {
     ];
     let gt = seq.groundtruth_trajectory();
     let pose = |t: i64| pose_at(&gt, t);
-    let mut params = EstimatorParams::default();
+    // `ORACLE_CONFIG=FILE`: that configuration's `[estimator]` instead of the defaults.
+    let mut params = match std::env::var_os("ORACLE_CONFIG") {
+        Some(p) => rpeod::config::Config::load(std::path::Path::new(&p))?.estimator,
+        None => EstimatorParams::default(),
+    };
     if let Some(w) = args.get(3) {
         params.window_size = w.parse()?;
     }
@@ -83,11 +88,14 @@ fn main() -> anyhow::Result<()> {
     let mut world: HashMap<u64, Option<Vector3<f64>>> = HashMap::new();
     let (mut ff, mut oracle) = (FrameFeatures::default(), FrameFeatures::default());
     let mut traj = Trajectory::default();
+    // Optimised estimates with their position variances, for the consistency check.
+    let mut with_var = Vec::new();
     for ev in player {
         match ev? {
             Event::Imu(s) => {
                 if let (Some(o), _) = core.push_imu(&s)? {
                     traj.push(o.t_ns, o.state.pose());
+                    with_var.push((o.t_ns, o.state.pose(), o.position_var));
                 }
             }
             Event::Frame(f) => {
@@ -145,12 +153,21 @@ fn main() -> anyhow::Result<()> {
                 }
                 if let Some(o) = core.push_frame(&oracle)? {
                     traj.push(o.t_ns, o.state.pose());
+                    with_var.push((o.t_ns, o.state.pose(), o.position_var));
                 }
             }
         }
     }
     if calibrating {
         println!("calibration: {:?}", core.estimator().calibration());
+    }
+    // With white noise of `pixel_sigma` on exact projections the estimator's noise model is
+    // right, so its position NEES should be near 3 (`eval::consistency`).
+    if let Some(c) = rpeod::eval::consistency::position_consistency(&gt, &with_var) {
+        println!(
+            "position NEES: mean {:.1}, median {:.1}, {:.3} of axis errors within 3 sigma ({} frames)",
+            c.nees_mean, c.nees_median, c.within_3_sigma, c.frames
+        );
     }
     rpeod::dataset::trajectory::write_tum(std::path::Path::new("oracle.tum"), &traj)?;
     println!(

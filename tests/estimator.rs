@@ -80,6 +80,34 @@ fn short_simulated_flight_stereo_and_mono() {
             assert!(o.position_var.iter().all(|v| v.is_nan() || *v > 0.0));
         }
     }
+    // The CLI's report carries the keys and the covariance's consistency.
+    let out = common::rpeod(&["-q", "euroc", dir.path().to_str().unwrap(), "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_str(common::stdout(&out).trim()).unwrap();
+    for key in [
+        "sequence",
+        "frames",
+        "initialized_after_s",
+        "ate_rmse_m",
+        "ate_rmse_posyaw_m",
+        "rot_rmse_deg",
+        "resets",
+        "ms_per_frame_median",
+        "ms_per_frame_p95",
+    ] {
+        assert!(!v[key].is_null(), "{key} missing in {v}");
+    }
+    let nees = v["position_nees_mean"].as_f64().unwrap();
+    let inside = v["position_within_3_sigma"].as_f64().unwrap();
+    eprintln!(
+        "8 s vicon-easy stereo, CLI: position NEES mean {nees:.1}, {inside:.3} within 3 sigma"
+    );
+    assert!(nees.is_finite() && nees > 0.0);
+    assert!((0.0..=1.0).contains(&inside));
 }
 
 #[test]

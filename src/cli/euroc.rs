@@ -49,6 +49,13 @@ pub struct SequenceReport {
     pub tilt_err_max_deg: Option<f64>,
     /// Largest distance of an estimated position from the first one, m.
     pub position_spread_m: Option<f64>,
+    /// Consistency of the position variances sent to PX4 (`eval::consistency`): NEES with the
+    /// diagonal variances after removing the first frame's gauge, mean and median (3 when
+    /// consistent, more when overconfident), and the fraction of axis errors within 3 sigma.
+    /// `null` without `[estimator] covariance`.
+    pub position_nees_mean: Option<f64>,
+    pub position_nees_median: Option<f64>,
+    pub position_within_3_sigma: Option<f64>,
     pub resets: u32,
     pub ms_per_frame_median: f64,
     pub ms_per_frame_p95: f64,
@@ -110,6 +117,13 @@ fn report(seq: &EurocSequence, r: &RunResult, mono: bool) -> SequenceReport {
     let se3 = ate(AlignMode::Se3);
     let posyaw = ate(AlignMode::Posyaw);
     let tilts = tilt_errors(&gt, &r.trajectory);
+    let with_var: Vec<_> = r
+        .outputs
+        .iter()
+        .filter(|o| o.optimised)
+        .map(|o| (o.t_ns, o.state.pose(), o.position_var))
+        .collect();
+    let consistency = rpeod::eval::consistency::position_consistency(&gt, &with_var);
     let first = r.trajectory.poses.first().map(|p| p.translation.vector);
     let spread = first.map(|f| {
         r.trajectory
@@ -137,6 +151,9 @@ fn report(seq: &EurocSequence, r: &RunResult, mono: bool) -> SequenceReport {
         tilt_err_median_deg: (!tilts.is_empty()).then(|| percentile(&tilts, 0.5)),
         tilt_err_max_deg: tilts.iter().copied().reduce(f64::max),
         position_spread_m: spread,
+        position_nees_mean: consistency.map(|c| c.nees_mean),
+        position_nees_median: consistency.map(|c| c.nees_median),
+        position_within_3_sigma: consistency.map(|c| c.within_3_sigma),
         resets: r.resets,
         ms_per_frame_median: percentile(&total, 0.5),
         ms_per_frame_p95: percentile(&total, 0.95),

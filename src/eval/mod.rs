@@ -4,6 +4,7 @@
 
 pub mod align;
 pub mod associate;
+pub mod consistency;
 pub mod metrics;
 pub mod plot;
 
