@@ -154,6 +154,11 @@ impl Frame {
     fn jacobian_point(&self) -> LinPoint {
         self.fej.unwrap_or_else(|| self.lin_point())
     }
+
+    /// The state part of [`Frame::jacobian_point`].
+    fn jacobian_state(&self) -> &NavState {
+        self.fej.as_ref().map_or(&self.state, |l| &l.state)
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -1343,12 +1348,7 @@ impl SlidingWindow {
         if any_fixed {
             transposed_rotations(&self.frames, &mut sc.rot_t_now);
         }
-        let jac_pos = |slot: usize| -> &Vector3<f64> {
-            let f = &self.frames[slot];
-            f.fej
-                .as_ref()
-                .map_or(&f.state.position, |l| &l.state.position)
-        };
+        let jac_pos = |slot: usize| &self.frames[slot].jacobian_state().position;
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         // cam1 from cam0 (identity for cam0), for the extrinsic columns.
@@ -2102,23 +2102,22 @@ fn start_information(
 
 /// [`transposed_rotations`] at the frames' Jacobian points ([`Frame::jacobian_point`]).
 fn jacobian_rotations(frames: &[Frame], out: &mut Vec<Matrix3<f64>>) {
-    out.clear();
-    out.extend(frames.iter().map(|f| {
-        f.fej
-            .as_ref()
-            .map_or(&f.state, |l| &l.state)
-            .rotation
-            .to_rotation_matrix()
-            .into_inner()
-            .transpose()
-    }));
+    rotations_of(frames, Frame::jacobian_state, out);
 }
 
 /// `R_w_b^T` of every frame, in window order (the visual factors' per-frame rotations).
 fn transposed_rotations(frames: &[Frame], out: &mut Vec<Matrix3<f64>>) {
+    rotations_of(frames, |f| &f.state, out);
+}
+
+fn rotations_of(
+    frames: &[Frame],
+    state: impl Fn(&Frame) -> &NavState,
+    out: &mut Vec<Matrix3<f64>>,
+) {
     out.clear();
     out.extend(frames.iter().map(|f| {
-        f.state
+        state(f)
             .rotation
             .to_rotation_matrix()
             .into_inner()
