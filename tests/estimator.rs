@@ -8,7 +8,7 @@ use rpeod::estimator::EstimatorParams;
 use rpeod::estimator::static_init::tilt_error_deg;
 use rpeod::eval::{AlignMode, EvalOptions, evaluate};
 use rpeod::frontend::TrackerParams;
-use rpeod::sim::{SimOptions, simulate};
+use rpeod::sim::SimOptions;
 use rpeod::vio::{RunOptions, RunResult, run_sequence};
 
 fn run(seq: &EurocSequence, mono: bool) -> RunResult {
@@ -39,21 +39,12 @@ fn ate(seq: &EurocSequence, r: &RunResult) -> f64 {
 
 #[test]
 fn short_simulated_flight_stereo_and_mono() {
-    let Some(photos) = common::shared("data/images") else {
+    let Some((dir, seq)) = common::simulated_flight(SimOptions {
+        seconds: 8.0,
+        ..SimOptions::default()
+    }) else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    simulate(
-        dir.path(),
-        &SimOptions {
-            seconds: 8.0,
-            photos: Some(photos),
-            ..SimOptions::default()
-        },
-        &|_, _| {},
-    )
-    .unwrap();
-    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
     let frames = seq.stereo_pairs.len();
     for (mono, bound) in [(false, 0.03), (true, 0.08)] {
         let r = run(&seq, mono);

@@ -6,9 +6,8 @@
 
 mod common;
 
-use rpeod::dataset::{EurocSequence, ReadOptions};
 use rpeod::estimator::EstimatorParams;
-use rpeod::sim::{SimOptions, simulate};
+use rpeod::sim::SimOptions;
 use rpeod::vio::{VioCore, imu_params};
 
 #[path = "common/counting_alloc.rs"]
@@ -19,21 +18,12 @@ use recorded::{Recorded, record_frontend};
 
 #[test]
 fn warm_estimator_allocates_less_than_once_per_frame() {
-    let Some(photos) = common::shared("data/images") else {
+    let Some((_dir, seq)) = common::simulated_flight(SimOptions {
+        seconds: 12.0,
+        ..SimOptions::default()
+    }) else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    simulate(
-        dir.path(),
-        &SimOptions {
-            seconds: 12.0,
-            photos: Some(photos),
-            ..SimOptions::default()
-        },
-        &|_, _| {},
-    )
-    .unwrap();
-    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
     let recording = record_frontend(&seq);
     assert!(recording.stereo);
     // No wall-clock budget: the same iterations, hence the same count, on any machine.

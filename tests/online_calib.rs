@@ -10,31 +10,21 @@ use rpeod::estimator::EstimatorParams;
 use rpeod::eval::{AlignMode, EvalOptions, evaluate};
 use rpeod::frontend::TrackerParams;
 use rpeod::sim::scenarios::Scenario;
-use rpeod::sim::{MotionSource, SimOptions, euroc_stereo, simulate};
+use rpeod::sim::{MotionSource, SimOptions, euroc_stereo};
 use rpeod::vio::{RunOptions, RunResult, run_sequence};
 
-/// vicon-fast: it turns and accelerates enough to observe both within seconds.
-fn flight(dir: &std::path::Path, photos: std::path::PathBuf, opts: SimOptions) {
-    flight_of(Scenario::ViconFast, dir, photos, opts)
+/// A 10 s simulated flight (`None`: skipped). vicon-fast turns and accelerates enough to
+/// observe both the offset and the extrinsics within seconds.
+fn flight(opts: SimOptions) -> Option<(tempfile::TempDir, EurocSequence)> {
+    flight_of(Scenario::ViconFast, opts)
 }
 
-fn flight_of(
-    scenario: Scenario,
-    dir: &std::path::Path,
-    photos: std::path::PathBuf,
-    opts: SimOptions,
-) {
-    simulate(
-        dir,
-        &SimOptions {
-            motion: MotionSource::Scenario(scenario),
-            seconds: 10.0,
-            photos: Some(photos),
-            ..opts
-        },
-        &|_, _| {},
-    )
-    .unwrap();
+fn flight_of(scenario: Scenario, opts: SimOptions) -> Option<(tempfile::TempDir, EurocSequence)> {
+    common::simulated_flight(SimOptions {
+        motion: MotionSource::Scenario(scenario),
+        seconds: 10.0,
+        ..opts
+    })
 }
 
 fn run(seq: &EurocSequence, estimator: EstimatorParams) -> (RunResult, f64) {
@@ -64,20 +54,13 @@ fn extrinsic_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> (f64, f64) {
 
 #[test]
 fn time_offset_of_10_ms_is_recovered() {
-    let Some(photos) = common::shared("data/images") else {
+    let td = 0.010;
+    let Some((_dir, seq)) = flight(SimOptions {
+        time_offset_s: td,
+        ..SimOptions::default()
+    }) else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    let td = 0.010;
-    flight(
-        dir.path(),
-        photos,
-        SimOptions {
-            time_offset_s: td,
-            ..SimOptions::default()
-        },
-    );
-    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
     // Sign convention: the camera is stamped td early (t_imu = t_cam + td).
     let first_cam = seq.stereo_pairs[0].t_ns;
     let first_imu = seq.imu.as_ref().unwrap().samples[0].t_ns;
@@ -143,29 +126,18 @@ fn time_offset_of_10_ms_is_recovered() {
 /// test asks it to be where the data put it from two starts 10 ms apart.
 #[test]
 fn time_offset_on_the_real_imu() {
-    let (Some(photos), Some(v102)) = (
-        common::shared("data/images"),
-        common::shared("data/imu/V1_02_40s"),
-    ) else {
+    let Some(v102) = common::shared("data/imu/V1_02_40s") else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    simulate(
-        dir.path(),
-        &SimOptions {
-            motion: MotionSource::Trajectory(
-                v102.join("mav0/state_groundtruth_estimate0/data.csv"),
-            ),
-            imu_from: Some(v102),
-            seconds: 15.0,
-            time_offset_s: 0.010,
-            photos: Some(photos),
-            ..SimOptions::default()
-        },
-        &|_, _| {},
-    )
-    .unwrap();
-    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
+    let Some((_dir, seq)) = common::simulated_flight(SimOptions {
+        motion: MotionSource::Trajectory(v102.join("mav0/state_groundtruth_estimate0/data.csv")),
+        imu_from: Some(v102),
+        seconds: 15.0,
+        time_offset_s: 0.010,
+        ..SimOptions::default()
+    }) else {
+        return;
+    };
     // No solve clock: the same result on any machine.
     let base = EstimatorParams {
         max_solve_ms: 0.0,
@@ -208,20 +180,15 @@ fn time_offset_on_the_real_imu() {
 fn time_offset_survives_a_gentle_start() {
     // vicon-easy starts moving slowly: where the image barely moves the offset is held (it ran
     // to 54 ms there before), and recovered once the tracks are fast enough.
-    let Some(photos) = common::shared("data/images") else {
-        return;
-    };
-    let dir = tempfile::tempdir().unwrap();
-    flight_of(
+    let Some((_dir, seq)) = flight_of(
         Scenario::ViconEasy,
-        dir.path(),
-        photos,
         SimOptions {
             time_offset_s: 0.010,
             ..SimOptions::default()
         },
-    );
-    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
+    ) else {
+        return;
+    };
     let (on, ate_on) = run(
         &seq,
         EstimatorParams {
@@ -243,20 +210,13 @@ fn time_offset_survives_a_gentle_start() {
 
 #[test]
 fn extrinsic_error_of_1_deg_1_cm_is_reduced() {
-    let Some(photos) = common::shared("data/images") else {
+    let Some((_dir, seq)) = flight(SimOptions {
+        extrinsic_error_deg: 1.0,
+        extrinsic_error_m: 0.01,
+        ..SimOptions::default()
+    }) else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    flight(
-        dir.path(),
-        photos,
-        SimOptions {
-            extrinsic_error_deg: 1.0,
-            extrinsic_error_m: 0.01,
-            ..SimOptions::default()
-        },
-    );
-    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
     let truth = euroc_stereo().map(|c| c.t_b_s);
     let written = [
         seq.cam0.as_ref().unwrap().calib.t_b_s,

@@ -6,34 +6,24 @@ mod common;
 
 use nalgebra::{Point3, Vector3};
 use rpeod::dataset::euroc::load_image;
-use rpeod::dataset::{EurocSequence, ReadOptions};
 use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
 use rpeod::geometry::Camera;
-use rpeod::sim::{SimOptions, simulate};
+use rpeod::sim::SimOptions;
 use rpeod::target::{
     BoxPx, DepthStream, StereoDepths, localise, median_depth, median_stereo_depth,
 };
 
 #[test]
 fn depth_and_pose_put_the_box_on_the_target() {
-    let Some(photos) = common::shared("data/images") else {
+    let Some((dir, seq)) = common::simulated_flight(SimOptions {
+        seconds: 3.0,
+        rate_cam_hz: 4.0,
+        target: true,
+        depth: true,
+        ..SimOptions::default()
+    }) else {
         return;
     };
-    let dir = tempfile::tempdir().unwrap();
-    simulate(
-        dir.path(),
-        &SimOptions {
-            seconds: 3.0,
-            rate_cam_hz: 4.0,
-            target: true,
-            depth: true,
-            photos: Some(photos),
-            ..SimOptions::default()
-        },
-        &|_, _| {},
-    )
-    .unwrap();
-    let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
     let calib = &seq.cam0.as_ref().unwrap().calib;
     let camera = Camera::from_calibration(calib);
     let gt = seq.groundtruth.as_ref().unwrap();

@@ -137,3 +137,20 @@ pub fn trim_euroc(src: &std::path::Path, dst: &std::path::Path, skip_s: f64) {
         fs::write(t.join("data.csv"), kept).unwrap();
     }
 }
+
+/// A simulated flight (`opts`, textured with the shared photos) written into a fresh temporary
+/// folder and opened, or `None` (a printed skip, a failure in CI) without the photos. The folder
+/// must outlive the sequence: its images are read when played.
+pub fn simulated_flight(
+    opts: rpeod::sim::SimOptions,
+) -> Option<(tempfile::TempDir, rpeod::dataset::EurocSequence)> {
+    let photos = shared("data/images")?;
+    let dir = tempfile::tempdir().unwrap();
+    let opts = rpeod::sim::SimOptions {
+        photos: Some(photos),
+        ..opts
+    };
+    rpeod::sim::simulate(dir.path(), &opts, &|_, _| {}).unwrap();
+    let seq = rpeod::dataset::EurocSequence::open(dir.path(), &Default::default()).unwrap();
+    Some((dir, seq))
+}
