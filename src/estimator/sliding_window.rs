@@ -274,8 +274,6 @@ struct Scratch {
     fixed: Vec<bool>,
     delta: Vec<f64>,
     chol: DenseCholesky,
-    /// The damping `chol` holds a factorisation of, if it holds one of this frame's system.
-    factored_lambda: Option<f64>,
     dx: DVector<f64>,
     /// The prior's `H dx`, then its gradient `g0 + H dx`.
     prior_hdx: DVector<f64>,
@@ -1727,7 +1725,6 @@ impl SlidingWindow {
         let start = Instant::now();
         let mut lambda = 1e-4;
         let mut cost = self.linearise(Selection::All);
-        self.scratch.factored_lambda = None;
         let mut iterations = 0;
         let max_iterations = self.params.iterations();
         while iterations < max_iterations {
@@ -1741,7 +1738,6 @@ impl SlidingWindow {
                 lambda *= 10.0;
                 continue;
             };
-            self.scratch.factored_lambda = Some(lambda);
             let new_cost = if last {
                 self.cost()
             } else {
@@ -1774,19 +1770,21 @@ impl SlidingWindow {
     }
 
     /// Marginal variances of the newest frame's rotation, position and velocity, from the
-    /// last solve's factorisation: that system was linearised at most one step before the
-    /// final estimate and damped by a `lambda` of 1e-4 or less, which changes a variance by a
-    /// fraction of that. A system damped harder (steps were refused) is re-factored undamped.
+    /// last linearisation's system re-factored undamped (it was linearised at most one step
+    /// before the final estimate). Never from the solve's damped factorisation: LM adds
+    /// `lambda * H_ii` to every diagonal entry, and a frame's position entries (1e9-5e10, from
+    /// its 50 ms IMU factors) dwarf the window's information along its rigid translation
+    /// (1/sigma^2, about 4e3 after a minute's drift): even `lambda = 1e-5` added about a
+    /// thousand times the information the window held along it. Reusing it made the
+    /// position sigma sent to PX4 stay near 1 mm while the drift grew to cm: position NEES
+    /// 4578 on the 0.3 px oracle, 29 undamped (BENCHMARKS, "consistency").
     fn newest_covariance(&mut self) {
-        let damped = self.scratch.factored_lambda.is_none_or(|l| l > 1e-4);
-        if damped {
-            self.schur(0.0, false);
-            let sc = &mut self.scratch;
-            let dim = sc.hs.nrows();
-            if sc.chol.factor(&sc.hs, dim).is_err() {
-                self.newest_cov = [f64::NAN; 9];
-                return;
-            }
+        self.schur(0.0, false);
+        let sc = &mut self.scratch;
+        let dim = sc.hs.nrows();
+        if sc.chol.factor(&sc.hs, dim).is_err() {
+            self.newest_cov = [f64::NAN; 9];
+            return;
         }
         // The newest frame is followed by the calibration states when there are any.
         let k = FRAME_DOF + self.layout.dim();
@@ -2690,13 +2688,9 @@ mod tests {
         }
     }
 
-    /// The Schur-reduced solve equals the solve of the full system (poses and inverse depths)
-    /// assembled densely from the same blocks (to 1e-5: the small window is poorly conditioned,
-    /// the two factorisations round differently; an algebra error is off by order one).
-    #[test]
-    fn schur_step_equals_the_full_solve() {
-        let mut w = window();
-        w.linearise(Selection::All);
+    /// The last linearisation's whole system, frames then one inverse depth per landmark
+    /// block, undamped: `(H, -g)`.
+    fn full_system(w: &SlidingWindow) -> (DMatrix<f64>, DVector<f64>) {
         let sc = &w.scratch;
         let np = sc.h.nrows();
         let nl = sc.blocks.len();
@@ -2721,6 +2715,19 @@ mod tests {
                 }
             }
         }
+        (full, rhs)
+    }
+
+    /// The Schur-reduced solve equals the solve of the full system (poses and inverse depths)
+    /// assembled densely from the same blocks (to 1e-5: the small window is poorly conditioned,
+    /// the two factorisations round differently; an algebra error is off by order one).
+    #[test]
+    fn schur_step_equals_the_full_solve() {
+        let mut w = window();
+        w.linearise(Selection::All);
+        let (full, rhs) = full_system(&w);
+        let sc = &w.scratch;
+        let np = sc.h.nrows();
         let x = full.cholesky().expect("positive definite").solve(&rhs);
         let rho0: Vec<f64> = sc
             .blocks
@@ -2744,6 +2751,32 @@ mod tests {
                 (drho - x[np + k]).abs() < 1e-5 * x[np + k].abs().max(1e-3),
                 "landmark {k}"
             );
+        }
+    }
+
+    /// The covariance sent to PX4 is the newest frame's block of the undamped `H^-1`, whatever
+    /// damping the last step was solved with (the damped factorisation, reused, kept the
+    /// position sigma near 1 mm in flights that drifted by cm).
+    #[test]
+    fn newest_covariance_is_the_undamped_marginal() {
+        let mut w = window();
+        w.linearise(Selection::All);
+        let (full, _) = full_system(&w);
+        let cov = full.cholesky().expect("positive definite").inverse();
+        let o = (w.frames.len() - 1) * FRAME_DOF;
+        for lambda in [1e-4, 1e-2] {
+            w.backup();
+            w.step(lambda).expect("solvable");
+            w.newest_covariance();
+            for i in 0..9 {
+                let want = cov[(o + i, o + i)];
+                let got = w.newest_cov[i];
+                assert!(
+                    (got - want).abs() < 1e-5 * want,
+                    "lambda {lambda}, component {i}: {got:e} vs {want:e}"
+                );
+            }
+            w.restore();
         }
     }
 
