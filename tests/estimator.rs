@@ -97,8 +97,10 @@ fn short_simulated_flight_stereo_and_mono() {
     eprintln!(
         "8 s vicon-easy stereo, CLI: position NEES mean {nees:.1}, {inside:.3} within 3 sigma"
     );
-    assert!(nees.is_finite() && nees > 0.0);
     assert!((0.0..=1.0).contains(&inside));
+    // 4.9 measured (3 is consistent); 21.5 when the covariance came from the last damped LM
+    // factorisation, 85-4700 on 60 s flights.
+    assert!(nees.is_finite() && nees > 0.0 && nees < 12.0, "NEES {nees}");
 }
 
 #[test]
