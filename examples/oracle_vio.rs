@@ -12,6 +12,8 @@
 //! are the backward differences of the oracle's own positions (as the front end computes them
 //! from its tracks), and the final calibration estimate is printed. `ORACLE_CONFIG=FILE` takes
 //! that configuration's `[estimator]`. It also prints the position NEES (`eval::consistency`).
+//! `ORACLE_NOISE_CAM=0|1` puts the noise on one camera only: with 1 the landmarks' anchors
+//! (always cam0 observations) are exact, which separates the anchor's share of the error.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -85,6 +87,12 @@ fn main() -> anyhow::Result<()> {
     );
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let normal = Normal::new(0.0, noise_px.max(1e-12))?;
+    // `ORACLE_NOISE_CAM=0|1`: noise on that camera's observations only. Anchors are cam0
+    // observations, so with 1 they are exact and only the stereo partners are noisy.
+    let noise_cam: Option<u8> = match std::env::var("ORACLE_NOISE_CAM") {
+        Ok(v) => Some(v.parse().context("ORACLE_NOISE_CAM: 0 or 1")?),
+        Err(_) => None,
+    };
     let mut world: HashMap<u64, Option<Vector3<f64>>> = HashMap::new();
     let (mut ff, mut oracle) = (FrameFeatures::default(), FrameFeatures::default());
     let mut traj = Trajectory::default();
@@ -127,7 +135,8 @@ fn main() -> anyhow::Result<()> {
                     let Some(uv) = cams[c].project(&p.coords) else {
                         continue;
                     };
-                    let uv = if noise_px > 0.0 {
+                    let noisy = noise_cam.is_none_or(|k| k == o.cam);
+                    let uv = if noise_px > 0.0 && noisy {
                         uv + Vector2::new(normal.sample(&mut rng), normal.sample(&mut rng))
                     } else {
                         uv
