@@ -42,6 +42,8 @@ pub struct FrameTimes {
     pub total_ms: f64,
     /// Levenberg-Marquardt iterations run.
     pub iterations: usize,
+    /// The window's reprojection noise after the solve, px (`FrameTiming::residual_sigma_px`).
+    pub residual_sigma_px: f64,
 }
 
 /// The estimator side of the odometry: the sliding window, frames waiting for their closing
@@ -288,6 +290,7 @@ impl Vio {
             marginalise_ms: t.marginalise_ms,
             total_ms: frontend_ms + t.solve_ms + t.marginalise_ms,
             iterations: t.iterations,
+            residual_sigma_px: t.residual_sigma_px,
         };
     }
 }
@@ -394,14 +397,20 @@ pub fn write_timing(path: &Path, times: &[FrameTimes]) -> Result<(), DatasetErro
     use std::io::Write as _;
     writeln!(
         w,
-        "timestamp_ns,frontend_ms,solve_ms,marginalise_ms,total_ms,iterations"
+        "timestamp_ns,frontend_ms,solve_ms,marginalise_ms,total_ms,iterations,residual_sigma_px"
     )
     .map_err(io)?;
     for t in times {
         writeln!(
             w,
-            "{},{:.4},{:.4},{:.4},{:.4},{}",
-            t.t_ns, t.frontend_ms, t.solve_ms, t.marginalise_ms, t.total_ms, t.iterations
+            "{},{:.4},{:.4},{:.4},{:.4},{},{:.4}",
+            t.t_ns,
+            t.frontend_ms,
+            t.solve_ms,
+            t.marginalise_ms,
+            t.total_ms,
+            t.iterations,
+            t.residual_sigma_px
         )
         .map_err(io)?;
     }

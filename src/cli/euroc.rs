@@ -63,6 +63,9 @@ pub struct SequenceReport {
     pub estimator_ms_median: f64,
     pub estimator_ms_p95: f64,
     pub iterations_mean: f64,
+    /// Median over frames of the window's reprojection noise after the solve, px
+    /// (`residual_sigma_px` in timing.csv): how good the tracks are.
+    pub residual_sigma_px_median: Option<f64>,
     /// Online calibration (`null` unless estimated): the time offset at the end of the run, s
     /// (`t_imu = t_cam + td`)...
     pub time_offset_s: Option<f64>,
@@ -162,6 +165,15 @@ fn report(seq: &EurocSequence, r: &RunResult, mono: bool) -> SequenceReport {
         estimator_ms_p95: percentile(&est, 0.95),
         iterations_mean: r.times.iter().map(|t| t.iterations as f64).sum::<f64>()
             / r.times.len().max(1) as f64,
+        residual_sigma_px_median: {
+            let v: Vec<f64> = r
+                .times
+                .iter()
+                .map(|t| t.residual_sigma_px)
+                .filter(|x| x.is_finite())
+                .collect();
+            (!v.is_empty()).then(|| percentile(&v, 0.5))
+        },
         time_offset_s: r.calibration.time_offset_s,
         extrinsic_correction_deg: r.calibration.extrinsic_correction_deg,
         extrinsic_correction_m: r.calibration.extrinsic_correction_m,

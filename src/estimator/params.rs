@@ -27,6 +27,13 @@ pub struct EstimatorParams {
     pub huber_delta: f64,
     /// Cauchy scale on the whitened reprojection residual, in standard deviations.
     pub cauchy_scale: f64,
+    /// Raise the Huber threshold / Cauchy scale above the configured one when the window's
+    /// residuals say the tracks are noisier: to 1.345 / 2.385 times the measured noise (the
+    /// losses' 95 %-efficiency constants), in units of `pixel_sigma`. The configured scales suit
+    /// our tracks (0.1-0.15 px after the solve on the simulated flights, where this never
+    /// engages); with 1 px of white noise the fixed 0.7 px Cauchy scale discounted most
+    /// residuals and the oracle drifted 58 cm, 8 cm with this (BENCHMARKS).
+    pub adaptive_robust_scale: bool,
     /// Observations farther than this from their projection after a solve are dropped, px.
     pub outlier_px: f64,
     /// First-estimate Jacobians (Basalt's fixed linearisation points): once a frame is in a
@@ -107,6 +114,7 @@ impl Default for EstimatorParams {
             mono_align: true,
             mono_align_max_wait_s: 5.0,
             covariance: true,
+            adaptive_robust_scale: true,
             max_gyro_bias: 1.0,
             max_accel_bias: 2.5,
             max_speed: 20.0,

@@ -111,12 +111,16 @@ pub enum ResetReason {
     Requested,
 }
 
-/// Per-frame timings, ms.
+/// Per-frame timings, ms, and what the solve saw.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct FrameTiming {
     pub solve_ms: f64,
     pub marginalise_ms: f64,
     pub iterations: usize,
+    /// The window's reprojection noise after the solve, px: the median norm of the kept
+    /// observations' residuals over 1.1774 (a 2-d Gaussian's median radius in sigmas). NaN
+    /// before the first solve.
+    pub residual_sigma_px: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -274,6 +278,8 @@ struct Scratch {
     fixed: Vec<bool>,
     delta: Vec<f64>,
     chol: DenseCholesky,
+    /// The kept observations' residual norms of the last outlier pass (whitened).
+    residual_norms: Vec<f64>,
     dx: DVector<f64>,
     /// The prior's `H dx`, then its gradient `g0 + H dx`.
     prior_hdx: DVector<f64>,
@@ -415,6 +421,20 @@ const ALIGN_BUFFER_S: f64 = 5.0;
 /// flight, only over ~4.5 s from 10 s in, where it flies at a nearly constant 0.7 m/s).
 const ALIGN_SPACINGS_S: [f64; 3] = [0.1, 0.2, 0.5];
 
+/// Median radius of a 2-d standard Gaussian, `sqrt(2 ln 2)`.
+const RAYLEIGH_MEDIAN: f64 = 1.177_410_022_515_474_8;
+
+/// The standard deviation per axis of 2-d residuals from their norms (reordered): the median
+/// norm over [`RAYLEIGH_MEDIAN`], which a minority of outliers hardly moves. NaN when empty.
+fn noise_sigma(norms: &mut [f64]) -> f64 {
+    if norms.is_empty() {
+        return f64::NAN;
+    }
+    let mid = norms.len() / 2;
+    let (_, m, _) = norms.select_nth_unstable_by(mid, f64::total_cmp);
+    *m / RAYLEIGH_MEDIAN
+}
+
 fn residual_scale(p: &EstimatorParams, rig: &Rig) -> f64 {
     rig.focal_px / p.pixel_sigma
 }
@@ -447,7 +467,10 @@ impl SlidingWindow {
             resume: None,
             first_frame_ns: None,
             initialised_at_ns: None,
-            timing: FrameTiming::default(),
+            timing: FrameTiming {
+                residual_sigma_px: f64::NAN,
+                ..FrameTiming::default()
+            },
             newest_cov: [f64::NAN; 9],
             scratch: Scratch::default(),
             align_buffer: Vec::new(),
@@ -1703,12 +1726,24 @@ impl SlidingWindow {
     /// observations that have to pull the states in (a reset mid-flight in `tests/service.rs`
     /// left 0.6 m errors with Cauchy from the first frame, none with Huber until full).
     fn loss(&self) -> (RobustLoss, f64) {
-        match self.params.loss() {
+        let (loss, scale) = match self.params.loss() {
             (RobustLoss::Cauchy, _) if self.frames.len() <= self.params.window_size => {
                 (RobustLoss::Huber, self.params.huber_delta)
             }
             l => l,
+        };
+        // Never below the configured scale; above it when the tracks are noisier than that
+        // scale was tuned for (0.1-0.4 px): the 95 %-efficiency constants times the noise.
+        let sigma = self.timing.residual_sigma_px / self.params.pixel_sigma;
+        if self.params.adaptive_robust_scale && sigma.is_finite() {
+            let k = if loss == RobustLoss::Cauchy {
+                2.385
+            } else {
+                1.345
+            };
+            return (loss, scale.max(k * sigma));
         }
+        (loss, scale)
     }
 
     /// Levenberg-Marquardt within the iteration and time budget; returns iterations run.
@@ -1804,6 +1839,8 @@ impl SlidingWindow {
         transposed_rotations(frames, rot_t);
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
+        let norms = &mut self.scratch.residual_norms;
+        norms.clear();
         for l in &mut self.landmarks {
             if !l.rho.is_finite() {
                 continue;
@@ -1822,15 +1859,20 @@ impl SlidingWindow {
                 let target = (j != a).then(|| (&rot_t[j], &frames[j].state.position));
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
                 let xy = obs_at_stamp(o, td.map(|t| t - frames[j].td()));
-                point
-                    .residual(&xy, target, cam, scale)
-                    .is_some_and(|r| r.norm() <= max)
+                let Some(n) = point.residual(&xy, target, cam, scale).map(|r| r.norm()) else {
+                    return false;
+                };
+                if n <= max {
+                    norms.push(n);
+                }
+                n <= max
             });
             let depth = 1.0 / l.rho;
             if depth < self.params.min_depth_m * 0.5 || depth > self.params.max_depth_m * 2.0 {
                 l.rho = f64::NAN;
             }
         }
+        self.timing.residual_sigma_px = noise_sigma(norms) * self.params.pixel_sigma;
     }
 
     fn failure(&mut self) -> Option<ResetReason> {
@@ -2778,6 +2820,49 @@ mod tests {
             }
             w.restore();
         }
+    }
+
+    #[test]
+    fn noise_sigma_recovers_a_gaussian_through_outliers() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let n = Normal::new(0.0, 0.4).unwrap();
+        let mut norms: Vec<f64> = (0..4000)
+            .map(|_| Vector2::new(n.sample(&mut rng), n.sample(&mut rng)).norm())
+            .collect();
+        // 10 % gross outliers move the median little.
+        norms.extend((0..400).map(|k| 5.0 + k as f64 * 0.01));
+        let s = noise_sigma(&mut norms);
+        assert!((s - 0.4).abs() < 0.04, "{s}");
+        assert!(noise_sigma(&mut []).is_nan());
+    }
+
+    /// The adaptive scale follows the measured noise upwards only, and only when enabled.
+    #[test]
+    fn adaptive_robust_scale_rises_with_the_noise() {
+        let mut w = window_with(RobustLoss::Cauchy);
+        w.params.cauchy_scale = 0.7;
+        w.params.pixel_sigma = 0.5;
+        let full = w.frames.len() > w.params.window_size;
+        assert!(full, "the fixture's window is full (Cauchy applies)");
+        w.timing.residual_sigma_px = 1.0; // 2 sigmas of `pixel_sigma`
+        w.params.adaptive_robust_scale = false;
+        assert_eq!(w.loss(), (RobustLoss::Cauchy, 0.7));
+        w.params.adaptive_robust_scale = true;
+        let (loss, scale) = w.loss();
+        assert_eq!(loss, RobustLoss::Cauchy);
+        assert!((scale - 2.385 * 2.0).abs() < 1e-12, "{scale}");
+        w.timing.residual_sigma_px = 0.05;
+        assert_eq!(w.loss(), (RobustLoss::Cauchy, 0.7));
+        w.timing.residual_sigma_px = f64::NAN;
+        assert_eq!(w.loss(), (RobustLoss::Cauchy, 0.7));
+        w.params.robust_loss = RobustLoss::Huber;
+        w.params.huber_delta = 1.0;
+        w.timing.residual_sigma_px = 1.0;
+        let (loss, scale) = w.loss();
+        assert_eq!(loss, RobustLoss::Huber);
+        assert!((scale - 1.345 * 2.0).abs() < 1e-12, "{scale}");
     }
 
     /// The fixture with every frame's linearisation point fixed at its state, weights 1 (so
