@@ -30,8 +30,8 @@ pub struct EstimatorParams {
     /// Raise the Huber threshold / Cauchy scale above the configured one when the window's
     /// residuals say the tracks are noisier: to 1.345 / 2.385 times the measured noise (the
     /// losses' 95 %-efficiency constants), in units of `pixel_sigma`. The configured scales suit
-    /// our tracks (0.1-0.15 px after the solve on the simulated flights, where this never
-    /// engages); with 1 px of white noise the fixed 0.7 px Cauchy scale discounted most
+    /// our tracks (0.1-0.15 px after the solve on the flights with a simulated IMU, where this
+    /// never engages; 0.33 px with V1_02's real IMU, where it does and helps); with 1 px of white noise the fixed 0.7 px Cauchy scale discounted most
     /// residuals and the oracle drifted 58 cm, 8 cm with this (BENCHMARKS).
     pub adaptive_robust_scale: bool,
     /// Observations farther than this from their projection after a solve are dropped, px.
