@@ -273,11 +273,12 @@ fn run_one(
             print_json(&r)?;
         } else {
             eprintln!(
-                "{}: {} frames, ATE {} m, {:.2} ms/frame median",
+                "{}: {} frames, ATE {} m, {:.2} ms/frame median, reprojection noise {} px",
                 r.sequence,
                 r.frames,
                 fmt(r.ate_rmse_m, 3),
-                r.ms_per_frame_median
+                r.ms_per_frame_median,
+                fmt(r.residual_sigma_px_median, 2)
             );
             if let Some(td) = r.time_offset_s {
                 eprintln!(
