@@ -31,7 +31,7 @@ pub struct EstimatorParams {
     /// residuals say the tracks are noisier: to 1.345 / 2.385 times the measured noise (the
     /// losses' 95 %-efficiency constants), in units of `pixel_sigma`. The configured scales suit
     /// our tracks (0.1-0.15 px after the solve on the flights with a simulated IMU, where this
-    /// never engages; 0.33 px with V1_02's real IMU, where it does and helps); with 1 px of white noise the fixed 0.7 px Cauchy scale discounted most
+    /// engages on a few mono frames at most; 0.33 px with V1_02's real IMU, where it helps); with 1 px of white noise the fixed 0.7 px Cauchy scale discounted most
     /// residuals and the oracle drifted 58 cm, 8 cm with this (BENCHMARKS).
     pub adaptive_robust_scale: bool,
     /// Observations farther than this from their projection after a solve are dropped, px.
