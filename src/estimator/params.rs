@@ -30,9 +30,10 @@ pub struct EstimatorParams {
     /// Raise the Huber threshold / Cauchy scale above the configured one when the window's
     /// residuals say the tracks are noisier: to 1.345 / 2.385 times the measured noise (the
     /// losses' 95 %-efficiency constants), in units of `pixel_sigma`. The configured scales suit
-    /// our tracks (0.1-0.15 px after the solve on the flights with a simulated IMU, where this
-    /// engages on a few mono frames at most; 0.33 px with V1_02's real IMU, where it helps); with 1 px of white noise the fixed 0.7 px Cauchy scale discounted most
-    /// residuals and the oracle drifted 58 cm, 8 cm with this (BENCHMARKS).
+    /// our tracks: 0.1-0.15 px after the solve on the flights with a simulated IMU, where this
+    /// engages on a few mono frames at most, and 0.33 px with V1_02's real IMU, where it helps.
+    /// With 1 px of white noise the fixed 0.7 px Cauchy scale discounted most residuals and the
+    /// oracle drifted 58 cm; 8 cm with this (BENCHMARKS).
     pub adaptive_robust_scale: bool,
     /// Observations farther than this from their projection after a solve are dropped, px.
     pub outlier_px: f64,

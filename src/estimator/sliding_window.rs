@@ -421,6 +421,11 @@ const ALIGN_BUFFER_S: f64 = 5.0;
 /// flight, only over ~4.5 s from 10 s in, where it flies at a nearly constant 0.7 m/s).
 const ALIGN_SPACINGS_S: [f64; 3] = [0.1, 0.2, 0.5];
 
+/// The robust losses' scales for 95 % asymptotic efficiency under Gaussian noise, in sigmas
+/// (`adaptive_robust_scale`).
+const CAUCHY_K: f64 = 2.385;
+const HUBER_K: f64 = 1.345;
+
 /// Median radius of a 2-d standard Gaussian, `sqrt(2 ln 2)`.
 const RAYLEIGH_MEDIAN: f64 = 1.177_410_022_515_474_8;
 
@@ -1737,9 +1742,9 @@ impl SlidingWindow {
         let sigma = self.timing.residual_sigma_px / self.params.pixel_sigma;
         if self.params.adaptive_robust_scale && sigma.is_finite() {
             let k = if loss == RobustLoss::Cauchy {
-                2.385
+                CAUCHY_K
             } else {
-                1.345
+                HUBER_K
             };
             return (loss, scale.max(k * sigma));
         }
@@ -1862,10 +1867,11 @@ impl SlidingWindow {
                 let Some(n) = point.residual(&xy, target, cam, scale).map(|r| r.norm()) else {
                     return false;
                 };
-                if n <= max {
+                let keep = n <= max;
+                if keep {
                     norms.push(n);
                 }
-                n <= max
+                keep
             });
             let depth = 1.0 / l.rho;
             if depth < self.params.min_depth_m * 0.5 || depth > self.params.max_depth_m * 2.0 {
@@ -2852,7 +2858,7 @@ mod tests {
         w.params.adaptive_robust_scale = true;
         let (loss, scale) = w.loss();
         assert_eq!(loss, RobustLoss::Cauchy);
-        assert!((scale - 2.385 * 2.0).abs() < 1e-12, "{scale}");
+        assert!((scale - CAUCHY_K * 2.0).abs() < 1e-12, "{scale}");
         w.timing.residual_sigma_px = 0.05;
         assert_eq!(w.loss(), (RobustLoss::Cauchy, 0.7));
         w.timing.residual_sigma_px = f64::NAN;
@@ -2862,7 +2868,7 @@ mod tests {
         w.timing.residual_sigma_px = 1.0;
         let (loss, scale) = w.loss();
         assert_eq!(loss, RobustLoss::Huber);
-        assert!((scale - 1.345 * 2.0).abs() < 1e-12, "{scale}");
+        assert!((scale - HUBER_K * 2.0).abs() < 1e-12, "{scale}");
     }
 
     /// The fixture with every frame's linearisation point fixed at its state, weights 1 (so
