@@ -4,6 +4,8 @@
 # Usage: tools/estimator_scenarios.sh [OUT_DIR] (default target/scenarios60); SHARED defaults to ../shared.
 # SEEDS="1 2 3" renders every scenario once per seed (folders S-seedN; seed 1 keeps the plain
 # name S), so that a result can be judged across noise draws, not on one.
+# CONFIG=FILE runs with that configuration; JSON=1 prints `--json` lines (ATE, position NEES,
+# residual noise, timings) instead of the table.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-target/scenarios60}
@@ -22,5 +24,9 @@ done
 imu="$shared/data/imu/V1_02_40s"
 [ -d "$out/v1_02_real_imu/mav0" ] || "$bin" -q simulate --imu-from "$imu" \
   --trajectory "$imu/mav0/state_groundtruth_estimate0/data.csv" --seconds 40 --out "$out/v1_02_real_imu"
-"$bin" -q euroc "$out" --out "$out/results-stereo" | tee "$out/stereo.txt"
-"$bin" -q euroc "$out" --mono --out "$out/results-mono" | tee "$out/mono.txt"
+flags=()
+[ -n "${CONFIG:-}" ] && flags+=(--config "$CONFIG")
+json=()
+[ -n "${JSON:-}" ] && json+=(--json)
+"$bin" -q "${flags[@]}" euroc "$out" "${json[@]}" --out "$out/results-stereo" | tee "$out/stereo.txt"
+"$bin" -q "${flags[@]}" euroc "$out" --mono "${json[@]}" --out "$out/results-mono" | tee "$out/mono.txt"
