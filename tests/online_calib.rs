@@ -164,7 +164,8 @@ fn time_offset_on_the_real_imu() {
         est * 1e3,
         est10 * 1e3
     );
-    // 7.98 / 7.98 ms measured; the ATE 0.84 cm against 2.96 cm.
+    // 8.03 / 8.02 ms measured; the ATE 0.76 cm against 1.83 cm (7.98 / 7.98 ms and 0.84 / 2.96 cm
+    // before the adaptive robust scale, which engages on this real IMU's 0.3 px residuals).
     assert!(
         (est - est10).abs() < 0.5e-3,
         "{est} s from 0, {est10} s from 10 ms"
