@@ -2,7 +2,8 @@
 //!
 //! The library holds every stage; the `rpeod` binary is a thin CLI over it. Data flows one way:
 //! `dataset` (ingest) -> front end -> estimator -> outputs, with `eval` judging trajectories
-//! against ground truth. See `ARCHITECTURE.md` for the module map and the conventions:
+//! against ground truth. See `ARCHITECTURE.md` for the module map, where module imports depart
+//! from that order, and the conventions:
 //! world frame z-up and gravity-aligned, body = IMU frame, camera optical frame x right / y down /
 //! z forward, Hamilton quaternions, `T_a_b` maps points from frame b into frame a, timestamps are
 //! `i64` nanoseconds, SI units everywhere.

@@ -98,11 +98,11 @@ fn short_simulated_flight_stereo_and_mono() {
         "8 s vicon-easy stereo, CLI: position NEES mean {nees:.1}, {inside:.3} within 3 sigma"
     );
     assert!((0.0..=1.0).contains(&inside));
-    // The tracks' noise after the solve: 0.09 px measured; the simulator's images are clean.
+    // The tracks' noise after the solve: small, the simulator's images are clean.
     let sigma = v["residual_sigma_px_median"].as_f64().unwrap();
     assert!(sigma > 0.01 && sigma < 0.5, "residual sigma {sigma} px");
-    // 4.9 measured (3 is consistent); 21.5 when the covariance came from the last damped LM
-    // factorisation, 85-4700 on 60 s flights.
+    // 3 is consistent; a covariance read from the last damped LM factorisation fails this bound
+    // (`BENCHMARKS.md`, covariance consistency).
     assert!(nees.is_finite() && nees > 0.0 && nees < 12.0, "NEES {nees}");
 }
 

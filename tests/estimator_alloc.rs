@@ -1,8 +1,8 @@
 //! The estimator hardly allocates once its window is full: a simulated flight's front-end output
 //! is recorded, then replayed through `VioCore` under a counting global allocator. (Its own test
 //! binary: the allocator is process-wide.) What may remain is amortised growth (a buffer
-//! meeting a longer factor or more landmarks than ever before), not per-frame churn: 2 per
-//! frame before the prior's buffers were kept, 0.11 after (`cargo bench --bench estimator`).
+//! meeting a longer factor or more landmarks than ever before), not per-frame churn
+//! (`cargo bench --bench estimator` reports the steady-state rate).
 
 mod common;
 
@@ -57,7 +57,7 @@ fn warm_estimator_allocates_less_than_once_per_frame() {
     );
     assert!(outputs > frames / 2, "the estimator ran: {outputs} outputs");
     assert_eq!(core.estimator().resets(), 0);
-    // 0.35 on this flight (growth amortised over a short run); per-frame churn would be >= 1.
+    // Growth amortised over a short run stays under 1; per-frame churn would be >= 1.
     assert!(
         per_frame < 1.0,
         "{per_frame:.2} allocations per frame once warmed up"

@@ -63,8 +63,8 @@ fn mono_moving_start_initialises_by_alignment() {
         "10 s vicon-easy from 3 s, mono + alignment: ATE {ate:.4} m, initialised after {init:?} s, \
          {resets} resets, {estimated} of {frames} frames"
     );
-    // For comparison (measured once, not run here to keep the test short): the weak-prior
-    // moving start (`mono_align = false`) gave ATE 0.42 m on this flight, alignment 0.013 m.
+    // For comparison (not run here to keep the test short): the weak-prior moving start
+    // (`mono_align = false`) is far worse on this flight (`BENCHMARKS.md`).
     let init = init.expect("initialised");
     assert!(init <= 1.5, "initialised after {init} s");
     assert_eq!(resets, 0);

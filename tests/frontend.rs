@@ -105,8 +105,8 @@ fn klt_recovers_known_subpixel_motion_on_real_frames() {
         return;
     };
     let seq = EurocSequence::open(&dir, &ReadOptions::default()).unwrap();
-    // OpenCV 4's calcOpticalFlowPyrLK on exactly these warped frames (same warp, same settings,
-    // tools/klt_warp_opencv.py): median 0.0209 px (0.5 deg) and 0.0338 px (1 deg).
+    // The bound sits near OpenCV's median error on exactly these warped frames (same warp, same
+    // settings: tools/klt_warp_opencv.py; both medians in BENCHMARKS.md, KLT accuracy).
     for (rot, bound) in [(0.5, 0.03), (1.0, 0.03)] {
         let e = warp_check(&seq, rot);
         let (median, p90) = (e[e.len() / 2], e[e.len() * 9 / 10]);

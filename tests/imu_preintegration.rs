@@ -711,10 +711,9 @@ fn real_v1_02_imu_lands_near_the_ground_truth() {
     println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     // (rows, stride, bound on the median position error, on the max position error,
     //  on the max velocity error, on the max rotation error)
-    // Bounds: about 1.5-2x the errors measured when this test was written (0.1 s: 0.4/1.2 mm,
-    // 0.5 s: 7.5/22 mm, 1 s: 26/70 mm median/max; the shared README measured 1-6 cm on 12
-    // one-second windows). The errors grow like T^2 as ground-truth velocity and bias errors
-    // (not integration) dominate.
+    // Bounds: about 1.5-2x the errors of the table this test prints (`--nocapture`; the shared
+    // README measured 1-6 cm on 12 one-second windows). The errors grow like T^2 as
+    // ground-truth velocity and bias errors (not integration) dominate.
     for (secs, len, stride, min_windows, med_p, max_p, max_v, max_r) in [
         (0.1, 4, 4, 380, 1e-3, 3e-3, 0.04, 0.2),
         (0.5, 20, 10, 150, 0.015, 0.04, 0.15, 0.35),

@@ -121,9 +121,9 @@ fn time_offset_of_10_ms_is_recovered() {
 
 /// Real sensor data: the real V1_02 IMU (its noise, biases and timing), stereo rendered along its
 /// ground truth with the camera stamped 10 ms early. The ground truth itself is not quite on the
-/// IMU's clock: the same flight rendered without an offset estimates about -2 ms (-1.3 ms over
-/// 40 s; -0.02 ms with a simulated IMU), so the estimate here sits near 8 ms, not 10, and the
-/// test asks it to be where the data put it from two starts 10 ms apart.
+/// IMU's clock: the same flight rendered without an offset estimates a negative offset of a
+/// couple of ms (a simulated IMU: none; `BENCHMARKS.md`), so the estimate here sits short of
+/// 10 ms, and the test asks it to be where the data put it from two starts 10 ms apart.
 #[test]
 fn time_offset_on_the_real_imu() {
     let Some(v102) = common::shared("data/imu/V1_02_40s") else {
@@ -164,8 +164,6 @@ fn time_offset_on_the_real_imu() {
         est * 1e3,
         est10 * 1e3
     );
-    // 8.03 / 8.02 ms measured; the ATE 0.76 cm against 1.83 cm (7.98 / 7.98 ms and 0.84 / 2.96 cm
-    // before the adaptive robust scale, which engages on this real IMU's 0.3 px residuals).
     assert!(
         (est - est10).abs() < 0.5e-3,
         "{est} s from 0, {est10} s from 10 ms"
@@ -179,8 +177,8 @@ fn time_offset_on_the_real_imu() {
 
 #[test]
 fn time_offset_survives_a_gentle_start() {
-    // vicon-easy starts moving slowly: where the image barely moves the offset is held (it ran
-    // to 54 ms there before), and recovered once the tracks are fast enough.
+    // vicon-easy starts moving slowly: where the image barely moves the offset is held (without
+    // the hold it ran far off there), and recovered once the tracks are fast enough.
     let Some((_dir, seq)) = flight_of(
         Scenario::ViconEasy,
         SimOptions {
@@ -258,8 +256,8 @@ fn extrinsic_error_of_1_deg_1_cm_is_reduced() {
 
 #[test]
 fn calibration_is_held_at_rest() {
-    // The real V1_01_micro, held still: neither is observable, and the extrinsics drifted 2.4 deg
-    // / 27 mm from the calibration in 4 s before they were held without rotation.
+    // The real V1_01_micro, held still: neither is observable, and without the hold the
+    // extrinsics drift away from the calibration.
     let Some(dir) = common::shared("data/euroc/V1_01_micro") else {
         return;
     };

@@ -3,7 +3,7 @@
 //! observation (three times what the fixed Cauchy scale of 0.7 px was tuned on), and the same
 //! noisy features are replayed with the scale fixed and adaptive. With it fixed, most residuals
 //! sit in the loss's flat tail and stop constraining the poses. Hall-hard, where that shows in
-//! 15 s; on 15 s of vicon-easy the two differ by a quarter only (0.84 vs 0.65 cm).
+//! 15 s; on 15 s of vicon-easy the two differ much less (`BENCHMARKS.md`, robust scale).
 
 mod common;
 
@@ -97,7 +97,6 @@ fn noisy_tracks_keep_their_pull_with_the_adaptive_scale() {
     // residuals read somewhat below the truth).
     assert!(clean_sigma < 0.25, "clean tracks: {clean_sigma} px");
     assert!((0.7..1.2).contains(&sigma), "1 px added: {sigma} px");
-    // Measured: 5.18 cm fixed, 2.56 cm adaptive (0.63 cm on the clean tracks).
     assert!(
         adaptive_ate < 0.7 * fixed_ate,
         "adaptive {adaptive_ate} m vs fixed {fixed_ate} m"

@@ -10,10 +10,9 @@
 //!   shifts vanish, and with them the velocities' errors: a time shift is mostly absorbed by the
 //!   poses, `td` being seen only through second-order effects (angular acceleration, jerk), so
 //!   with the whole offset carried by `v` (frames at their stamps) velocity errors of `a dt`
-//!   biased it: 6.1 ms for a true 10 ms with exact projections and central differences (1.2 ms
-//!   with backward differences), 10.02 ms with this scheme (noise-free exact projections:
-//!   `examples/oracle_vio.rs` with `ORACLE_TIME_OFFSET_S`). Outputs carry the frames' IMU-clock
-//!   times.
+//!   biased it well short of the truth, where this scheme recovers it (noise-free exact
+//!   projections: `examples/oracle_vio.rs` with `ORACLE_TIME_OFFSET_S`; figures in
+//!   `BENCHMARKS.md`, online calibration). Outputs carry the frames' IMU-clock times.
 //! - Velocities: from the front end's per-feature velocity (backward difference to the previous
 //!   frame, on the normalised plane, 1/s), chosen so that an observation's velocity never contains
 //!   its own position noise (which biases `td`: see `Landmark::observe_velocity` in
@@ -23,17 +22,16 @@
 //!   rotation of parallel cameras, the difference being the rate of the stereo disparity.
 //! - `td` is held (its step pinned to zero) while the newest frame's median track speed is under
 //!   40 px/s: below that `td v` is under the tracks' own errors, and where the simulated flights
-//!   start moving it wandered to 54 ms. The extrinsics are held while the window's oldest and
+//!   start moving it wandered far off. The extrinsics are held while the window's oldest and
 //!   newest frames are less than 5 deg apart: without rotation they are unobservable, and at
-//!   rest (real V1_01_micro) they drifted 2.4 deg / 27 mm in 4 s.
+//!   rest (real V1_01_micro) they drifted.
 //! - What remains: with white noise on exact projections the estimate stays short of the truth,
-//!   towards where it started (oracle, 10 ms: 8.8 ms at 0.5 and at 1 px of noise; 0.005 ms for a
-//!   true 0), the early, less certain linearisations staying in the marginalisation prior. The
-//!   front end's tracks on the simulator's images did better (10.0-10.5 ms, `BENCHMARKS.md`).
+//!   towards where it started, the early, less certain linearisations staying in the
+//!   marginalisation prior; the front end's tracks on the simulator's images do better.
 //! - On the real V1_02 IMU with stereo rendered along its ground truth, the estimate follows a
-//!   written offset exactly (10.00 ms between renders 10 ms apart) and ends at the same value
-//!   from starts 10-20 ms apart. That ground truth sits 1.3-2 ms off the real IMU's clock, so a
-//!   written 10 ms reads as about 8 ms (`tests/online_calib.rs`, `BENCHMARKS.md`).
+//!   written offset exactly and ends at the same value from different starts; that ground truth
+//!   sits off the real IMU's clock, so a written offset reads short (`tests/online_calib.rs`;
+//!   the figures of this list are in `BENCHMARKS.md`, online calibration).
 //! - Extrinsics: `R_b_c0 <- R_b_c0 Exp(dtheta)` (right, in the camera frame, as every rotation in
 //!   the estimator), `t_b_c0 <- t_b_c0 + dt` (body frame). cam1 is rigidly attached to cam0
 //!   through the calibrated `T_c0_c1` (`T_b_c1 = T_b_c0 T_c0_c1`): the stereo baseline is known

@@ -11,8 +11,7 @@ pub struct EstimatorParams {
     /// Levenberg-Marquardt iterations per frame at most, stereo...
     pub max_iterations: usize,
     /// ... and monocular: its depths come from motion alone and keep improving over a 4th
-    /// iteration (hall-hard mono went 4.3 -> 17 cm at 3), where stereo's did not (within
-    /// 0.15 cm on seven flights, 8 % less estimator time).
+    /// iteration, where stereo's do not (`BENCHMARKS.md`, robust loss).
     pub mono_max_iterations: usize,
     /// Time budget of one frame's optimisation, ms (checked between iterations). 0 turns the
     /// clock off: only the iteration count bounds a solve, so a run's trajectory no longer depends
@@ -30,10 +29,9 @@ pub struct EstimatorParams {
     /// Raise the Huber threshold / Cauchy scale above the configured one when the window's
     /// residuals say the tracks are noisier: to 1.345 / 2.385 times the measured noise (the
     /// losses' 95 %-efficiency constants), in units of `pixel_sigma`. The configured scales suit
-    /// our tracks: 0.1-0.15 px after the solve on the flights with a simulated IMU, where this
-    /// engages on a few mono frames at most, and 0.33 px with V1_02's real IMU, where it helps.
-    /// With 1 px of white noise the fixed 0.7 px Cauchy scale discounted most residuals and the
-    /// oracle drifted 58 cm; 8 cm with this (BENCHMARKS).
+    /// our tracks on the flights with a simulated IMU, where this engages on a few mono frames at
+    /// most; it helps with V1_02's real IMU and with noisier tracks, whose residuals the fixed
+    /// Cauchy scale would mostly discount (`BENCHMARKS.md`, robust scale).
     pub adaptive_robust_scale: bool,
     /// Observations farther than this from their projection after a solve are dropped, px.
     pub outlier_px: f64,

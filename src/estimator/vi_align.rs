@@ -23,9 +23,9 @@
 //! 4. gravity refined to its known norm on its tangent sphere (two unknowns instead of three),
 //!    re-solving velocities and scale, four times; unlike VINS-Mono this solve also estimates
 //!    the accelerometer bias (with a zero-mean prior), because a fixed gravity norm leaves the
-//!    bias along gravity nowhere to go but the scale: on the simulator's gentle vicon-easy
-//!    flight, 0.1 m/s^2 of bias put the scale off by 20-130 % over two seconds. The scale's
-//!    spread is taken from this solve.
+//!    bias along gravity nowhere to go but the scale (on the simulator's gentle vicon-easy
+//!    flight a small bias put the scale far off: `BENCHMARKS.md`). The scale's spread is taken
+//!    from this solve.
 //!
 //! Every refusal is an [`AlignError`] that says why, and the caller retries with more frames.
 
@@ -71,10 +71,9 @@ pub struct AlignParams {
     pub max_scale_rel_std: f64,
     /// Prior standard deviation of each accelerometer-bias axis in the refined solve, m/s^2.
     /// The bias along gravity is what a fixed gravity norm cannot absorb, and over a second or
-    /// two of gentle flight it trades with the scale (0.1 m/s^2 moved the simulator's
-    /// vicon-easy scale by 20-130 % when left out); estimating it makes the scale's spread
-    /// honest, and the prior keeps the components across gravity (which trade with the tilt
-    /// until the vehicle turns) bounded.
+    /// two of gentle flight it trades with the scale (`BENCHMARKS.md`, monocular start in
+    /// motion); estimating it makes the scale's spread honest, and the prior keeps the
+    /// components across gravity (which trade with the tilt until the vehicle turns) bounded.
     pub accel_bias_prior: f64,
     /// Largest speed and gyro-bias norm accepted (the estimator's failure limits).
     pub max_speed: f64,

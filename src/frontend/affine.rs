@@ -4,11 +4,11 @@
 //! both sides normalised to zero mean and unit variance (exposure changes do not bias it).
 //!
 //! Why: translation-only KLT from frame to frame lets a feature slide over the surface as its
-//! patch deforms with the viewpoint. On the simulator (`examples/track_drift.rs`) tracks were
-//! off the true projection by a median 0.28 px after 10-20 frames, 0.9 px after 40-80 and
-//! 1.6 px beyond; aligning the first appearance by translation alone did not help, so the
-//! deformation, not the chaining, causes it. The estimator sees that as inconsistent
-//! observations: with the true projections instead, its ATE on the same flight dropped ~8x.
+//! patch deforms with the viewpoint. On the simulator (`examples/track_drift.rs`) the error
+//! grows with the track's age; aligning the first appearance by translation alone did not help,
+//! so the deformation, not the chaining, causes it. The estimator sees that as inconsistent
+//! observations: with the true projections instead (`examples/oracle_vio.rs`), its ATE on the
+//! same flight was several times smaller (`BENCHMARKS.md`, track drift).
 
 use nalgebra::{Matrix2, Matrix6, Vector2, Vector6};
 
