@@ -27,14 +27,14 @@ hash_file() { sha256sum "$1" | cut -c1-64; }
 line() { printf '%-40s %s\n' "$1" "$2"; }
 
 # Simulated flights: a pinhole flight with target and depth, a fisheye hall flight, a real IMU.
-"$BIN" -q simulate --out "$out/sim_vicon" --scenario vicon-easy --seconds 10 --seed 1 --target --depth
+"$BIN" -q simulate --out "$out/sim_vicon" --scenario vicon-easy --seconds 10 --seed 1 --target --depth > /dev/null
 line sim.vicon-easy "$(hash_dir "$out/sim_vicon")"
-"$BIN" -q simulate --out "$out/sim_hall" --scenario hall-hard --seconds 10 --seed 2 --camera fisheye
+"$BIN" -q simulate --out "$out/sim_hall" --scenario hall-hard --seconds 10 --seed 2 --camera fisheye > /dev/null
 line sim.hall-hard-fisheye "$(hash_dir "$out/sim_hall")"
 if [ -d "$shared/data/imu/V1_02_40s/mav0" ]; then
   imu="$shared/data/imu/V1_02_40s"
   "$BIN" -q simulate --imu-from "$imu" --trajectory "$imu/mav0/state_groundtruth_estimate0/data.csv" \
-    --seconds 12 --out "$out/sim_real_imu" --time-offset-ms 5
+    --seconds 12 --out "$out/sim_real_imu" --time-offset-ms 5 > /dev/null
   line sim.v1_02-real-imu "$(hash_dir "$out/sim_real_imu")"
 fi
 
