@@ -26,6 +26,13 @@ struct Cli {
     /// Only errors on stderr.
     #[arg(short, long, global = true)]
     quiet: bool,
+    /// Kalibr `camchain-imucam.yaml`: replaces the sequence's camera calibrations and sets the
+    /// camera-IMU time offset from `timeshift_cam_imu`.
+    #[arg(long, global = true, value_name = "FILE")]
+    camchain: Option<PathBuf>,
+    /// Kalibr `imu.yaml`: replaces the sequence's IMU noise model.
+    #[arg(long = "imu-yaml", global = true, value_name = "FILE")]
+    imu_yaml: Option<PathBuf>,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -63,8 +70,9 @@ fn main() -> ExitCode {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
     let args = Cli::parse();
-    let result =
-        cli::Context::new(args.config.as_deref(), args.verbose, args.quiet).and_then(|ctx| {
+    let result = cli::Context::new(args.config.as_deref(), args.verbose, args.quiet)
+        .and_then(|ctx| ctx.with_calibration(args.camchain.as_deref(), args.imu_yaml.as_deref()))
+        .and_then(|ctx| {
             match args
                 .command
                 .unwrap_or(Command::Demo(cli::demo::Args::default()))

@@ -240,7 +240,8 @@ fn run_one(
 ) -> anyhow::Result<SequenceReport> {
     let estimator = opts.estimator;
     {
-        let seq = EurocSequence::open(dir, &ctx.config.read_options())
+        let seq = ctx
+            .open_sequence(dir)
             .with_context(|| format!("cannot read sequence {}", dir.display()))?;
         let bar = indicatif::ProgressBar::new(0);
         bar.set_style(

@@ -47,7 +47,7 @@ pub struct Args {
 
 fn read_gt(path: &Path, ctx: &Context) -> anyhow::Result<Trajectory> {
     if path.is_dir() {
-        let seq = EurocSequence::open(path, &ctx.config.read_options())?;
+        let seq = ctx.open_sequence(path)?;
         let t = seq.groundtruth_trajectory();
         anyhow::ensure!(
             !t.is_empty(),

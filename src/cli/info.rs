@@ -21,7 +21,8 @@ pub struct Args {
 }
 
 pub fn run(ctx: &Context, args: Args) -> anyhow::Result<()> {
-    let seq = EurocSequence::open(&args.dir, &ctx.config.read_options())
+    let seq = ctx
+        .open_sequence(&args.dir)
         .with_context(|| format!("cannot read sequence {}", args.dir.display()))?;
     if args.verify {
         verify_images(&seq)?;

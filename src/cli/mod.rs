@@ -13,10 +13,14 @@ use std::path::Path;
 
 use anyhow::Context as _;
 use rpeod::config::Config;
+use rpeod::dataset::kalibr::CalibrationOverride;
+use rpeod::dataset::{DatasetError, EurocSequence};
 
 /// What every subcommand receives.
 pub struct Context {
     pub config: Config,
+    /// `--camchain` / `--imu-yaml`, applied to every sequence the subcommand opens.
+    pub calibration: CalibrationOverride,
 }
 
 impl Context {
@@ -44,7 +48,47 @@ impl Context {
             .with_target(false)
             .compact()
             .init();
-        Ok(Context { config })
+        Ok(Context {
+            config,
+            calibration: CalibrationOverride::default(),
+        })
+    }
+
+    /// Reads the Kalibr files named on the command line. The camchain's `timeshift_cam_imu`
+    /// becomes the estimator's time offset (`t_imu = t_cam + td`, the same convention).
+    pub fn with_calibration(
+        mut self,
+        camchain: Option<&Path>,
+        imu_yaml: Option<&Path>,
+    ) -> anyhow::Result<Self> {
+        self.calibration =
+            CalibrationOverride::read(camchain, imu_yaml).context("cannot import calibration")?;
+        if let Some(td) = self.calibration.time_offset_s() {
+            if td != self.config.estimator.time_offset_s {
+                tracing::info!(
+                    "time offset {td} s from the camchain's timeshift_cam_imu (was {} s)",
+                    self.config.estimator.time_offset_s
+                );
+            }
+            if !(td.is_finite() && td.abs() <= 0.5) {
+                anyhow::bail!(
+                    "{}: timeshift_cam_imu {td} s is outside the estimator's range (-0.5 .. 0.5 s)",
+                    camchain
+                        .map(Path::display)
+                        .map(|d| d.to_string())
+                        .unwrap_or_default()
+                );
+            }
+            self.config.estimator.time_offset_s = td;
+        }
+        Ok(self)
+    }
+
+    /// Opens a sequence with the configured read options and the imported calibration.
+    pub fn open_sequence(&self, path: &Path) -> Result<EurocSequence, DatasetError> {
+        let mut seq = EurocSequence::open(path, &self.config.read_options())?;
+        self.calibration.apply(&mut seq)?;
+        Ok(seq)
     }
 }
 

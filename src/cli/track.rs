@@ -87,7 +87,8 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
             g.info.backend
         );
     }
-    let seq = EurocSequence::open(&a.dir, &ctx.config.read_options())
+    let seq = ctx
+        .open_sequence(&a.dir)
         .with_context(|| format!("cannot read sequence {}", a.dir.display()))?;
     let cam0 = seq.cam0.as_ref().context("the sequence has no cam0")?;
     let cam1 = seq.cam1.as_ref();

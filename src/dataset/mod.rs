@@ -6,6 +6,7 @@ pub mod error;
 pub mod euroc;
 pub mod euroc_writer;
 pub mod fixture;
+pub mod kalibr;
 pub mod player;
 pub mod sensor_yaml;
 pub mod timestamp;

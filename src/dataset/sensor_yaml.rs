@@ -30,20 +30,7 @@ impl SensorYaml {
 
     /// Parses sensor.yaml text (the path only labels errors).
     pub fn parse(path: &Path, text: &str) -> Result<Self, DatasetError> {
-        // Blank the directive lines instead of removing them so YAML error lines stay true.
-        let cleaned: String = text
-            .lines()
-            .map(|l| if l.starts_with('%') { "" } else { l })
-            .collect::<Vec<_>>()
-            .join("\n");
-        let docs = YamlLoader::load_from_str(&cleaned).map_err(|e| {
-            DatasetError::parse(
-                path,
-                e.marker().line() as u64,
-                format!("invalid YAML: {}", e.info()),
-            )
-        })?;
-        let doc = docs.into_iter().next().unwrap_or(Yaml::Null);
+        let doc = load_yaml(path, text)?;
         if !matches!(doc, Yaml::Hash(_) | Yaml::Null) {
             return Err(DatasetError::layout(path, "expected a mapping of keys"));
         }
@@ -120,60 +107,31 @@ impl SensorYaml {
                 format!("`{model}` is not supported (expected `pinhole`)"),
             ));
         }
-        let res = self.numbers("resolution", 2)?;
-        if res
-            .iter()
-            .any(|&v| v < 1.0 || v.fract() != 0.0 || v > 65535.0)
-        {
-            return Err(self.err(
-                "resolution",
-                "expected two positive integers [width, height]",
-            ));
-        }
-        let k = self.numbers("intrinsics", 4)?;
-        if k[0] <= 0.0 || k[1] <= 0.0 {
-            return Err(self.err("intrinsics", "focal lengths must be positive"));
-        }
+        let (width, height) =
+            resolution(&self.numbers("resolution", 2)?).map_err(|m| self.err("resolution", m))?;
+        let intrinsics =
+            intrinsics(&self.numbers("intrinsics", 4)?).map_err(|m| self.err("intrinsics", m))?;
         let model = self
             .string("distortion_model")
             .ok_or_else(|| self.err("distortion_model", "missing"))?;
         let d = self.numbers("distortion_coefficients", 4)?;
-        let distortion = match model.as_str() {
-            "radial-tangential" | "radtan" => Distortion::RadialTangential {
-                k1: d[0],
-                k2: d[1],
-                p1: d[2],
-                p2: d[3],
-            },
-            "equidistant" | "equi" => Distortion::Equidistant {
-                k1: d[0],
-                k2: d[1],
-                k3: d[2],
-                k4: d[3],
-            },
-            other => {
-                return Err(self.err(
-                    "distortion_model",
-                    format!(
-                        "`{other}` is not supported (expected `radial-tangential` or `equidistant`)"
-                    ),
-                ));
-            }
-        };
+        let distortion = distortion(&model, &d).ok_or_else(|| {
+            self.err(
+                "distortion_model",
+                format!(
+                    "`{model}` is not supported (expected `radial-tangential` or `equidistant`)"
+                ),
+            )
+        })?;
         let rate_hz = self.number("rate_hz")?;
         if rate_hz <= 0.0 {
             return Err(self.err("rate_hz", "must be positive"));
         }
         Ok(CameraCalibration {
-            width: res[0] as u32,
-            height: res[1] as u32,
+            width,
+            height,
             rate_hz,
-            intrinsics: Intrinsics {
-                fx: k[0],
-                fy: k[1],
-                cx: k[2],
-                cy: k[3],
-            },
+            intrinsics,
             distortion,
             t_b_s: self.t_bs()?,
         })
@@ -200,7 +158,67 @@ impl SensorYaml {
     }
 }
 
-fn as_f64(v: &Yaml) -> Option<f64> {
+/// Parses YAML as EuRoC and Kalibr files are written: OpenCV's `%YAML:1.0` directive lines are
+/// blanked (not removed, so error lines stay true); everything else is parsed strictly.
+pub(crate) fn load_yaml(path: &Path, text: &str) -> Result<Yaml, DatasetError> {
+    let cleaned: String = text
+        .lines()
+        .map(|l| if l.starts_with('%') { "" } else { l })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let docs = YamlLoader::load_from_str(&cleaned).map_err(|e| {
+        DatasetError::parse(
+            path,
+            e.marker().line() as u64,
+            format!("invalid YAML: {}", e.info()),
+        )
+    })?;
+    Ok(docs.into_iter().next().unwrap_or(Yaml::Null))
+}
+
+/// `[width, height]` as image sizes.
+pub(crate) fn resolution(res: &[f64]) -> Result<(u32, u32), &'static str> {
+    if res.len() != 2
+        || res
+            .iter()
+            .any(|&v| v < 1.0 || v.fract() != 0.0 || v > 65535.0)
+    {
+        return Err("expected two positive integers [width, height]");
+    }
+    Ok((res[0] as u32, res[1] as u32))
+}
+
+/// `[fu, fv, cu, cv]`.
+pub(crate) fn intrinsics(k: &[f64]) -> Result<Intrinsics, &'static str> {
+    if k.len() != 4 {
+        return Err("expected 4 numbers [fu, fv, cu, cv]");
+    }
+    if k[0] <= 0.0 || k[1] <= 0.0 {
+        return Err("focal lengths must be positive");
+    }
+    Ok(Intrinsics {
+        fx: k[0],
+        fy: k[1],
+        cx: k[2],
+        cy: k[3],
+    })
+}
+
+/// A distortion model by any of its names in EuRoC, Kalibr and OpenVINS files, with its four
+/// coefficients; `None` for a model rpeod does not implement.
+pub(crate) fn distortion(model: &str, d: &[f64]) -> Option<Distortion> {
+    match (model, d) {
+        ("radial-tangential" | "radtan", &[k1, k2, p1, p2]) => {
+            Some(Distortion::RadialTangential { k1, k2, p1, p2 })
+        }
+        ("equidistant" | "equi", &[k1, k2, k3, k4]) => {
+            Some(Distortion::Equidistant { k1, k2, k3, k4 })
+        }
+        _ => None,
+    }
+}
+
+pub(crate) fn as_f64(v: &Yaml) -> Option<f64> {
     match v {
         Yaml::Real(_) => v.as_f64(),
         Yaml::Integer(i) => Some(*i as f64),
