@@ -25,8 +25,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rpeod::dataset::{EurocSequence, Event, Player, PlayerOptions, Trajectory};
 use rpeod::estimator::{EstimatorParams, Rig};
-use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+use rpeod::frontend::{Tracker, TrackerParams};
 use rpeod::geometry::camera::Camera;
+use rpeod::measurement::FrameFeatures;
 use rpeod::target::DepthStream;
 use rpeod::vio::{VioCore, imu_params};
 

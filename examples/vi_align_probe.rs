@@ -11,7 +11,8 @@ use nalgebra::Vector2;
 use rpeod::dataset::{EurocSequence, Event, Player, PlayerOptions};
 use rpeod::estimator::static_init::tilt_error_deg;
 use rpeod::estimator::vi_align::{AlignFrame, AlignParams, align};
-use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+use rpeod::frontend::{Tracker, TrackerParams};
+use rpeod::measurement::FrameFeatures;
 use rpeod::vio::imu_params;
 
 fn main() -> anyhow::Result<()> {

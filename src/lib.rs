@@ -18,6 +18,7 @@ pub mod geometry;
 pub mod gpu;
 pub mod imu;
 pub mod link;
+pub mod measurement;
 pub mod service;
 pub mod shared;
 pub mod sim;

@@ -16,8 +16,9 @@ use crate::calib::CameraCalibration;
 use crate::dataset::player::{Event, Player, PlayerOptions};
 use crate::dataset::{DatasetError, EurocSequence, Trajectory};
 use crate::estimator::{EstimatorError, EstimatorOutput, EstimatorParams, Rig, SlidingWindow};
-use crate::frontend::{FrameFeatures, FrontendError, Tracker, TrackerParams};
+use crate::frontend::{FrontendError, Tracker, TrackerParams};
 use crate::imu::{ImuPropagator, PreintegrationParams};
+use crate::measurement::FrameFeatures;
 use crate::types::{ImuSample, TimestampNs};
 
 #[derive(Debug, thiserror::Error)]

@@ -128,8 +128,9 @@ fn klt_recovers_known_subpixel_motion_on_real_frames() {
 #[test]
 fn tracks_follow_the_simulated_geometry() {
     use nalgebra::{Point3, Vector2};
-    use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+    use rpeod::frontend::{Tracker, TrackerParams};
     use rpeod::geometry::Camera;
+    use rpeod::measurement::FrameFeatures;
     use rpeod::sim::{SimOptions, simulate};
     let dir = tempfile::tempdir().unwrap();
     let opts = SimOptions {

@@ -202,7 +202,8 @@ fn gpu_klt_matches_cpu_klt_on_real_frames() {
 /// The whole tracker with its KLT on the GPU gives the CPU tracker's features.
 #[test]
 fn gpu_tracker_matches_cpu_tracker() {
-    use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+    use rpeod::frontend::{Tracker, TrackerParams};
+    use rpeod::measurement::FrameFeatures;
     let Some(dir) = common::shared("data/euroc/V1_01_micro") else {
         return;
     };

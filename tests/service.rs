@@ -375,7 +375,7 @@ impl rpeod::service::Odometry for SlowOdometry {
 
     fn frame(
         &mut self,
-        f: &rpeod::frontend::FrameFeatures,
+        f: &rpeod::measurement::FrameFeatures,
     ) -> Option<rpeod::estimator::EstimatorOutput> {
         self.log.lock().unwrap().push((true, f.t_ns));
         std::thread::sleep(Duration::from_millis(250));

@@ -6,8 +6,9 @@ mod common;
 
 use nalgebra::{Point3, Vector3};
 use rpeod::dataset::euroc::load_image;
-use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+use rpeod::frontend::{Tracker, TrackerParams};
 use rpeod::geometry::Camera;
+use rpeod::measurement::FrameFeatures;
 use rpeod::sim::SimOptions;
 use rpeod::target::{
     BoxPx, DepthStream, StereoDepths, localise, median_depth, median_stereo_depth,

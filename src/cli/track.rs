@@ -8,8 +8,9 @@ use anyhow::Context as _;
 use rpeod::config::Backend;
 use rpeod::dataset::EurocSequence;
 use rpeod::dataset::euroc::load_image;
-use rpeod::frontend::{FrameFeatures, Tracker};
+use rpeod::frontend::Tracker;
 use rpeod::gpu::GpuContext;
+use rpeod::measurement::FrameFeatures;
 
 use super::{Context, print_json};
 

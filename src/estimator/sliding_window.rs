@@ -50,7 +50,7 @@ use super::reprojection::{
 };
 use super::static_init::{StillnessParams, static_init};
 use super::vi_align::{AlignFrame, AlignParams, Alignment, align};
-use crate::frontend::FrameFeatures;
+use crate::measurement::FrameFeatures;
 use crate::geometry::rays::closest_point_scales;
 use crate::geometry::so3;
 use crate::imu::{ImuBias, ImuError, NavState, Preintegration, PreintegrationParams};

@@ -12,4 +12,8 @@ pub mod ransac;
 pub mod shi_tomasi;
 pub mod tracker;
 
-pub use tracker::{FeatureObs, FrameFeatures, FrontendError, Tracker, TrackerParams};
+pub use tracker::{FrontendError, Tracker, TrackerParams};
+
+/// The front end's output, defined in [`crate::measurement`] (re-exported for the service's
+/// stages).
+pub use crate::measurement::{FeatureObs, FrameFeatures};

@@ -19,6 +19,7 @@ use super::shi_tomasi::{DetectParams, Detector};
 use crate::calib::CameraCalibration;
 use crate::geometry::Camera;
 use crate::gpu::{GpuContext, GpuError};
+use crate::measurement::{FeatureObs, FrameFeatures};
 use crate::types::TimestampNs;
 
 /// Why a frame was refused.
@@ -71,35 +72,6 @@ impl Default for TrackerParams {
             anchor_max_px: 1.0,
         }
     }
-}
-
-/// One observation of a feature.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FeatureObs {
-    pub id: u64,
-    /// 0 = cam0, 1 = cam1.
-    pub cam: u8,
-    /// Pixel position (distorted image).
-    pub u: f32,
-    pub v: f32,
-    /// Undistorted normalised coordinates (x/z, y/z in the camera optical frame).
-    pub x: f64,
-    pub y: f64,
-    /// Velocity of (x, y) since the previous frame, 1/s (0 for a new feature).
-    pub vx: f64,
-    pub vy: f64,
-    /// Frames this feature has been tracked in cam0 (1 = new).
-    pub track_len: u32,
-}
-
-/// The front end's output for one frame.
-#[derive(Debug, Clone, Default)]
-pub struct FrameFeatures {
-    pub t_ns: TimestampNs,
-    pub obs: Vec<FeatureObs>,
-    /// cam0 features carried over from the previous frame, and how many the previous frame had.
-    pub tracked: usize,
-    pub previous: usize,
 }
 
 /// The feature manager.

@@ -9,8 +9,8 @@ use std::collections::HashMap;
 use nalgebra::{Isometry3, Vector3};
 
 use super::BoxPx;
-use crate::frontend::FrameFeatures;
 use crate::geometry::rays::closest_point_scales;
+use crate::measurement::FrameFeatures;
 
 /// One stereo-triangulated feature: cam0 pixel and cam0 depth.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -95,7 +95,7 @@ pub fn median_stereo_depth(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frontend::FeatureObs;
+    use crate::measurement::FeatureObs;
     use nalgebra::{Point3, Translation3, UnitQuaternion};
 
     #[test]

@@ -5,7 +5,8 @@
 use rpeod::dataset::EurocSequence;
 use rpeod::dataset::player::{Event, Player, PlayerOptions};
 use rpeod::estimator::Rig;
-use rpeod::frontend::{FrameFeatures, Tracker, TrackerParams};
+use rpeod::frontend::{Tracker, TrackerParams};
+use rpeod::measurement::FrameFeatures;
 use rpeod::types::ImuSample;
 
 /// One input of the estimator, in the order the sequence delivers them.
