@@ -1,7 +1,7 @@
 //! The estimator: initialisation and the tightly coupled sliding-window optimiser.
 //!
 //! Split as Basalt splits it: the factors (`reprojection`, and `imu::factor` for inertial
-//! terms) know residuals and Jacobians; `sliding_window` owns the state, linearises, solves
+//! terms) know residuals and Jacobians; `window` owns the state, linearises, solves
 //! (`cholesky`) and marginalises (`prior`); `static_init` gives gravity and the gyro bias.
 
 pub mod cholesky;
@@ -10,11 +10,11 @@ pub mod output;
 pub mod params;
 pub mod prior;
 pub mod reprojection;
-pub mod sliding_window;
 pub mod static_init;
 pub mod vi_align;
+pub mod window;
 
 pub use online_calib::CalibEstimate;
 pub use output::EstimatorOutput;
 pub use params::EstimatorParams;
-pub use sliding_window::{EstimatorError, FrameTiming, ResetReason, Rig, SlidingWindow};
+pub use window::{EstimatorError, FrameTiming, ResetReason, Rig, SlidingWindow};

@@ -17,7 +17,7 @@
 //! - Velocities: from the front end's per-feature velocity (backward difference to the previous
 //!   frame, on the normalised plane, 1/s), chosen so that an observation's velocity never contains
 //!   its own position noise (which biases `td`: see `Landmark::observe_velocity` in
-//!   `sliding_window`): the central difference once the next frame is in, the previous
+//!   `window::landmarks`): the central difference once the next frame is in, the previous
 //!   sighting's for the newest, two frames on for a first sighting. cam1 observations take the
 //!   velocity of the same feature in cam0 (the front end tracks cam1 by stereo only): exact for a
 //!   rotation of parallel cameras, the difference being the rate of the stereo disparity.
