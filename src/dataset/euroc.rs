@@ -20,8 +20,9 @@ use super::trajectory::{GroundTruthState, Trajectory, read_euroc_groundtruth};
 use crate::calib::{CameraCalibration, ImuCalibration};
 use crate::types::{ImuSample, TimestampNs};
 
-/// Choices the reader cannot make for the caller.
-#[derive(Debug, Clone, Copy)]
+/// Choices the reader cannot make for the caller; the `[dataset]` config section.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct ReadOptions {
     /// cam0 and cam1 rows closer than this (ns) form a stereo pair.
     pub stereo_max_dt_ns: TimestampNs,
@@ -35,6 +36,16 @@ impl Default for ReadOptions {
             stereo_max_dt_ns: 1_000_000,
             skip_invalid_imu: false,
         }
+    }
+}
+
+impl ReadOptions {
+    /// The first `[dataset]` key with a value the reader cannot use, and why.
+    pub fn invalid(&self) -> Option<(&'static str, String)> {
+        if self.stereo_max_dt_ns < 0 {
+            return Some(("dataset.stereo_max_dt_ns", "must be >= 0".into()));
+        }
+        None
     }
 }
 

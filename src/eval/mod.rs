@@ -4,6 +4,7 @@
 
 pub mod align;
 pub mod associate;
+pub mod config;
 pub mod consistency;
 pub mod metrics;
 pub mod plot;
@@ -13,6 +14,7 @@ use serde::Serialize;
 
 pub use align::{AlignMode, Alignment};
 pub use associate::associate;
+pub use config::EvalConfig;
 pub use metrics::{RpeReport, RpeUnit, Stats};
 
 use crate::dataset::Trajectory;

@@ -2,6 +2,7 @@
 //! RANSAC outlier rejection, and the feature manager that gives the estimator stable ids.
 
 pub mod affine;
+pub mod config;
 pub mod gpu_corners;
 pub mod gpu_frame;
 pub mod gpu_klt;
@@ -12,4 +13,5 @@ pub mod ransac;
 pub mod shi_tomasi;
 pub mod tracker;
 
+pub use config::{Backend, FrontendConfig};
 pub use tracker::{FeatureObs, FrameFeatures, FrontendError, Tracker, TrackerParams};

@@ -18,7 +18,7 @@
 use mavlink::dialects::common::{MavCmd, MavResult};
 use nalgebra::Vector3;
 
-use crate::config::FollowConfig;
+use super::config::FollowConfig;
 
 /// A position + yaw setpoint in the world frame (z up); yaw about z from the x axis, rad.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -234,7 +234,7 @@ mod tests {
     use std::f64::consts::FRAC_PI_2;
 
     fn euroc_mount() -> Isometry3<f64> {
-        crate::config::Config::default().mounting().unwrap()
+        crate::calib::isometry_from_row_major(&crate::link::config::EUROC_T_FLU_IMU).unwrap()
     }
 
     fn output(

@@ -9,12 +9,14 @@
 //! - [`follow`]: the follow controller and the OFFBOARD / arm request state machine;
 //! - [`highres_imu`]: PX4's HIGHRES_IMU turned into our IMU samples (FRD -> FLU, the
 //!   autopilot's clock -> ours through the TIMESYNC offset, bad samples counted and skipped);
-//! - [`message_interval`]: MAV_CMD_SET_MESSAGE_INTERVAL, resent until acknowledged.
+//! - [`message_interval`]: MAV_CMD_SET_MESSAGE_INTERVAL, resent until acknowledged;
+//! - [`config`]: the `[mavlink]` and `[follow]` config sections and the checks of their keys.
 //!
 //! Our clock is [`clock::monotonic_ns`] (CLOCK_MONOTONIC): TIMESYNC's `tc1` and ODOMETRY's
 //! `time_usec` both use it, so PX4 can map our stamps onto its own clock.
 
 pub mod clock;
+pub mod config;
 pub mod connection;
 pub mod follow;
 pub mod frames;
@@ -23,6 +25,7 @@ pub mod message_interval;
 pub mod messages;
 pub mod timesync;
 
+pub use config::{FollowConfig, MavlinkConfig};
 pub use connection::{Link, LinkUrl};
 
 /// Why the link could not be opened or used.

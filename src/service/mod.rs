@@ -13,6 +13,7 @@
 //! - [`notify`]: sd_notify (READY, WATCHDOG, STOPPING) over `$NOTIFY_SOCKET`;
 //! - [`signals`]: SIGTERM/SIGINT -> a stop flag.
 
+pub mod config;
 pub mod notify;
 pub mod odometry;
 pub mod pipeline;

@@ -8,15 +8,18 @@
 //! - [`stereo`]: without a depth stream, the median depth of the front end's stereo matches
 //!   inside the box (triangulated with the calibrated extrinsics);
 //! - [`track`]: a constant-velocity Kalman filter in the world frame with gating and a lost
-//!   timeout.
+//!   timeout;
+//! - [`config`]: the `[target]` config section and the checks of its keys.
 //!
 //! Frames: camera optical (x right, y down, z forward); world z-up (rpeod's world).
 
+pub mod config;
 pub mod depth;
 pub mod locate;
 pub mod stereo;
 pub mod track;
 
+pub use config::TargetConfig;
 pub use depth::{DepthStream, median_depth};
 pub use locate::{BoxPx, localise};
 pub use stereo::{StereoDepths, StereoPoint, median_stereo_depth};

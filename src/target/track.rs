@@ -21,7 +21,7 @@ pub struct TrackParams {
 }
 
 impl TrackParams {
-    pub fn from_config(c: &crate::config::TargetConfig) -> Self {
+    pub fn from_config(c: &super::TargetConfig) -> Self {
         TrackParams {
             measurement_sigma_m: c.measurement_sigma_m,
             accel_noise: c.accel_noise,
