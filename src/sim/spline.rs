@@ -8,6 +8,7 @@
 
 use nalgebra::{DMatrix, Quaternion, UnitQuaternion, Vector3};
 
+use super::band::SymmetricBand;
 use super::motion::Motion;
 use crate::dataset::Trajectory;
 
@@ -31,46 +32,45 @@ fn basis(s: f64) -> ([f64; 4], [f64; 4], [f64; 4]) {
     (b, db, ddb)
 }
 
-/// Solves the symmetric positive definite banded system `A x = b` in place (A given as dense
-/// rows but only the band of half-width `w` is touched), for several right-hand sides.
-fn banded_cholesky_solve(a: &mut DMatrix<f64>, rhs: &mut DMatrix<f64>, w: usize) -> Option<()> {
-    let n = a.nrows();
-    for j in 0..n {
-        let lo = j.saturating_sub(w);
-        let mut d = a[(j, j)];
-        for k in lo..j {
-            d -= a[(j, k)] * a[(j, k)];
-        }
-        if d <= 0.0 {
-            return None;
-        }
-        let d = d.sqrt();
-        a[(j, j)] = d;
-        for i in j + 1..(j + w + 1).min(n) {
-            let mut s = a[(i, j)];
-            for k in i.saturating_sub(w).max(lo)..j {
-                s -= a[(i, k)] * a[(j, k)];
+/// Half-bandwidth of the normal equations: a sample weighs 4 neighbouring control points.
+const BAND: usize = 3;
+
+/// The regularised least-squares system of the fit over `segments` knot intervals: `A^T A`
+/// (plus `lambda` times the second-difference penalty) as a band, and `A^T b` for the 7 columns.
+fn normal_equations(
+    times: &[f64],
+    rows: &[[f64; 7]],
+    segments: usize,
+    knot_s: f64,
+    smoothing: f64,
+) -> (SymmetricBand, DMatrix<f64>) {
+    let m = segments + 3;
+    let mut ata = SymmetricBand::zeros(m, BAND);
+    let mut atb = DMatrix::<f64>::zeros(m, 7);
+    for (t, row) in times.iter().zip(rows) {
+        let u = (t / knot_s).min(segments as f64 - 1e-9);
+        let i = u.floor() as usize;
+        let (b, _, _) = basis(u - i as f64);
+        for r in 0..4 {
+            for c in 0..=r {
+                ata.add_lower(i + r, i + c, b[r] * b[c]);
             }
-            a[(i, j)] = s / d;
+            for k in 0..7 {
+                atb[(i + r, k)] += b[r] * row[k];
+            }
         }
     }
-    for c in 0..rhs.ncols() {
-        for i in 0..n {
-            let mut s = rhs[(i, c)];
-            for k in i.saturating_sub(w)..i {
-                s -= a[(i, k)] * rhs[(k, c)];
+    let lambda = smoothing * times.len() as f64 / segments as f64;
+    for j in 1..m - 1 {
+        let idx = [j - 1, j, j + 1];
+        let w = [1.0, -2.0, 1.0];
+        for r in 0..3 {
+            for c in 0..=r {
+                ata.add_lower(idx[r], idx[c], lambda * w[r] * w[c]);
             }
-            rhs[(i, c)] = s / a[(i, i)];
-        }
-        for i in (0..n).rev() {
-            let mut s = rhs[(i, c)];
-            for k in i + 1..(i + w + 1).min(n) {
-                s -= a[(k, i)] * rhs[(k, c)];
-            }
-            rhs[(i, c)] = s / a[(i, i)];
         }
     }
-    Some(())
+    (ata, atb)
 }
 
 /// A fitted trajectory; time 0 is the first pose of the recording.
@@ -129,33 +129,8 @@ impl SplineMotion {
             });
         }
         let segments = (span / knot_s).ceil().max(1.0) as usize;
-        let m = segments + 3;
-        let mut ata = DMatrix::<f64>::zeros(m, m);
-        let mut atb = DMatrix::<f64>::zeros(m, 7);
-        for (t, row) in times.iter().zip(&rows) {
-            let u = (t / knot_s).min(segments as f64 - 1e-9);
-            let i = u.floor() as usize;
-            let (b, _, _) = basis(u - i as f64);
-            for r in 0..4 {
-                for c in 0..4 {
-                    ata[(i + r, i + c)] += b[r] * b[c];
-                }
-                for k in 0..7 {
-                    atb[(i + r, k)] += b[r] * row[k];
-                }
-            }
-        }
-        let lambda = smoothing * times.len() as f64 / segments as f64;
-        for j in 1..m - 1 {
-            let idx = [j - 1, j, j + 1];
-            let w = [1.0, -2.0, 1.0];
-            for r in 0..3 {
-                for c in 0..3 {
-                    ata[(idx[r], idx[c])] += lambda * w[r] * w[c];
-                }
-            }
-        }
-        banded_cholesky_solve(&mut ata, &mut atb, 3).ok_or(SplineError::Singular)?;
+        let (mut ata, mut atb) = normal_equations(&times, &rows, segments, knot_s, smoothing);
+        ata.cholesky_solve(&mut atb).ok_or(SplineError::Singular)?;
         Ok(SplineMotion {
             knot_s,
             ctrl: atb,
@@ -209,27 +184,6 @@ mod tests {
     use nalgebra::{Isometry3, Translation3};
 
     #[test]
-    fn banded_solver_matches_dense() {
-        let n = 12;
-        let mut a = DMatrix::<f64>::zeros(n, n);
-        for i in 0..n {
-            a[(i, i)] = 4.0 + i as f64 * 0.1;
-            for k in 1..=3 {
-                if i + k < n {
-                    a[(i, i + k)] = 0.3 / k as f64;
-                    a[(i + k, i)] = 0.3 / k as f64;
-                }
-            }
-        }
-        let b = DMatrix::from_fn(n, 2, |i, j| (i + 3 * j) as f64 - 5.0);
-        let want = a.clone().cholesky().unwrap().solve(&b);
-        let mut a2 = a.clone();
-        let mut x = b.clone();
-        banded_cholesky_solve(&mut a2, &mut x, 3).unwrap();
-        assert!((x - want).abs().max() < 1e-12);
-    }
-
-    #[test]
     fn fits_a_smooth_trajectory_and_its_derivatives() {
         let mut traj = Trajectory::default();
         for k in 0..=400 {
@@ -253,5 +207,47 @@ mod tests {
         }
         let cropped = SplineMotion::fit(&traj, Some(1.0), 0.1, 1e-6).unwrap();
         assert!((cropped.duration() - 1.0).abs() < 1e-9);
+    }
+
+    /// Twenty minutes at 100 Hz: the system is a band of 4 numbers per control point (a dense
+    /// one would hold 12003^2, over 1 GB), and the fit still follows the path.
+    #[test]
+    fn a_twenty_minute_recording_fits_in_a_band() {
+        let rate = 100.0;
+        let n = (20.0 * 60.0 * rate) as usize;
+        let path = |t: f64| {
+            Vector3::new(
+                (0.1 * t).sin(),
+                (0.07 * t).cos(),
+                1.0 + 0.2 * (0.3 * t).sin(),
+            )
+        };
+        let mut traj = Trajectory::default();
+        for k in 0..=n {
+            let t = k as f64 / rate;
+            let q = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.05 * t);
+            traj.push(
+                (t * 1e9).round() as i64,
+                Isometry3::from_parts(Translation3::from(path(t)), q),
+            );
+        }
+        let times: Vec<f64> = (0..=n).map(|k| k as f64 / rate).collect();
+        let rows: Vec<[f64; 7]> = times
+            .iter()
+            .map(|&t| {
+                let p = path(t);
+                [p.x, p.y, p.z, 1.0, 0.0, 0.0, 0.0]
+            })
+            .collect();
+        let segments = 12_000;
+        let (ata, atb) = normal_equations(&times, &rows, segments, 0.1, 1e-3);
+        assert_eq!(ata.n(), segments + 3);
+        assert_eq!(ata.storage_len(), (segments + 3) * (BAND + 1));
+        assert_eq!(atb.len(), (segments + 3) * 7);
+        let s = SplineMotion::fit(&traj, None, 0.1, 1e-3).unwrap();
+        assert!((s.duration() - 1200.0).abs() < 1e-9);
+        for t in [1.0, 600.0, 1199.0] {
+            assert!((s.translational(t).0 - path(t)).norm() < 1e-4, "at {t} s");
+        }
     }
 }

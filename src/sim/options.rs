@@ -1,0 +1,143 @@
+//! What `rpeod simulate` can be asked, the requests it refuses before anything is read or
+//! written, and what it reports.
+
+use std::path::PathBuf;
+
+use super::SimError;
+use super::scenarios::Scenario;
+
+/// Camera model of the simulated stereo pair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum CameraKind {
+    /// EuRoC's cam0/cam1 calibration (pinhole + radial-tangential).
+    Pinhole,
+    /// Kannala-Brandt equidistant fisheye on the same mounting (about 200 deg diagonal).
+    Fisheye,
+}
+
+/// Where the motion comes from.
+#[derive(Debug, Clone)]
+pub enum MotionSource {
+    Scenario(Scenario),
+    /// A recorded trajectory (TUM or EuRoC CSV), fitted by a smoothing spline.
+    Trajectory(PathBuf),
+}
+
+/// Everything `rpeod simulate` can be asked.
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    pub motion: MotionSource,
+    /// Length in seconds (a recorded trajectory is cropped to its first `seconds`).
+    pub seconds: f64,
+    pub seed: u64,
+    pub camera: CameraKind,
+    /// Copy the real IMU of this ASL sequence (use with a trajectory from the same sequence).
+    pub imu_from: Option<PathBuf>,
+    pub target: bool,
+    pub depth: bool,
+    pub noise: bool,
+    pub rate_cam_hz: f64,
+    pub rate_imu_hz: f64,
+    /// Folder with the CC0 photos used as textures (procedural textures otherwise).
+    pub photos: Option<PathBuf>,
+    /// Camera-IMU time offset `td`, s: every camera (and depth) stamp is written as the true
+    /// capture time minus `td`, so an estimator needs `t_imu = t_cam + td` (the images are those
+    /// of `td = 0`; IMU, ground truth and the target's track stay on the true clock).
+    pub time_offset_s: f64,
+    /// Calibration error written into cam0/cam1's `T_BS` (the images are rendered with the true
+    /// mounting): see [`super::perturb_extrinsics`]. Rotation, deg, and translation, m.
+    pub extrinsic_error_deg: f64,
+    pub extrinsic_error_m: f64,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        SimOptions {
+            motion: MotionSource::Scenario(Scenario::ViconEasy),
+            seconds: 20.0,
+            seed: 1,
+            camera: CameraKind::Pinhole,
+            imu_from: None,
+            target: false,
+            depth: false,
+            noise: true,
+            rate_cam_hz: 20.0,
+            rate_imu_hz: 200.0,
+            photos: crate::shared::shared_path("data/images"),
+            time_offset_s: 0.0,
+            extrinsic_error_deg: 0.0,
+            extrinsic_error_m: 0.0,
+        }
+    }
+}
+
+/// What was written.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SimReport {
+    pub out: String,
+    pub motion: String,
+    pub frames: usize,
+    pub imu_samples: usize,
+    pub duration_s: f64,
+    pub path_length_m: f64,
+    pub max_speed_mps: f64,
+    pub elapsed_s: f64,
+}
+
+impl SimOptions {
+    /// Refuses a request the simulator cannot honour.
+    pub fn validate(&self) -> Result<(), SimError> {
+        if !(self.seconds > 0.0 && self.seconds.is_finite()) {
+            return Err(SimError::Invalid(
+                "--seconds must be a positive number".into(),
+            ));
+        }
+        if !(self.rate_cam_hz > 0.0
+            && self.rate_imu_hz >= self.rate_cam_hz
+            && self.rate_imu_hz <= 10_000.0)
+        {
+            return Err(SimError::Invalid(
+                "rates must satisfy 0 < camera rate <= IMU rate <= 10000 Hz".into(),
+            ));
+        }
+        if !(self.time_offset_s.is_finite() && self.time_offset_s.abs() <= 0.5) {
+            return Err(SimError::Invalid(
+                "--time-offset-ms must be between -500 and 500".into(),
+            ));
+        }
+        if !(self.extrinsic_error_deg.is_finite()
+            && self.extrinsic_error_m.is_finite()
+            && self.extrinsic_error_deg.abs() <= 30.0
+            && self.extrinsic_error_m.abs() <= 0.5)
+        {
+            return Err(SimError::Invalid(
+                "--extrinsic-error-deg must be within 30 deg and --extrinsic-error-m within 0.5 m"
+                    .into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Whether the written `T_BS` differ from the true mounting.
+    pub fn perturbs_extrinsics(&self) -> bool {
+        self.extrinsic_error_deg != 0.0 || self.extrinsic_error_m != 0.0
+    }
+
+    /// What the written calibration hides, for the sensor.yaml comments (empty when nothing).
+    pub fn calibration_note(&self) -> String {
+        let mut note = String::new();
+        if self.time_offset_s != 0.0 {
+            note += &format!(
+                "; camera stamps = capture time - {} s (t_imu = t_cam + td)",
+                self.time_offset_s
+            );
+        }
+        if self.perturbs_extrinsics() {
+            note += &format!(
+                "; T_BS off by {} deg, {} m (sim::perturb_extrinsics)",
+                self.extrinsic_error_deg, self.extrinsic_error_m
+            );
+        }
+        note
+    }
+}
