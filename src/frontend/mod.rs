@@ -2,6 +2,7 @@
 //! RANSAC outlier rejection, and the feature manager that gives the estimator stable ids.
 
 pub mod affine;
+pub mod config;
 pub mod gpu_corners;
 pub mod gpu_frame;
 pub mod gpu_klt;
@@ -12,6 +13,7 @@ pub mod ransac;
 pub mod shi_tomasi;
 pub mod tracker;
 
+pub use config::{Backend, FrontendConfig};
 pub use tracker::{FrontendError, Tracker, TrackerParams};
 
 /// The front end's output, defined in [`crate::measurement`] (re-exported for the service's
