@@ -21,6 +21,7 @@ pub mod link;
 pub mod service;
 pub mod shared;
 pub mod sim;
+pub mod simd;
 pub mod target;
 pub mod types;
 pub mod vio;

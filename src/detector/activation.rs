@@ -189,22 +189,19 @@ fn bias_act_avx512(v: &mut [f32], bias: f32, act: Act) {
 
 /// `v[i] = act(v[i] + bias)` in place.
 pub fn bias_act(v: &mut [f32], bias: f32, act: Act) {
+    #[cfg(target_arch = "x86_64")]
+    let level = crate::simd::level();
     #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            unsafe { bias_act_avx512(v, bias, act) };
-            return;
-        }
+    if level.avx512() {
+        // SAFETY: the level never exceeds what the CPU runs, and this one has AVX-512F.
+        unsafe { bias_act_avx512(v, bias, act) };
+        return;
     }
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            unsafe { bias_act_avx2(v, bias, act) };
-            return;
-        }
+    if level.avx2_fma() {
+        // SAFETY: the level never exceeds what the CPU runs, and this one has AVX2 and FMA.
+        unsafe { bias_act_avx2(v, bias, act) };
+        return;
     }
     bias_act_generic(v, bias, act)
 }
@@ -212,6 +209,7 @@ pub fn bias_act(v: &mut [f32], bias: f32, act: Act) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::simd::{SimdLevel, for_each_level};
 
     #[test]
     fn exp_matches_libm() {
@@ -227,9 +225,18 @@ mod tests {
         assert!(exp_fast(1000.0).is_finite());
     }
 
+    /// On every SIMD path.
     #[test]
     fn vector_path_matches_scalar_formula() {
-        // 37 values: two full vectors and a masked tail on AVX-512 machines.
+        for_each_level(
+            "bias_act",
+            &SimdLevel::ALL,
+            vector_path_matches_scalar_formula_here,
+        );
+    }
+
+    fn vector_path_matches_scalar_formula_here(level: SimdLevel) {
+        // 37 values: two full vectors and a masked tail on the AVX-512 path.
         for act in [
             Act::None,
             Act::Relu,
@@ -259,7 +266,7 @@ mod tests {
                 };
                 assert!(
                     (*a as f64 - want).abs() <= 1e-6 * want.abs().max(1.0),
-                    "{act:?} {xi}: {a} vs {want}"
+                    "{level} {act:?} {xi}: {a} vs {want}"
                 );
             }
         }

@@ -340,14 +340,13 @@ fn depthwise_plane_avx2(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, ou
 fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
     let (hw, ohw, kk) = (p.h * p.w, p.oh * p.ow, p.kh * p.kw);
     #[cfg(target_arch = "x86_64")]
-    let avx2 =
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+    let avx2 = crate::simd::level().avx2_fma();
     let work = |(c, out): (usize, &mut [f32])| {
         let plane = &x[c * hw..(c + 1) * hw];
         let wt = &p.weight[c * kk..(c + 1) * kk];
         #[cfg(target_arch = "x86_64")]
         if avx2 {
-            // SAFETY: the CPU supports the features the function was compiled for.
+            // SAFETY: the level never exceeds what the CPU runs, and this one has AVX2 and FMA.
             unsafe { depthwise_plane_avx2(p, plane, wt, p.bias[c], out) };
             return;
         }
@@ -790,6 +789,7 @@ pub fn gather(x: &[f32], index: &[u32], y: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::simd::{SimdLevel, for_each_level};
 
     /// Straightforward reference convolution.
     fn naive(p: &ConvParams, x: &[f32]) -> Vec<f32> {
@@ -915,21 +915,31 @@ mod tests {
                 .map(|i| ((i * 7919 % 256) as f32) / 255.0 - 0.4)
                 .collect();
             let want = naive(&p, &x);
-            for threads in [1, 2] {
-                let mut y = vec![f32::NAN; want.len()];
-                let mut scratch = vec![0.0; p.scratch_len() * threads];
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(threads)
-                    .build()
-                    .unwrap();
-                pool.install(|| conv(&p, &x, &mut y, &mut scratch, threads));
+            let check = |y: &[f32], how: &str| {
                 let err = y
                     .iter()
                     .zip(&want)
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0, f32::max);
-                assert!(err < 1e-4, "{p:?}: max error {err}");
-            }
+                assert!(err < 1e-4, "{p:?} ({how}): max error {err}");
+            };
+            // Every SIMD path on one thread (this one, where the forced level holds)...
+            for_each_level("conv", &SimdLevel::ALL, |level| {
+                let mut y = vec![f32::NAN; want.len()];
+                let mut scratch = vec![0.0; p.scratch_len()];
+                conv(&p, &x, &mut y, &mut scratch, 1);
+                check(&y, level.name());
+            });
+            // ...and the process's path spread over a pool.
+            let threads = 2;
+            let mut y = vec![f32::NAN; want.len()];
+            let mut scratch = vec![0.0; p.scratch_len() * threads];
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| conv(&p, &x, &mut y, &mut scratch, threads));
+            check(&y, "2 threads");
         }
     }
 

@@ -7,7 +7,8 @@
 //! each accumulator gets its bias and SiLU before its only store. This saves the separate
 //! activation pass over the output and the `gemm` crate's packing on these thin matrices.
 //! Compiled only where the compiler has AVX-512 stable (`rpeod_avx512`, see build.rs) and used
-//! only when the CPU reports `avx512f`.
+//! only at [`crate::simd::SimdLevel::Avx512`] (the CPU reports `avx512f`; `RPEOD_SIMD` can
+//! lower it).
 
 use std::arch::x86_64::*;
 
@@ -16,9 +17,9 @@ use super::activation::Act;
 const MR: usize = 6;
 const NR: usize = 64;
 
-/// Whether this CPU can run [`gemm_bias_act`].
+/// Whether [`gemm_bias_act`] may run: the CPU has AVX-512F and [`crate::simd::level`] allows it.
 pub fn available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
+    crate::simd::level().avx512()
 }
 
 #[inline]
@@ -196,10 +197,11 @@ mod tests {
 
     #[test]
     fn matches_naive_on_ragged_shapes() {
-        if !available() {
-            eprintln!("SKIPPED: no AVX-512F on this CPU");
-            return;
-        }
+        let levels = [crate::simd::SimdLevel::Avx512];
+        crate::simd::for_each_level("avx-512 gemm", &levels, |_| matches_naive_here());
+    }
+
+    fn matches_naive_here() {
         for (m, n, k) in [(1, 1, 1), (7, 70, 5), (13, 129, 33), (6, 64, 16)] {
             let (lda, ldb, ldc) = (k + 1, n + 3, n + 2);
             let a: Vec<f32> = (0..m * lda)
@@ -210,7 +212,7 @@ mod tests {
                 .collect();
             let bias: Vec<f32> = (0..m).map(|i| i as f32 * 0.01).collect();
             let mut c = vec![f32::NAN; m * ldc];
-            // SAFETY: AVX-512F checked above; extents as allocated.
+            // SAFETY: AVX-512F is runnable (`for_each_level`); extents as allocated.
             unsafe {
                 gemm_bias_act(
                     m,

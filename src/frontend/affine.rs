@@ -167,7 +167,8 @@ pub struct Aligned {
 /// `warp` (row-major 2 x 2; identity for a new anchor). `None` when the patch leaves the
 /// image, the fit diverges, or the result fails the acceptance tests of `params`.
 ///
-/// On x86-64 CPUs with AVX2 and FMA the same code runs compiled for them (chosen at run time).
+/// On x86-64 CPUs with AVX2 and FMA the same code runs compiled for them (chosen at run time,
+/// [`crate::simd::level`]).
 pub fn align(
     anchor: &[f32],
     l: &Level,
@@ -176,12 +177,9 @@ pub fn align(
     params: &AffineParams,
 ) -> Option<Aligned> {
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU supports the features this function is compiled for.
-            return unsafe { align_avx2(anchor, l, guess, warp, params) };
-        }
+    if crate::simd::level().avx2_fma() {
+        // SAFETY: the level never exceeds what the CPU runs, and this one has AVX2 and FMA.
+        return unsafe { align_avx2(anchor, l, guess, warp, params) };
     }
     align_impl(anchor, l, guess, warp, params)
 }
@@ -289,6 +287,9 @@ fn align_impl(
 mod tests {
     use super::*;
     use crate::frontend::pyramid::Pyramid;
+    use crate::simd::{SimdLevel, for_each_level};
+
+    const LEVELS: [SimdLevel; 2] = [SimdLevel::Portable, SimdLevel::Avx2Fma];
 
     /// A smooth texture, rendered through the affine map x_img = m (x_tex) + t.
     fn render(m: Matrix2<f64>, t: Vector2<f64>, gain: f64, bias: f64) -> Pyramid {
@@ -313,6 +314,7 @@ mod tests {
         p
     }
 
+    /// On every SIMD path, which agree to rounding.
     #[test]
     fn recovers_a_known_affine_warp_under_an_exposure_change() {
         let a = render(Matrix2::identity(), Vector2::zeros(), 1.0, 0.0);
@@ -327,21 +329,34 @@ mod tests {
         assert!(sample_anchor(&a.levels[0], (80.0, 60.0), &mut anchor));
         // Start half a pixel off with the identity warp, as after frame-to-frame tracking.
         let guess = ((truth.x + 0.4) as f32, (truth.y - 0.3) as f32);
-        let r = align(
-            &anchor,
-            &b.levels[0],
-            guess,
-            [1.0, 0.0, 0.0, 1.0],
-            &AffineParams::default(),
-        )
-        .expect("aligns");
-        let err =
-            ((r.centre.0 as f64 - truth.x).powi(2) + (r.centre.1 as f64 - truth.y).powi(2)).sqrt();
-        assert!(err < 0.03, "centre off by {err} px: {r:?}");
-        for (k, v) in r.warp.iter().enumerate() {
-            assert!((*v as f64 - m[(k / 2, k % 2)]).abs() < 0.02, "{r:?} vs {m}");
-        }
-        assert!(r.zncc > 0.99, "{r:?}");
+        let mut portable = None;
+        for_each_level("affine align", &LEVELS, |level| {
+            let r = align(
+                &anchor,
+                &b.levels[0],
+                guess,
+                [1.0, 0.0, 0.0, 1.0],
+                &AffineParams::default(),
+            )
+            .expect("aligns");
+            let err = ((r.centre.0 as f64 - truth.x).powi(2)
+                + (r.centre.1 as f64 - truth.y).powi(2))
+            .sqrt();
+            assert!(err < 0.03, "{level}: centre off by {err} px: {r:?}");
+            for (k, v) in r.warp.iter().enumerate() {
+                assert!((*v as f64 - m[(k / 2, k % 2)]).abs() < 0.02, "{r:?} vs {m}");
+            }
+            assert!(r.zncc > 0.99, "{r:?}");
+            match &portable {
+                None => portable = Some(r),
+                Some(w) => {
+                    let d = (r.centre.0 - w.centre.0)
+                        .abs()
+                        .max((r.centre.1 - w.centre.1).abs());
+                    assert!(d < 1e-3, "{level} {r:?} vs portable {w:?}");
+                }
+            }
+        });
     }
 
     #[test]
@@ -355,12 +370,14 @@ mod tests {
         assert!(sample_anchor(&a.levels[0], (80.0, 60.0), &mut anchor));
         let id = [1.0, 0.0, 0.0, 1.0];
         let p = AffineParams::default();
-        assert!(align(&anchor, &a.levels[0], (150.0, 60.0), id, &p).is_none());
-        // Another part of the texture does not correlate well enough to be accepted.
-        let elsewhere = align(&anchor, &a.levels[0], (40.0, 30.0), id, &p);
-        assert!(
-            elsewhere.is_none_or(|r| (r.centre.0 - 80.0).abs() < 0.05),
-            "{elsewhere:?}"
-        );
+        for_each_level("affine align", &LEVELS, |level| {
+            assert!(align(&anchor, &a.levels[0], (150.0, 60.0), id, &p).is_none());
+            // Another part of the texture does not correlate well enough to be accepted.
+            let elsewhere = align(&anchor, &a.levels[0], (40.0, 30.0), id, &p);
+            assert!(
+                elsewhere.is_none_or(|r| (r.centre.0 - 80.0).abs() < 0.05),
+                "{level}: {elsewhere:?}"
+            );
+        });
     }
 }

@@ -206,16 +206,14 @@ fn mismatch(l: &Level, p: (f32, f32), win: usize, t: &Template) -> Option<(f32, 
     let stride = l.stride();
     let chunks = win.div_ceil(LANES);
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            let i0 = l.index(x0, y0);
-            // SAFETY: AVX2/FMA are present; `window_fits` guarantees that every row read
-            // (chunks * LANES + 1 bytes from i0 + r * stride, r <= win) lies inside the buffer.
-            return Some(unsafe {
-                x86::mismatch_avx2(&l.img, i0, stride, win, chunks, [w00, w01, w10, w11], t)
-            });
-        }
+    if crate::simd::level().avx2_fma() {
+        let i0 = l.index(x0, y0);
+        // SAFETY: AVX2/FMA are present (the level never exceeds what the CPU runs);
+        // `window_fits` guarantees that every row read (chunks * LANES + 1 bytes from
+        // i0 + r * stride, r <= win) lies inside the buffer.
+        return Some(unsafe {
+            x86::mismatch_avx2(&l.img, i0, stride, win, chunks, [w00, w01, w10, w11], t)
+        });
     }
     Some(mismatch_portable(l, x0, y0, win, [w00, w01, w10, w11], t))
 }
@@ -335,8 +333,9 @@ mod x86 {
 /// Tracks `p` (level-0 pixels) from `prev` to `next`, starting from `guess`. Returns the tracked
 /// position, or None when the window leaves the image or its texture is too weak.
 ///
-/// On x86-64 CPUs with AVX2 and FMA the same code runs compiled for them (chosen at run time,
-/// so the binary still runs on older CPUs); results agree to float rounding.
+/// On x86-64 CPUs with AVX2 and FMA the same code runs compiled for them (chosen at run time by
+/// [`crate::simd::level`], so the binary still runs on older CPUs); results agree to float
+/// rounding.
 pub fn track(
     prev: &Pyramid,
     next: &Pyramid,
@@ -347,13 +346,9 @@ pub fn track(
     TEMPLATE.with(|cell| {
         let t: &mut Template = &mut cell.borrow_mut();
         #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                // SAFETY: the CPU supports the features this function is compiled for.
-                return unsafe { track_avx2(prev, next, p, guess, params, t) };
-            }
+        if crate::simd::level().avx2_fma() {
+            // SAFETY: the level never exceeds what the CPU runs, and this one has AVX2 and FMA.
+            return unsafe { track_avx2(prev, next, p, guess, params, t) };
         }
         track_impl(prev, next, p, guess, params, t)
     })
@@ -452,6 +447,7 @@ fn track_impl(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::simd::{SimdLevel, for_each_level};
 
     fn textured(w: usize, h: usize, shift: f32) -> Pyramid {
         let img: Vec<u8> = (0..w * h)
@@ -467,56 +463,80 @@ mod tests {
         p
     }
 
+    /// The AVX2 right-hand side against its portable twin.
     #[test]
     fn simd_and_portable_kernels_agree() {
         let p = textured(160, 120, 0.0);
         let l = &p.levels[0];
-        TEMPLATE.with(|cell| {
-            let t: &mut Template = &mut cell.borrow_mut();
-            sample_template(l, (60.3, 50.7), 21, t).unwrap();
-            for (px, py) in [(61.25f32, 49.5f32), (20.0, 15.0), (140.9, 100.1)] {
-                let (x, y) = (px - 10.0, py - 10.0);
-                let (x0, y0) = (x.floor(), y.floor());
-                let (fx, fy) = (x - x0, y - y0);
-                let w = [
-                    (1.0 - fx) * (1.0 - fy),
-                    fx * (1.0 - fy),
-                    (1.0 - fx) * fy,
-                    fx * fy,
-                ];
-                let want = mismatch_portable(l, x0 as isize, y0 as isize, 21, w, t);
-                let got = mismatch(l, (px, py), 21, t).unwrap();
-                let tol = 1e-4 * (1.0 + want.0.abs() + want.1.abs());
-                assert!(
-                    (got.0 - want.0).abs() < tol && (got.1 - want.1).abs() < tol,
-                    "{got:?} vs {want:?}"
-                );
-            }
+        for_each_level("klt mismatch", &[SimdLevel::Avx2Fma], |_| {
+            TEMPLATE.with(|cell| {
+                let t: &mut Template = &mut cell.borrow_mut();
+                sample_template(l, (60.3, 50.7), 21, t).unwrap();
+                for (px, py) in [(61.25f32, 49.5f32), (20.0, 15.0), (140.9, 100.1)] {
+                    let (x, y) = (px - 10.0, py - 10.0);
+                    let (x0, y0) = (x.floor(), y.floor());
+                    let (fx, fy) = (x - x0, y - y0);
+                    let w = [
+                        (1.0 - fx) * (1.0 - fy),
+                        fx * (1.0 - fy),
+                        (1.0 - fx) * fy,
+                        fx * fy,
+                    ];
+                    let want = mismatch_portable(l, x0 as isize, y0 as isize, 21, w, t);
+                    let got = mismatch(l, (px, py), 21, t).unwrap();
+                    let tol = 1e-4 * (1.0 + want.0.abs() + want.1.abs());
+                    assert!(
+                        (got.0 - want.0).abs() < tol && (got.1 - want.1).abs() < tol,
+                        "{got:?} vs {want:?}"
+                    );
+                }
+            });
         });
     }
 
+    /// On every SIMD path: the known shift, and clean failures; the paths agree to rounding.
     #[test]
     fn tracks_a_known_shift_and_fails_cleanly_off_image() {
         let a = textured(200, 150, 0.0);
         let b = textured(200, 150, -3.4); // content moves +3.4 px in x
-        let q = track(&a, &b, (100.0, 75.0), (100.0, 75.0), &KltParams::default()).unwrap();
-        assert!(
-            (q.0 - 103.4).abs() < 0.02 && (q.1 - 75.0).abs() < 0.02,
-            "{q:?}"
-        );
-        assert!(track(&a, &b, (199.5, 75.0), (260.0, 75.0), &KltParams::default()).is_none());
-        // A flat image has no texture to track.
-        let mut flat = Pyramid::default();
-        flat.build(&[90u8; 200 * 150], 200, 150, 4);
-        assert!(
-            track(
-                &flat,
-                &flat,
-                (100.0, 75.0),
-                (100.0, 75.0),
-                &KltParams::default()
-            )
-            .is_none()
+        let params = KltParams::default();
+        let starts = [
+            (100.0f32, 75.0f32),
+            (40.5, 30.25),
+            (160.0, 120.0),
+            (70.3, 111.9),
+        ];
+        let mut portable = Vec::new();
+        for_each_level(
+            "klt track",
+            &[SimdLevel::Portable, SimdLevel::Avx2Fma],
+            |level| {
+                let q = track(&a, &b, (100.0, 75.0), (100.0, 75.0), &params).unwrap();
+                assert!(
+                    (q.0 - 103.4).abs() < 0.02 && (q.1 - 75.0).abs() < 0.02,
+                    "{level}: {q:?}"
+                );
+                assert!(track(&a, &b, (199.5, 75.0), (260.0, 75.0), &params).is_none());
+                // A flat image has no texture to track.
+                let mut flat = Pyramid::default();
+                flat.build(&[90u8; 200 * 150], 200, 150, 4);
+                assert!(track(&flat, &flat, (100.0, 75.0), (100.0, 75.0), &params).is_none());
+                let got: Vec<_> = starts
+                    .iter()
+                    .map(|&p| track(&a, &b, p, p, &params))
+                    .collect();
+                if level == SimdLevel::Portable {
+                    portable = got;
+                    return;
+                }
+                for (g, w) in got.iter().zip(&portable) {
+                    let (g, w) = (g.expect("tracked"), w.expect("tracked"));
+                    assert!(
+                        (g.0 - w.0).abs() < 1e-3 && (g.1 - w.1).abs() < 1e-3,
+                        "{level} {g:?} vs portable {w:?}"
+                    );
+                }
+            },
         );
     }
 }

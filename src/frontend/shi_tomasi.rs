@@ -195,15 +195,13 @@ impl Detector {
 
     /// The min-eigenvalue response where `act_resp` asks for it; returns the best response
     /// over the free pixels (0 if none is positive). On x86-64 with AVX2 the same code runs
-    /// compiled for it (chosen at run time); the arithmetic is the same IEEE operations in the
+    /// compiled for it (chosen at run time, [`crate::simd::level`]); the arithmetic is the same IEEE operations in the
     /// same order either way, so the values are bit-identical.
     fn masked_response(&mut self, img: &Level) -> f32 {
         #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU supports the feature this function is compiled for.
-                return unsafe { self.masked_response_avx2(img) };
-            }
+        if crate::simd::level().avx2_fma() {
+            // SAFETY: the level never exceeds what the CPU runs, and this one has AVX2.
+            return unsafe { self.masked_response_avx2(img) };
         }
         self.masked_response_impl(img)
     }
@@ -492,6 +490,7 @@ fn tensor_row(
 mod tests {
     use super::*;
     use crate::frontend::pyramid::Pyramid;
+    use crate::simd::{SimdLevel, for_each_level};
 
     #[test]
     fn block_runs_cross_words() {
@@ -579,9 +578,17 @@ mod tests {
 
     /// The masked response gives exactly the corners of the full-image response, with no, few
     /// and many existing features (most of the image masked), on sizes that are not a multiple
-    /// of the block width, and the response agrees bit for bit at every free pixel.
+    /// of the block width, and the response agrees bit for bit at every free pixel; on every
+    /// SIMD path.
     #[test]
     fn masked_detection_equals_full_response() {
+        let levels = [SimdLevel::Portable, SimdLevel::Avx2Fma];
+        for_each_level("shi-tomasi response", &levels, |_| {
+            masked_detection_equals_full_response_here()
+        });
+    }
+
+    fn masked_detection_equals_full_response_here() {
         for (w, h, seed) in [
             (160usize, 120usize, 1u32),
             (203, 97, 2),
