@@ -1,6 +1,8 @@
 //! One wgpu device for every GPU stage (front end now, detector later), and the rules for when
 //! there is none: the caller gets a typed error and decides whether to fall back or fail.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 /// Why no GPU is available.
 #[derive(Debug, Clone, thiserror::Error)]
 pub enum GpuError {
@@ -16,11 +18,15 @@ pub enum GpuError {
     Input(String),
 }
 
-/// A device and its queue.
+/// A device and its queue, and how many submits went to the queue.
+///
+/// Every submit goes through [`GpuContext::submit`] (clippy.toml disallows
+/// `wgpu::Queue::submit` elsewhere), so stages can report the submits a frame really took.
 pub struct GpuContext {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
+    submits: AtomicU64,
 }
 
 impl GpuContext {
@@ -47,7 +53,23 @@ impl GpuContext {
             device,
             queue,
             info,
+            submits: AtomicU64::new(0),
         })
+    }
+
+    /// Submits `commands` to the queue and counts the submit.
+    pub fn submit<I>(&self, commands: I) -> wgpu::SubmissionIndex
+    where
+        I: IntoIterator<Item = wgpu::CommandBuffer>,
+    {
+        self.submits.fetch_add(1, Ordering::Relaxed);
+        #[allow(clippy::disallowed_methods)] // the one counted submit
+        self.queue.submit(commands)
+    }
+
+    /// Submits made through this context so far.
+    pub fn submits(&self) -> u64 {
+        self.submits.load(Ordering::Relaxed)
     }
 }
 

@@ -22,10 +22,12 @@ fn compare(ctx: &rpeod::gpu::GpuContext, plan: Plan, runs: usize) -> Vec<(f32, f
     cpu.input_mut().copy_from_slice(&input);
     cpu.run();
     let mut gpu = GpuEngine::new(ctx, plan).unwrap();
+    let submits = ctx.submits();
     // With runs > 1, later runs must not depend on what earlier ones left in the buffers.
     for _ in 0..runs {
         gpu.run(ctx, &input).unwrap();
     }
+    assert_eq!(ctx.submits() - submits, runs as u64, "one submit per run");
     (0..gpu.plan().outputs.len())
         .map(|i| {
             let (c, cs) = cpu.output(i).unwrap();

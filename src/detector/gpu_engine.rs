@@ -477,7 +477,7 @@ impl GpuEngine {
                 enc.copy_buffer_to_buffer(&self.buffers[b], 0, staging, 0, n.min(*bytes));
             }
         }
-        ctx.queue.submit([enc.finish()]);
+        ctx.submit([enc.finish()]);
         let readback_err = |e: String| DetectorError::Gpu(GpuError::Readback(e));
         for (i, (staging, _)) in self.readback.iter().enumerate() {
             let n = self.outputs[i].len();

@@ -51,7 +51,7 @@ pub struct GpuTiming {
     pub gpu: Duration,
     /// Decoding the mapped bytes into host structures.
     pub readback: Duration,
-    /// Command buffers submitted for the frame.
+    /// Queue submits made for the frame (counted by [`GpuContext::submit`]).
     pub submits: u32,
 }
 
@@ -200,6 +200,7 @@ impl GpuFrontend {
         right_pyr: &mut Pyramid,
     ) -> Result<(), GpuError> {
         let t0 = Instant::now();
+        let submits_before = ctx.submits();
         let (klt, fb_threshold_px) = (input.klt, input.fb_threshold_px);
         let (w, h) = input.left_size;
         check_image("left", input.left, w, h)?;
@@ -350,7 +351,7 @@ impl GpuFrontend {
                 self.corners.encode(&mut pass, bind, w, h);
             }
             let bind = self.klt_bind.as_ref().expect("bound above");
-            self.klt.encode(&mut pass, bind, n_jobs, true, stereo);
+            self.klt.encode(&mut pass, bind, n_jobs, stereo);
         }
         let staging = self.staging.get();
         if out_bytes > 0 {
@@ -367,7 +368,7 @@ impl GpuFrontend {
                 enc.copy_buffer_to_buffer(self.img.get(), rs, staging, pyr_at + len, rl);
             }
         }
-        q.submit([enc.finish()]);
+        ctx.submit([enc.finish()]);
         let upload = t0.elapsed();
 
         out.temporal.clear();
@@ -408,7 +409,7 @@ impl GpuFrontend {
             upload,
             gpu: waited,
             readback: total.saturating_sub(upload + waited),
-            submits: 1,
+            submits: (ctx.submits() - submits_before) as u32,
         };
         self.newest = new;
         self.has_prev = true;

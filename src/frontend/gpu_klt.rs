@@ -1,25 +1,12 @@
-//! Lucas-Kanade on the GPU (wgpu), the twin of [`super::klt`]: every tracking job of a frame
-//! (both cameras) in one dispatch, the back-checks in a second, one submit and one readback. The
-//! pyramids are uploaded as the CPU builds them (padded 8-bit levels); buffers grow once and are
-//! then reused.
+//! Lucas-Kanade on the GPU (wgpu), the twin of [`super::klt`]: the kernel that the resident
+//! front end ([`super::gpu_frame`]) records into its frame's submit, every tracking job of a
+//! frame (both cameras) in one dispatch and the back-checks in a second, over the padded 8-bit
+//! pyramid levels the GPU built.
 
 use bytemuck::{Pod, Zeroable};
 
 use super::klt::KltParams;
-use super::pyramid::Pyramid;
-use crate::gpu::{GpuContext, GpuError, GrowBuffer, read_back};
-
-/// One tracking request: track `p` from pyramid `src` (index into the slice given to
-/// [`GpuKlt::track`]) into pyramid `dst`, starting from `guess`; with `back`, also track the
-/// result back into `src` (starting at `p`) for a forward-backward check, in the same dispatch.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct KltJob {
-    pub src: usize,
-    pub dst: usize,
-    pub p: (f32, f32),
-    pub guess: (f32, f32),
-    pub back: bool,
-}
+use crate::gpu::GpuContext;
 
 /// What a job gave: the forward result and, when asked, the back-tracked position.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -98,8 +85,8 @@ pub(crate) const OUT_BYTES: u64 = std::mem::size_of::<GpuOut>() as u64;
 const PARAMS_STRIDE: u64 = 256;
 
 /// The KLT shader's pipelines with one explicit bind-group layout (images, level table, jobs,
-/// parameters, results), shared by the standalone [`GpuKlt`] and the resident front end. The
-/// parameters have two slots, plain and chained phase, each with its bind group.
+/// parameters, results). The parameters have two slots, plain and chained phase, each with its
+/// bind group.
 pub(crate) struct KltKernel {
     layout: wgpu::BindGroupLayout,
     forward: wgpu::ComputePipeline,
@@ -282,14 +269,13 @@ impl KltKernel {
         ctx.queue.write_buffer(&self.params, 0, &bytes);
     }
 
-    /// Records the dispatches: plain jobs forward (and back when any asks), then chained jobs
+    /// Records the dispatches: plain jobs forward and their back-checks, then chained jobs
     /// (and theirs). Storage writes of one dispatch are visible to the next in the same pass.
     pub(crate) fn encode(
         &self,
         pass: &mut wgpu::ComputePass<'_>,
         bind: &KltBind,
         n_jobs: usize,
-        back: bool,
         chained: bool,
     ) {
         if n_jobs == 0 {
@@ -300,142 +286,9 @@ impl KltKernel {
             pass.set_bind_group(0, &bind.0[phase], &[]);
             pass.set_pipeline(&self.forward);
             pass.dispatch_workgroups(groups, 1, 1);
-            if back {
-                pass.set_pipeline(&self.back);
-                pass.dispatch_workgroups(groups, 1, 1);
-            }
+            pass.set_pipeline(&self.back);
+            pass.dispatch_workgroups(groups, 1, 1);
         }
-    }
-}
-
-/// The standalone GPU tracker over CPU-built pyramids: kernel and reusable buffers.
-pub struct GpuKlt {
-    kernel: KltKernel,
-    img: GrowBuffer,
-    levels: GrowBuffer,
-    jobs: GrowBuffer,
-    out: GrowBuffer,
-    scratch: GrowBuffer,
-    staging: GrowBuffer,
-    bind: Option<KltBind>,
-    // Host scratch, reused.
-    bytes: Vec<u8>,
-    level_info: Vec<GpuLevel>,
-    job_data: Vec<GpuJob>,
-}
-
-impl GpuKlt {
-    pub fn new(ctx: &GpuContext) -> Self {
-        use wgpu::BufferUsages as U;
-        let storage = U::STORAGE | U::COPY_DST;
-        GpuKlt {
-            kernel: KltKernel::new(ctx),
-            img: GrowBuffer::new("klt images", storage),
-            levels: GrowBuffer::new("klt levels", storage),
-            jobs: GrowBuffer::new("klt jobs", storage),
-            out: GrowBuffer::new("klt out", U::STORAGE | U::COPY_SRC),
-            scratch: GrowBuffer::new("klt scratch", U::STORAGE),
-            staging: GrowBuffer::new("klt staging", U::MAP_READ | U::COPY_DST),
-            bind: None,
-            bytes: Vec::new(),
-            level_info: Vec::new(),
-            job_data: Vec::new(),
-        }
-    }
-
-    /// Runs every job; `out[i]` is what `jobs[i]` gave, as [`super::klt::track`] would.
-    pub fn track(
-        &mut self,
-        ctx: &GpuContext,
-        pyramids: &[&Pyramid],
-        jobs: &[KltJob],
-        params: &KltParams,
-        out: &mut Vec<KltResult>,
-    ) -> Result<(), GpuError> {
-        out.clear();
-        if jobs.is_empty() {
-            return Ok(());
-        }
-        let n_levels = pyramids.iter().map(|p| p.levels.len()).min().unwrap_or(1);
-        let top = params.levels.min(n_levels - 1);
-        // Images and level table.
-        self.bytes.clear();
-        self.level_info.clear();
-        let mut first_level = Vec::with_capacity(pyramids.len());
-        for p in pyramids {
-            first_level.push(self.level_info.len() as u32);
-            for l in &p.levels[..n_levels] {
-                let offset = self.bytes.len() as u32;
-                self.bytes.extend_from_slice(&l.img);
-                while self.bytes.len() % 4 != 0 {
-                    self.bytes.push(0);
-                }
-                self.level_info.push(GpuLevel {
-                    offset,
-                    w: l.w as u32,
-                    h: l.h as u32,
-                    stride: l.stride() as u32,
-                });
-            }
-        }
-        self.job_data.clear();
-        self.job_data.extend(jobs.iter().map(|j| GpuJob {
-            src: first_level[j.src],
-            dst: first_level[j.dst],
-            px: j.p.0,
-            py: j.p.1,
-            gx: j.guess.0,
-            gy: j.guess.1,
-            back: j.back as u32,
-            seed: NO_SEED,
-        }));
-        let out_bytes = jobs.len() as u64 * OUT_BYTES;
-        let mut grown = self.img.ensure(ctx, self.bytes.len() as u64);
-        grown |= self.levels.ensure(
-            ctx,
-            std::mem::size_of_val(self.level_info.as_slice()) as u64,
-        );
-        grown |= self
-            .jobs
-            .ensure(ctx, std::mem::size_of_val(self.job_data.as_slice()) as u64);
-        grown |= self.out.ensure(ctx, out_bytes);
-        grown |= self.scratch.ensure(ctx, jobs.len() as u64 * SCRATCH_BYTES);
-        self.staging.ensure(ctx, out_bytes);
-        if grown || self.bind.is_none() {
-            self.bind = Some(self.kernel.bind(
-                ctx,
-                self.img.get(),
-                self.levels.get(),
-                self.jobs.get(),
-                self.out.get(),
-                self.scratch.get(),
-            ));
-        }
-        ctx.queue.write_buffer(self.img.get(), 0, &self.bytes);
-        ctx.queue
-            .write_buffer(self.levels.get(), 0, bytemuck::cast_slice(&self.level_info));
-        ctx.queue
-            .write_buffer(self.jobs.get(), 0, bytemuck::cast_slice(&self.job_data));
-        self.kernel.write_params(ctx, params, top, jobs.len(), 0.0);
-        let mut enc = ctx
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("klt") });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("klt"),
-                timestamp_writes: None,
-            });
-            let bind = self.bind.as_ref().expect("bound above");
-            let back = jobs.iter().any(|j| j.back);
-            self.kernel.encode(&mut pass, bind, jobs.len(), back, false);
-        }
-        enc.copy_buffer_to_buffer(self.out.get(), 0, self.staging.get(), 0, out_bytes);
-        ctx.queue.submit([enc.finish()]);
-        read_back(ctx, self.staging.get(), out_bytes, |data| {
-            let res: &[GpuOut] = bytemuck::cast_slice(data);
-            out.extend(res.iter().map(GpuOut::result));
-        })?;
-        Ok(())
     }
 }
 
