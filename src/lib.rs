@@ -23,6 +23,7 @@ pub mod measurement;
 pub mod service;
 pub mod shared;
 pub mod sim;
+pub mod simd;
 pub mod target;
 pub mod types;
 pub mod vio;
