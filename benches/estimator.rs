@@ -60,13 +60,9 @@ fn sequence() -> PathBuf {
 
 /// CPU time of this thread, ms: less sensitive than wall time to other jobs on a shared machine.
 fn thread_cpu_ms() -> f64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid out-pointer for the duration of the call.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+    let ts = nix::time::clock_gettime(nix::time::ClockId::CLOCK_THREAD_CPUTIME_ID)
+        .expect("CLOCK_THREAD_CPUTIME_ID");
+    ts.tv_sec() as f64 * 1e3 + ts.tv_nsec() as f64 * 1e-6
 }
 
 fn percentile(v: &mut [f64], q: f64) -> f64 {

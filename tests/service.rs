@@ -122,7 +122,7 @@ fn service_against_a_fake_autopilot() {
         .stderr(log)
         .spawn()
         .unwrap();
-    let pid = rpeod.id() as libc::pid_t;
+    let pid = nix::unistd::Pid::from_raw(rpeod.id() as i32);
     let fake = Command::new(&python)
         .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
         .args(["--port", &port.to_string(), "--duration", "10"])
@@ -139,8 +139,7 @@ fn service_against_a_fake_autopilot() {
         .unwrap();
     // A forced estimator reset half way through.
     std::thread::sleep(Duration::from_secs(5));
-    // SAFETY: signalling our own child.
-    unsafe { libc::kill(pid, libc::SIGUSR1) };
+    nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGUSR1).unwrap();
     let fake = fake.wait_with_output().unwrap();
     let stderr_log = || std::fs::read_to_string(dir.path().join("rpeod.log")).unwrap_or_default();
     assert!(
@@ -156,8 +155,7 @@ fn service_against_a_fake_autopilot() {
     );
     // SIGTERM: exit 0 within 1 s.
     let t = Instant::now();
-    // SAFETY: signalling our own child, still running.
-    unsafe { libc::kill(pid, libc::SIGTERM) };
+    nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).unwrap();
     let status = loop {
         if let Some(s) = rpeod.try_wait().unwrap() {
             break s;
@@ -411,11 +409,9 @@ fn a_slow_estimator_drops_frames_never_imu_and_never_blocks_ingest() {
     cfg.source.frame_queue = 2;
     let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
     let l = log.clone();
-    let r = rpeod::service::run_with(
-        &cfg,
-        std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false)),
-        move |_| Ok(Box::new(SlowOdometry { log: l })),
-    )
+    let r = rpeod::service::run_with(&cfg, &rpeod::service::Control::new(), move |_| {
+        Ok(Box::new(SlowOdometry { log: l }))
+    })
     .unwrap();
     println!("{r:?}");
     assert_eq!(r.stop_reason, "end of source");

@@ -2,8 +2,6 @@
 //! changed keys so a test or a user needs no config edit.
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 
 use anyhow::Context as _;
 use rpeod::config::{ImuSourceKind, SourceKind};
@@ -74,8 +72,8 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
     }
     cfg.validate(std::path::Path::new("command line"))
         .context("invalid options")?;
-    rpeod::service::signals::install().context("cannot install the signal handlers")?;
-    let report = rpeod::service::run(&cfg, Arc::new(AtomicBool::new(false)))
-        .context("cannot start the service")?;
+    let control =
+        rpeod::service::Control::with_signals().context("cannot install the signal handlers")?;
+    let report = rpeod::service::run(&cfg, &control).context("cannot start the service")?;
     print_json(&report)
 }

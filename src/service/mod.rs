@@ -1,27 +1,41 @@
 //! The onboard service behind `rpeod run`: the real-time pipeline and what running under
 //! systemd needs.
 //!
-//! - [`pipeline`]: the threads (ingest -> front end -> estimator -> MAVLink; detector on the
-//!   newest frame), their channels, the status line, the clean stop;
+//! - [`pipeline`]: [`run`] / [`run_with`], the data flow (ingest -> front end -> estimator ->
+//!   MAVLink; detector on the newest frame) put together from the parts below;
+//! - [`startup`]: the configuration's checks and everything opened before READY=1
+//!   ([`ServiceError`]);
+//! - `stages`: one module per thread (ingest, front end, estimator, detector, MAVLink rx/tx);
+//! - `shared`: what the threads share (counters, the newest estimate, pose history, target);
+//! - `supervisor`: READY, health, watchdog, status line, the stop and the join;
+//! - [`report`]: the status line and the [`RunReport`];
+//! - [`control`]: [`Control`], the stop/reset handle (SIGTERM/SIGINT/SIGHUP stop, SIGUSR1 reset);
+//! - [`notify`]: sd_notify (READY, STATUS, WATCHDOG, STOPPING) over `$NOTIFY_SOCKET`;
 //! - [`odometry`]: the estimator seam ([`Odometry`]) and [`GroundTruthOdometry`]
 //!   (ground-truth replay, for motion-capture feeds and link tests; not VIO);
 //! - [`vio_odometry`]: [`VioOdometry`], the sliding-window VIO in that seam (the default);
 //! - [`source`]: the sensor source seam ([`source::Source`]), the EuRoC replay and the
 //!   camera-only live replay used with the MAVLink IMU (`[source] imu = "mavlink"`);
 //! - [`queue`]: the drop-oldest frame queue;
-//! - [`stats`]: counters and latency percentiles for the status line;
-//! - [`notify`]: sd_notify (READY, WATCHDOG, STOPPING) over `$NOTIFY_SOCKET`;
-//! - [`signals`]: SIGTERM/SIGINT -> a stop flag.
+//! - [`stats`]: counters and latency percentiles for the status line.
 
+pub mod control;
 pub mod notify;
 pub mod odometry;
 pub mod pipeline;
 pub mod queue;
-pub mod signals;
+pub mod report;
+mod shared;
 pub mod source;
+mod stages;
+pub mod startup;
 pub mod stats;
+mod supervisor;
 pub mod vio_odometry;
 
-pub use odometry::{GroundTruthOdometry, Odometry};
-pub use pipeline::{RunReport, ServiceError, ground_truth_odometry, run, run_with, vio_odometry};
-pub use vio_odometry::VioOdometry;
+pub use control::Control;
+pub use odometry::{GroundTruthOdometry, Odometry, ground_truth_odometry};
+pub use pipeline::{run, run_with};
+pub use report::RunReport;
+pub use startup::ServiceError;
+pub use vio_odometry::{VioOdometry, vio_odometry};

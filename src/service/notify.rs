@@ -1,10 +1,15 @@
-//! systemd's notification protocol (`sd_notify(3)`): datagrams like `READY=1` to the unix
-//! socket named by `$NOTIFY_SOCKET` (a path, or an abstract name when it starts with `@`).
-//! Without the variable (not started by systemd with `Type=notify`) every call is a no-op.
+//! systemd's notification protocol (`sd_notify(3)`): READY, STATUS, WATCHDOG and STOPPING to
+//! the unix datagram socket `$NOTIFY_SOCKET` names. The `sd-notify` crate gives the messages
+//! ([`NotifyState`]) and the watchdog's period (`sd_watchdog_enabled(3)`'s rules); the socket
+//! is addressed here because the crate connects to `$NOTIFY_SOCKET` as a path only, while the
+//! protocol also allows a Linux abstract name (a leading `@`), which containers and older
+//! managers use. Without the variable (not started with `Type=notify`) every call is a no-op.
 
 use std::io;
 use std::os::unix::net::{SocketAddr, UnixDatagram};
 use std::time::Duration;
+
+pub use sd_notify::NotifyState;
 
 /// A connection to systemd's notification socket, or nothing.
 #[derive(Debug)]
@@ -17,7 +22,7 @@ impl Notifier {
     pub fn from_env() -> io::Result<Notifier> {
         match std::env::var_os("NOTIFY_SOCKET") {
             Some(s) if !s.is_empty() => Notifier::to_socket(&s.to_string_lossy()),
-            _ => Ok(Notifier { target: None }),
+            _ => Ok(Notifier::disabled()),
         }
     }
 
@@ -45,42 +50,43 @@ impl Notifier {
         self.target.is_some()
     }
 
-    /// Sends one state string (`KEY=VALUE` lines).
-    pub fn notify(&self, state: &str) -> io::Result<()> {
-        match &self.target {
-            Some((sock, addr)) => sock.send_to_addr(state.as_bytes(), addr).map(|_| ()),
-            None => Ok(()),
-        }
+    /// Sends `states` in one datagram, one `KEY=VALUE` per line.
+    pub fn notify(&self, states: &[NotifyState]) -> io::Result<()> {
+        let Some((sock, addr)) = &self.target else {
+            return Ok(());
+        };
+        let msg = states
+            .iter()
+            .map(ToString::to_string)
+            .collect::<Vec<_>>()
+            .join("\n");
+        sock.send_to_addr(msg.as_bytes(), addr).map(|_| ())
     }
 
     pub fn ready(&self) -> io::Result<()> {
-        self.notify("READY=1")
+        self.notify(&[NotifyState::Ready])
     }
 
     pub fn watchdog(&self) -> io::Result<()> {
-        self.notify("WATCHDOG=1")
+        self.notify(&[NotifyState::Watchdog])
     }
 
     pub fn stopping(&self) -> io::Result<()> {
-        self.notify("STOPPING=1")
+        self.notify(&[NotifyState::Stopping])
     }
 
     /// A free-form status line (`systemctl status` shows it).
     pub fn status(&self, text: &str) -> io::Result<()> {
-        self.notify(&format!("STATUS={}", text.replace('\n', " ")))
+        self.notify(&[NotifyState::Status(&text.replace('\n', " "))])
     }
 }
 
 /// How often to ping the watchdog: half of `$WATCHDOG_USEC` (as `sd_watchdog_enabled(3)`
 /// advises), when the watchdog is meant for this process (`$WATCHDOG_PID` unset or ours).
 pub fn watchdog_interval() -> Option<Duration> {
-    let usec: u64 = std::env::var("WATCHDOG_USEC").ok()?.parse().ok()?;
-    if let Ok(pid) = std::env::var("WATCHDOG_PID") {
-        if pid.parse::<u32>().ok()? != std::process::id() {
-            return None;
-        }
-    }
-    (usec > 0).then(|| Duration::from_micros(usec / 2))
+    sd_notify::watchdog_enabled()
+        .filter(|d| !d.is_zero())
+        .map(|d| d / 2)
 }
 
 #[cfg(test)]
@@ -95,11 +101,19 @@ mod tests {
         let n = Notifier::to_socket(path.to_str().unwrap()).unwrap();
         n.ready().unwrap();
         n.watchdog().unwrap();
+        n.status("a\nb").unwrap();
+        n.notify(&[NotifyState::Stopping, NotifyState::Status("last")])
+            .unwrap();
         let mut buf = [0u8; 64];
-        let k = server.recv(&mut buf).unwrap();
-        assert_eq!(&buf[..k], b"READY=1");
-        let k = server.recv(&mut buf).unwrap();
-        assert_eq!(&buf[..k], b"WATCHDOG=1");
+        for want in [
+            "READY=1",
+            "WATCHDOG=1",
+            "STATUS=a b",
+            "STOPPING=1\nSTATUS=last",
+        ] {
+            let k = server.recv(&mut buf).unwrap();
+            assert_eq!(std::str::from_utf8(&buf[..k]).unwrap(), want);
+        }
 
         use std::os::linux::net::SocketAddrExt as _;
         let name = format!("rpeod-test-{}", std::process::id());
@@ -113,7 +127,7 @@ mod tests {
 
     #[test]
     fn no_socket_no_op() {
-        let n = Notifier { target: None };
+        let n = Notifier::disabled();
         assert!(!n.is_active());
         n.ready().unwrap();
     }

@@ -5,7 +5,8 @@
 //! [`EstimatorOutput`] (world z-up, body = IMU frame). The sliding-window VIO will implement
 //! it ([`super::VioOdometry`]); [`GroundTruthOdometry`] replays ground truth instead.
 
-use crate::dataset::GroundTruthState;
+use super::startup::ServiceError;
+use crate::dataset::{EurocSequence, GroundTruthState};
 use crate::estimator::EstimatorOutput;
 use crate::frontend::FrameFeatures;
 use crate::imu::{ImuBias, NavState};
@@ -23,6 +24,18 @@ pub trait Odometry: Send {
     fn name(&self) -> &'static str;
     /// Asks for a re-initialisation (the next estimates count one more reset). Default: none.
     fn request_reset(&mut self) {}
+}
+
+/// [`GroundTruthOdometry`] over the sequence's ground truth (an error naming the folder when it
+/// has none): `[service] odometry = "ground-truth"`.
+pub fn ground_truth_odometry(seq: &EurocSequence) -> Result<Box<dyn Odometry>, ServiceError> {
+    let gt = seq
+        .groundtruth
+        .clone()
+        .ok_or_else(|| ServiceError::NoGroundTruth(seq.root.clone()))?;
+    let o = GroundTruthOdometry::new(gt)
+        .ok_or_else(|| ServiceError::NoGroundTruth(seq.root.clone()))?;
+    Ok(Box::new(o))
 }
 
 /// Replays a sequence's ground truth (`state_groundtruth_estimate0`) as if it were the

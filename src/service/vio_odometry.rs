@@ -9,7 +9,20 @@ use crate::types::ImuSample;
 use crate::vio::{VioCore, imu_params};
 
 use super::Odometry;
-use super::pipeline::ServiceError;
+use super::startup::ServiceError;
+use crate::config::Config;
+
+/// The sliding-window VIO with `[estimator]` (the default, `[service] odometry = "vio"`).
+pub fn vio_odometry(
+    cfg: &Config,
+) -> impl FnOnce(&EurocSequence) -> Result<Box<dyn Odometry>, ServiceError> + use<> {
+    let params = cfg.estimator;
+    let stereo = cfg.frontend.stereo;
+    move |seq| {
+        // The IMU noise model comes from the folder even when the IMU is PX4's.
+        Ok(Box::new(VioOdometry::from_sequence(seq, params, stereo)?) as Box<dyn Odometry>)
+    }
+}
 
 pub struct VioOdometry {
     core: VioCore,

@@ -1,0 +1,165 @@
+//! What a run tells: the status line while it runs (rates since the last line, drops,
+//! latencies, target and link state; also systemd's STATUS) and the [`RunReport`] at its end
+//! (printed as JSON by `rpeod run`).
+
+use std::time::Instant;
+
+use super::shared::{Shared, lock};
+use super::stats::{Counters, Percentiles};
+use crate::link::highres_imu::MavlinkImuStats;
+
+/// What a run did (printed as JSON by `rpeod run`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunReport {
+    pub estimator: &'static str,
+    /// `[source] imu`: "euroc" or "mavlink".
+    pub imu_source: &'static str,
+    pub stop_reason: &'static str,
+    pub elapsed_s: f64,
+    /// From the stop request to every thread joined, s.
+    pub stop_s: f64,
+    /// How long ingest took to deliver the whole source (None when stopped before its end), s.
+    pub ingest_s: Option<f64>,
+    pub imu_in: u64,
+    pub frames_in: u64,
+    pub frames_dropped: u64,
+    pub frames_tracked: u64,
+    pub estimates: u64,
+    pub estimates_dropped: u64,
+    pub odometry_sent: u64,
+    pub odometry_hz: f64,
+    pub latency_frame_to_odometry: Percentiles,
+    pub latency_imu_to_odometry: Percentiles,
+    /// Per stage of a frame: waiting for the front end, the front end, the estimator (ms).
+    pub frontend_wait_ms: Percentiles,
+    pub frontend_ms: Percentiles,
+    pub estimator_frame_ms: Percentiles,
+    pub detector_ms: Percentiles,
+    pub detections: u64,
+    pub target_updates: u64,
+    pub setpoints_sent: u64,
+    pub heartbeats_sent: u64,
+    pub timesync_answered: u64,
+    pub timesync_offset_ns: Option<i64>,
+    pub link_received: u64,
+    pub link_errors: u64,
+    /// With `[source] imu = "mavlink"`: HIGHRES_IMU received, used, skipped by reason, and the
+    /// TIMESYNC offset applied.
+    pub imu_mavlink: Option<MavlinkImuStats>,
+}
+
+impl RunReport {
+    /// The report of a run of `estimator` that stopped for `stop_reason`, from the shared
+    /// counters once every thread is joined.
+    pub(super) fn collect(
+        shared: &Shared,
+        run: &super::supervisor::Outcome,
+        estimator: &'static str,
+        live_imu: bool,
+        frames_dropped: u64,
+    ) -> RunReport {
+        let c = &shared.counters;
+        let elapsed = run.running.elapsed().as_secs_f64();
+        let sent = Counters::get(&c.odometry_sent);
+        RunReport {
+            estimator,
+            imu_source: if live_imu { "mavlink" } else { "euroc" },
+            stop_reason: run.stop_reason,
+            elapsed_s: elapsed,
+            stop_s: run.stop_s,
+            ingest_s: *lock(&shared.ingest_s),
+            imu_in: Counters::get(&c.imu_in),
+            frames_in: Counters::get(&c.frames_in),
+            frames_dropped,
+            frames_tracked: Counters::get(&c.frames_tracked),
+            estimates: Counters::get(&c.estimates),
+            estimates_dropped: Counters::get(&c.estimates_dropped),
+            odometry_sent: sent,
+            odometry_hz: sent as f64 / elapsed.max(1e-9),
+            latency_frame_to_odometry: shared.frame_latency.total(),
+            latency_imu_to_odometry: shared.imu_latency.total(),
+            frontend_wait_ms: shared.frontend_wait.total(),
+            frontend_ms: shared.frontend_work.total(),
+            estimator_frame_ms: shared.estimator_work.total(),
+            detector_ms: shared.detector_latency.total(),
+            detections: Counters::get(&c.detections),
+            target_updates: Counters::get(&c.target_updates),
+            setpoints_sent: Counters::get(&c.setpoints_sent),
+            heartbeats_sent: Counters::get(&c.heartbeats_sent),
+            timesync_answered: Counters::get(&c.timesync_answered),
+            timesync_offset_ns: lock(&shared.timesync).offset_ns(),
+            link_received: Counters::get(&c.link_received),
+            link_errors: Counters::get(&c.link_errors),
+            imu_mavlink: *lock(&shared.imu_mavlink),
+        }
+    }
+}
+
+/// One status line: rates since the last line, drops, latencies, target and link state.
+pub(super) fn status_line(
+    shared: &Shared,
+    dropped: u64,
+    last: &mut (Instant, u64),
+    healthy: bool,
+) -> String {
+    let c = &shared.counters;
+    let now = Instant::now();
+    let sent = Counters::get(&c.odometry_sent);
+    let hz = (sent - last.1) as f64 / now.duration_since(last.0).as_secs_f64().max(1e-9);
+    *last = (now, sent);
+    let fl = shared.frame_latency.window();
+    let il = shared.imu_latency.window();
+    let dl = shared.detector_latency.window();
+    let (qw, fw, ew) = (
+        shared.frontend_wait.window(),
+        shared.frontend_work.window(),
+        shared.estimator_work.window(),
+    );
+    let latest = *lock(&shared.latest);
+    let tracking = latest.is_some_and(|e| lock(&shared.target).is_tracking(e.out.t_ns));
+    let imu = match *lock(&shared.imu_mavlink) {
+        None => String::new(),
+        Some(m) => format!(
+            "; HIGHRES_IMU rx {} used {} skipped {} (before timesync {}, non-finite {}, stale {}, out of order {}, bad time {}), offset in use {}",
+            m.received,
+            m.used,
+            m.skipped(),
+            m.before_timesync,
+            m.non_finite,
+            m.not_updated,
+            m.out_of_order,
+            m.bad_time,
+            m.offset_ns
+                .map_or("none".to_string(), |o| format!("{:.3} ms", o as f64 * 1e-6)),
+        ),
+    };
+    format!(
+        "{} frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}); latency frame->odometry median {:.1} ms p99 {:.1} ms (queue {:.1}, front end {:.1}, estimator {:.2} ms), imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link rx {} bad {}{}",
+        if healthy { "healthy" } else { "UNHEALTHY" },
+        Counters::get(&c.frames_in),
+        dropped,
+        Counters::get(&c.frames_tracked),
+        hz,
+        sent,
+        fl.median_ms,
+        fl.p99_ms,
+        qw.median_ms,
+        fw.median_ms,
+        ew.median_ms,
+        il.median_ms,
+        Counters::get(&c.detector_runs),
+        dl.median_ms,
+        Counters::get(&c.detections),
+        if tracking { "tracked" } else { "not tracked" },
+        Counters::get(&c.setpoints_sent),
+        lock(&shared.timesync)
+            .offset_ns()
+            .map_or("unknown".to_string(), |o| format!(
+                "{:.3} ms",
+                o as f64 * 1e-6
+            )),
+        Counters::get(&c.link_received),
+        Counters::get(&c.link_errors),
+        imu,
+    )
+}

@@ -1,0 +1,114 @@
+//! The detector thread: YOLO on the newest frame only (a one-slot drop-oldest queue), the best
+//! box of `[target] class` ranged from the depth0 stream or, without one, the front end's stereo
+//! matches inside it, localised with the estimated pose at the frame's time, into the target
+//! track the follow mode steers by.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use crossbeam_channel::{Receiver, RecvTimeoutError};
+
+use super::{Stage, spawn};
+use crate::calib::CameraCalibration;
+use crate::config::Config;
+use crate::dataset::player::Frame;
+use crate::detector::Detector;
+use crate::geometry::Camera;
+use crate::service::shared::{POLL, Shared, Stamped, lock};
+use crate::service::startup::ServiceError;
+use crate::service::stats::Counters;
+use crate::target::track::UpdateOutcome;
+use crate::target::{BoxPx, DepthStream};
+use crate::types::TimestampNs;
+
+/// Starts the detector thread on cam0's frames from `det_rx`. `depth_shift` maps a frame's
+/// time back onto the recording's, for the depth0 stream.
+pub(in crate::service) fn start(
+    shared: Arc<Shared>,
+    cfg: &Config,
+    (mut det, depth): (Detector, Option<DepthStream>),
+    cam0: &CameraCalibration,
+    depth_shift: TimestampNs,
+    det_rx: Receiver<Arc<Stamped<Frame>>>,
+) -> Result<Stage, ServiceError> {
+    let tc = cfg.target.clone();
+    let camera = Camera::from_calibration(cam0);
+    let t_b_c = cam0.t_b_s;
+    spawn("detector", move || {
+        let mut warned_pose = false;
+        loop {
+            let m = match det_rx.recv_timeout(POLL) {
+                Ok(m) => m,
+                Err(RecvTimeoutError::Timeout) if !shared.stopped() => continue,
+                Err(_) => break,
+            };
+            let t = m.v.t_ns;
+            let rgb = image::DynamicImage::ImageLuma8(m.v.cam0.clone()).to_rgb8();
+            let t0 = Instant::now();
+            let dets = match det.detect(&rgb) {
+                Ok(d) => d,
+                Err(e) => {
+                    tracing::warn!("detector: frame at {t} ns skipped: {e}");
+                    continue;
+                }
+            };
+            shared
+                .detector_latency
+                .push(t0.elapsed().as_secs_f64() * 1e3);
+            Counters::add(&shared.counters.detector_runs, 1);
+            let Some(best) = dets
+                .iter()
+                .filter(|d| d.class == tc.class && d.score >= tc.min_score)
+                .max_by(|a, b| a.score.total_cmp(&b.score))
+            else {
+                continue;
+            };
+            Counters::add(&shared.counters.detections, 1);
+            let b = BoxPx::from(best);
+            let z = match depth.as_ref().map(|d| d.load(t - depth_shift, 2_000_000)) {
+                None => lock(&shared.stereo_points)
+                    .iter()
+                    .find(|e| e.0 == t)
+                    .and_then(|e| {
+                        crate::target::median_stereo_depth(
+                            &e.1,
+                            &b,
+                            tc.depth_window.max(0.6),
+                            tc.min_depth_m,
+                            tc.max_depth_m,
+                            2,
+                        )
+                    }),
+                Some(r) => match r {
+                    Ok(Some(img)) => crate::target::median_depth(
+                        &img,
+                        &b,
+                        tc.depth_window,
+                        tc.min_depth_m,
+                        tc.max_depth_m,
+                    ),
+                    Ok(None) => None,
+                    Err(e) => {
+                        tracing::warn!("depth: {e}");
+                        None
+                    }
+                },
+            };
+            let Some(z) = z else { continue };
+            let Some(t_w_b) = shared.pose_at(t) else {
+                if !warned_pose {
+                    tracing::warn!("no pose near the detection's frame time yet");
+                    warned_pose = true;
+                }
+                continue;
+            };
+            if let Some(p) = crate::target::localise(&camera, &b, z, &t_w_b, &t_b_c) {
+                let outcome = lock(&shared.target).update(t, &p);
+                tracing::debug!("target at {p:?} ({outcome:?}), range {z:.2} m");
+                if matches!(outcome, UpdateOutcome::Accepted | UpdateOutcome::Started) {
+                    Counters::add(&shared.counters.target_updates, 1);
+                }
+            }
+        }
+    })
+}

@@ -1,0 +1,121 @@
+//! The estimator thread: drives the [`Odometry`] with IMU samples and front-end features in
+//! time order (every IMU sample up to a frame's time before the frame), publishes each estimate
+//! (the newest for the status line and follow, the pose history for the detector, the link's
+//! queue, which never blocks it), and passes reset requests from the [`Control`] on.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use crossbeam_channel::{Receiver, Sender, never, select};
+
+use super::{Stage, spawn};
+use crate::estimator::EstimatorOutput;
+use crate::frontend::FrameFeatures;
+use crate::service::control::Control;
+use crate::service::odometry::Odometry;
+use crate::service::shared::{Estimate, POLL, POSE_HISTORY_NS, Shared, Stamped, lock};
+use crate::service::startup::ServiceError;
+use crate::service::stats::Counters;
+use crate::types::ImuSample;
+
+/// Counts the estimate, makes it the newest, adds its pose to the history and offers it to
+/// the link (`est_tx`; counted as dropped when the link's queue is full).
+fn publish(
+    shared: &Shared,
+    est_tx: Option<&Sender<Estimate>>,
+    e: Option<EstimatorOutput>,
+    arrival: Instant,
+    mono: i64,
+    from_frame: bool,
+) {
+    let Some(out) = e else { return };
+    Counters::add(&shared.counters.estimates, 1);
+    let est = Estimate {
+        out,
+        arrival,
+        arrival_mono_ns: mono,
+        from_frame,
+    };
+    *lock(&shared.latest) = Some(est);
+    {
+        let mut poses = lock(&shared.poses);
+        poses.push_back((out.t_ns, out.state.pose()));
+        while poses
+            .front()
+            .is_some_and(|p| p.0 < out.t_ns - POSE_HISTORY_NS)
+        {
+            poses.pop_front();
+        }
+    }
+    if let Some(tx) = est_tx {
+        if tx.try_send(est).is_err() {
+            Counters::add(&shared.counters.estimates_dropped, 1);
+        }
+    }
+}
+
+/// Starts the estimator thread. It ends when the features end and, with a replayed IMU
+/// (`live_imu` false), the IMU too: a live IMU never ends, the run ends with the frames.
+pub(in crate::service) fn start(
+    shared: Arc<Shared>,
+    control: Control,
+    mut odometry: Box<dyn Odometry>,
+    imu_rx: Receiver<Stamped<ImuSample>>,
+    feat_rx: Receiver<Stamped<FrameFeatures>>,
+    est_tx: Option<Sender<Estimate>>,
+    live_imu: bool,
+) -> Result<Stage, ServiceError> {
+    spawn("estimator", move || {
+        let est_tx = est_tx.as_ref();
+        let mut stash: Option<Stamped<ImuSample>> = None;
+        let (mut imu_open, mut feat_open) = (true, true);
+        let none_imu = never::<Stamped<ImuSample>>();
+        let none_feat = never::<Stamped<FrameFeatures>>();
+        while (feat_open || (imu_open && !live_imu)) && !shared.stopped() {
+            if control.take_reset() {
+                tracing::warn!("SIGUSR1: estimator reset requested");
+                odometry.request_reset();
+            }
+            let imu_r = if imu_open { &imu_rx } else { &none_imu };
+            let feat_r = if feat_open { &feat_rx } else { &none_feat };
+            select! {
+                recv(imu_r) -> m => match m {
+                    Ok(m) => {
+                        for s in stash.take().into_iter().chain(std::iter::once(m)) {
+                            let e = odometry.imu(&s.v);
+                            publish(&shared, est_tx, e, s.arrival, s.mono_ns, false);
+                        }
+                    }
+                    Err(_) => imu_open = false,
+                },
+                recv(feat_r) -> m => match m {
+                    Ok(f) => {
+                        // Every IMU sample up to the frame's time first.
+                        loop {
+                            let s = match stash.take() {
+                                Some(s) => s,
+                                None => match imu_rx.try_recv() {
+                                    Ok(s) => s,
+                                    Err(_) => break,
+                                },
+                            };
+                            if s.v.t_ns > f.v.t_ns {
+                                stash = Some(s);
+                                break;
+                            }
+                            let e = odometry.imu(&s.v);
+                            publish(&shared, est_tx, e, s.arrival, s.mono_ns, false);
+                        }
+                        let t0 = Instant::now();
+                        let e = odometry.frame(&f.v);
+                        shared.estimator_work.push(t0.elapsed().as_secs_f64() * 1e3);
+                        publish(&shared, est_tx, e, f.arrival, f.mono_ns, true);
+                    }
+                    Err(_) => feat_open = false,
+                },
+                default(POLL) => {}
+            }
+        }
+        tracing::debug!("estimator finished");
+    })
+}

@@ -1,0 +1,97 @@
+//! The MAVLink receive thread: answers TIMESYNC requests at once (the answer's `tc1` should be
+//! as fresh as possible), takes answers to ours, notes the autopilot and forwards COMMAND_ACKs
+//! to the send thread; with the MAVLink IMU source (`[source] imu = "mavlink"`) turns
+//! HIGHRES_IMU into samples on our clock with the current TIMESYNC offset and queues them like
+//! the replayed IMU (never dropped).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use crossbeam_channel::Sender;
+use mavlink::dialects::common::{MavAutopilot, MavCmd, MavMessage, MavResult};
+
+use super::{Stage, spawn};
+use crate::link::clock::monotonic_ns;
+use crate::link::connection::LinkCounters;
+use crate::link::highres_imu::HighresImuIngest;
+use crate::link::timesync::{TimesyncKind, classify};
+use crate::link::{Link, messages};
+use crate::service::shared::{Shared, Stamped, lock};
+use crate::service::startup::ServiceError;
+use crate::service::stats::Counters;
+use crate::types::ImuSample;
+
+/// Starts the receive thread on `link`; `imu` is the estimator's IMU queue when the IMU is
+/// PX4's.
+pub(in crate::service) fn start(
+    shared: Arc<Shared>,
+    link: Arc<Link>,
+    ack_tx: Sender<(MavCmd, MavResult)>,
+    imu: Option<Sender<Stamped<ImuSample>>>,
+) -> Result<Stage, ServiceError> {
+    spawn("mavlink-rx", move || {
+        receive(&link, &shared, &ack_tx, imu.as_ref());
+    })
+}
+
+fn receive(
+    link: &Link,
+    shared: &Shared,
+    ack_tx: &Sender<(MavCmd, MavResult)>,
+    imu: Option<&Sender<Stamped<ImuSample>>>,
+) {
+    let mut ingest = HighresImuIngest::new();
+    let mut counters = LinkCounters::default();
+    let mut seen = (0u64, 0u64);
+    while !shared.stopped() {
+        let got = link.recv(&mut counters);
+        let c = &shared.counters;
+        Counters::add(&c.link_received, counters.received - seen.0);
+        Counters::add(&c.link_errors, counters.recv_errors - seen.1);
+        seen = (counters.received, counters.recv_errors);
+        let Some((h, m)) = got else { continue };
+        let from = (h.system_id.min(255) as u8, h.component_id);
+        match m {
+            MavMessage::TIMESYNC(t) => match classify(t.tc1, t.ts1) {
+                TimesyncKind::Request { ts1 } => {
+                    match link.send(&messages::timesync_reply(ts1, monotonic_ns(), from)) {
+                        Ok(true) => Counters::add(&c.timesync_answered, 1),
+                        Ok(false) => {}
+                        Err(e) => tracing::warn!("{e}"),
+                    }
+                }
+                TimesyncKind::Response { tc1, ts1 } => {
+                    lock(&shared.timesync).response(tc1, ts1, monotonic_ns());
+                }
+            },
+            MavMessage::HEARTBEAT(hb) if hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
+                let mut a = lock(&shared.autopilot);
+                if a.is_none() {
+                    tracing::info!("autopilot heard: system {} component {}", from.0, from.1);
+                }
+                *a = Some(from);
+            }
+            MavMessage::COMMAND_ACK(a) => {
+                let _ = ack_tx.try_send((a.command, a.result));
+            }
+            MavMessage::HIGHRES_IMU(d) => {
+                let Some(tx) = imu else { continue };
+                let now = monotonic_ns();
+                let offset = lock(&shared.timesync).offset_ns();
+                let got = ingest.take(&d, offset, now);
+                *lock(&shared.imu_mavlink) = Some(ingest.stats());
+                if let Ok(s) = got {
+                    let s = Stamped {
+                        v: s,
+                        arrival: Instant::now(),
+                        mono_ns: now,
+                    };
+                    if !shared.forward_imu(tx, s) {
+                        break;
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+}

@@ -1,0 +1,208 @@
+//! The MAVLink send thread: ODOMETRY for each estimate (IMU-rate ones thinned to
+//! `odometry_max_hz`), HEARTBEAT, our TIMESYNC requests, SET_MESSAGE_INTERVAL for PX4's IMU,
+//! and in follow mode the setpoint stream and the OFFBOARD/ARM requests.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, never, select, tick};
+use mavlink::dialects::common::{MavCmd, MavMessage, MavResult};
+use nalgebra::{Isometry3, Vector3};
+
+use super::{Stage, spawn};
+use crate::config::Config;
+use crate::link::clock::monotonic_ns;
+use crate::link::follow::{FollowController, OffboardRequester, Request, setpoint_to_ned};
+use crate::link::highres_imu::HIGHRES_IMU_ID;
+use crate::link::message_interval::IntervalRequester;
+use crate::link::{Link, messages};
+use crate::service::shared::{Estimate, Shared, lock};
+use crate::service::startup::ServiceError;
+use crate::service::stats::Counters;
+use crate::types::TimestampNs;
+
+/// Starts the send thread on `link` with `[mavlink]` and `[follow]`: estimates from `est_rx`,
+/// the autopilot's acknowledgements from `ack_rx` (the receive thread's).
+pub(in crate::service) fn start(
+    shared: Arc<Shared>,
+    link: Arc<Link>,
+    cfg: &Config,
+    t_flu_imu: Isometry3<f64>,
+    est_rx: Receiver<Estimate>,
+    ack_rx: Receiver<(MavCmd, MavResult)>,
+    live_imu: bool,
+) -> Result<Stage, ServiceError> {
+    let cfg = cfg.clone();
+    spawn("mavlink-tx", move || {
+        transmit(&link, &shared, &cfg, &t_flu_imu, est_rx, ack_rx, live_imu);
+    })
+}
+
+/// Sending: ODOMETRY for each estimate (IMU-rate ones thinned to `odometry_max_hz`), HEARTBEAT,
+/// our TIMESYNC requests, and in follow mode the setpoint stream and OFFBOARD requests.
+///
+/// `live_imu` (`[source] imu = "mavlink"`): estimates are on our clock, so ODOMETRY's
+/// `time_usec` is the estimate's own sensor time (not its input's arrival); HIGHRES_IMU is asked
+/// for with SET_MESSAGE_INTERVAL until acknowledged; and until the first TIMESYNC answer (no
+/// IMU is usable before it) our requests go out at 5 Hz.
+#[allow(clippy::too_many_arguments)]
+fn transmit(
+    link: &Link,
+    shared: &Shared,
+    cfg: &Config,
+    t_flu_imu: &Isometry3<f64>,
+    est_rx: Receiver<Estimate>,
+    ack_rx: Receiver<(MavCmd, MavResult)>,
+    live_imu: bool,
+) {
+    let m = &cfg.mavlink;
+    let c = &shared.counters;
+    let period = |hz: f64| Duration::from_secs_f64(1.0 / hz);
+    let ticker = tick(Duration::from_millis(5));
+    let start = Instant::now();
+    let mut next_hb = start;
+    let mut next_ts = start + Duration::from_millis(200);
+    let mut next_sp = start;
+    let min_gap_ns = (0.95e9 / m.odometry_max_hz) as i64;
+    let mut last_sent_t: Option<TimestampNs> = None;
+    let mut follow = cfg
+        .follow
+        .enabled
+        .then(|| FollowController::new(cfg.follow.clone()));
+    let mut requester = OffboardRequester::new(&cfg.follow);
+    let mut interval =
+        live_imu.then(|| IntervalRequester::new(HIGHRES_IMU_ID, m.highres_imu_hz, 1.0));
+    let mut last_sp_at: Option<Instant> = None;
+    // True only when the message went out: on `udpin` nothing does before PX4 is heard, and
+    // the OFFBOARD wait must count setpoints PX4 could see.
+    let send = |msg: &MavMessage| -> bool {
+        match link.send(msg) {
+            Ok(sent) => sent,
+            Err(e) => {
+                tracing::warn!("{e}");
+                false
+            }
+        }
+    };
+    let target = || lock(&shared.autopilot).unwrap_or((m.system_id, m.autopilot_component_id));
+    let mut est_rx = Some(est_rx);
+    let none_est = never::<Estimate>();
+    while !shared.stopped() {
+        let er = est_rx.as_ref().unwrap_or(&none_est);
+        select! {
+            recv(er) -> e => match e {
+                Ok(e) => {
+                    let due = e.from_frame
+                        || last_sent_t.is_none_or(|t| e.out.t_ns - t >= min_gap_ns || e.out.t_ns < t);
+                    if due {
+                        let stamp_ns = if live_imu { e.out.t_ns } else { e.arrival_mono_ns };
+                        let msg = messages::odometry(&e.out, t_flu_imu, (stamp_ns.max(0) / 1000) as u64);
+                        if send(&msg) {
+                            Counters::add(&c.odometry_sent, 1);
+                            let ms = e.arrival.elapsed().as_secs_f64() * 1e3;
+                            if e.from_frame {
+                                shared.frame_latency.push(ms);
+                            } else {
+                                shared.imu_latency.push(ms);
+                            }
+                        }
+                        if !e.from_frame {
+                            last_sent_t = Some(e.out.t_ns);
+                        }
+                    }
+                }
+                Err(_) => est_rx = None,
+            },
+            recv(ack_rx) -> a => {
+                if let Ok((cmd, res)) = a {
+                    tracing::info!("COMMAND_ACK {cmd:?}: {res:?}");
+                    let t_s = start.elapsed().as_secs_f64();
+                    requester.ack(cmd, res, t_s);
+                    if let Some(i) = interval.as_mut() {
+                        i.ack(cmd, res, t_s);
+                    }
+                }
+            },
+            recv(ticker) -> _ => {}
+        }
+        let now = Instant::now();
+        if now >= next_hb {
+            if send(&messages::heartbeat()) {
+                Counters::add(&c.heartbeats_sent, 1);
+            }
+            next_hb = (next_hb + period(m.heartbeat_hz)).max(now);
+        }
+        if m.timesync_hz > 0.0 && now >= next_ts {
+            let ts1 = monotonic_ns();
+            let known = {
+                let mut ts = lock(&shared.timesync);
+                ts.sent(ts1);
+                ts.offset_ns().is_some()
+            };
+            send(&messages::timesync_request(ts1));
+            let every = if live_imu && !known {
+                period(m.timesync_hz.max(5.0))
+            } else {
+                period(m.timesync_hz)
+            };
+            next_ts = (next_ts + every).max(now);
+        }
+        if let Some(i) = interval.as_mut() {
+            let t_s = start.elapsed().as_secs_f64();
+            if let Some(confirmation) = i.poll(t_s) {
+                let msg = messages::set_message_interval(
+                    i.message_id,
+                    i.interval_us,
+                    target(),
+                    confirmation,
+                );
+                if send(&msg) {
+                    tracing::info!(
+                        "asked the autopilot for HIGHRES_IMU every {} us (try {})",
+                        i.interval_us,
+                        confirmation + 1
+                    );
+                    i.sent(t_s);
+                }
+            }
+        }
+        let Some(fc) = follow.as_mut() else { continue };
+        if now < next_sp {
+            continue;
+        }
+        next_sp = (next_sp + period(cfg.follow.setpoint_hz)).max(now);
+        let Some(e) = *lock(&shared.latest) else {
+            continue;
+        };
+        let t_w_flu = e.out.state.pose() * t_flu_imu.inverse();
+        let fwd = t_w_flu.rotation * Vector3::x();
+        let vehicle = (t_w_flu.translation.vector, fwd.y.atan2(fwd.x));
+        let tracked = lock(&shared.target).state_at(e.out.t_ns).map(|(p, _)| p);
+        let dt = last_sp_at.map_or(0.0, |t| now.duration_since(t).as_secs_f64());
+        last_sp_at = Some(now);
+        let sp = fc.step(dt, vehicle, tracked);
+        let (p_ned, yaw_ned) = setpoint_to_ned(&sp);
+        let boot_ms = (monotonic_ns() / 1_000_000) as u32;
+        if send(&messages::position_target(
+            boot_ms,
+            &p_ned,
+            yaw_ned,
+            target(),
+        )) {
+            Counters::add(&c.setpoints_sent, 1);
+            let t_s = start.elapsed().as_secs_f64();
+            requester.setpoint_sent(t_s);
+            match requester.poll(t_s) {
+                Some(Request::SetModeOffboard { confirmation }) => {
+                    tracing::info!("requesting OFFBOARD");
+                    send(&messages::set_mode_offboard(target(), confirmation));
+                }
+                Some(Request::Arm { confirmation }) => {
+                    tracing::info!("requesting ARM");
+                    send(&messages::arm(true, target(), confirmation));
+                }
+                None => {}
+            }
+        }
+    }
+}

@@ -1,0 +1,31 @@
+//! The pipeline's threads, one module each: [`ingest`] (the source: frames and, replayed, the
+//! IMU), [`frontend`] (KLT tracking, stereo ranges for the target), [`estimator`] (IMU and
+//! features in time order, estimates out, the reset hook), [`detector`] (newest frame ->
+//! target track), [`link_rx`] (TIMESYNC, HEARTBEAT, ACKs, PX4's IMU) and [`link_tx`]
+//! (ODOMETRY, HEARTBEAT, TIMESYNC requests, follow setpoints and OFFBOARD/ARM requests).
+//!
+//! Each module's `spawn` takes what its thread owns (channel ends, its state) and the
+//! [`Shared`](super::shared::Shared) state, and returns the named handle the supervisor joins.
+
+pub(super) mod detector;
+pub(super) mod estimator;
+pub(super) mod frontend;
+pub(super) mod ingest;
+pub(super) mod link_rx;
+pub(super) mod link_tx;
+
+use std::thread::JoinHandle;
+
+use super::startup::ServiceError;
+
+/// A running stage: its thread's name (for the supervisor and the logs) and handle.
+pub(super) type Stage = (&'static str, JoinHandle<()>);
+
+/// Starts thread `name` running `f`.
+fn spawn<F: FnOnce() + Send + 'static>(name: &'static str, f: F) -> Result<Stage, ServiceError> {
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(f)
+        .map(|h| (name, h))
+        .map_err(|e| ServiceError::Spawn(name, e))
+}

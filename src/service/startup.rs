@@ -1,0 +1,199 @@
+//! Start-up: the checks a configuration must pass before anything runs (each refusal a
+//! [`ServiceError`] naming the key or the fix), then the sequence, its calibration, the
+//! estimator, the detector and the link, opened in that order. Everything that can fail before
+//! READY=1 fails here; once running, problems are logged, not fatal.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use nalgebra::Isometry3;
+
+use super::odometry::Odometry;
+use crate::calib::CameraCalibration;
+use crate::config::{Config, ImuSourceKind, OdometryKind};
+use crate::dataset::{DatasetError, EurocSequence};
+use crate::detector::{Detector, DetectorError, DetectorOptions};
+use crate::link::{Link, LinkError};
+use crate::target::{DepthStream, TargetError};
+
+/// Why the service could not start (once running, problems are logged, not fatal).
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error("no source: set [source] path or pass --source euroc:DIR")]
+    NoSource,
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(
+        "{0}: no ground truth (state_groundtruth_estimate0), which [service] odometry = \"ground-truth\" replays"
+    )]
+    NoGroundTruth(PathBuf),
+    #[error("{0}: no {1} stream")]
+    MissingStream(PathBuf, &'static str),
+    #[error(
+        "follow mode needs the detector: set [target] model or pass --model FILE (e.g. ../shared/models/yolov5n/yolov5n.onnx)"
+    )]
+    FollowWithoutModel,
+    #[error("follow mode needs a MAVLink link: set [mavlink] url or pass --mavlink URL")]
+    FollowWithoutLink,
+    #[error(
+        "[source] imu = \"mavlink\" reads PX4's HIGHRES_IMU from the autopilot link: set [mavlink] url or pass --mavlink URL"
+    )]
+    MavlinkImuWithoutLink,
+    #[error(
+        "[source] imu = \"mavlink\" is live: [source] speed must be 1.0 (got {0}); replay faster only with imu = \"euroc\""
+    )]
+    LiveSpeed(f64),
+    #[error(
+        "[service] odometry = \"ground-truth\" replays the recording's clock and cannot run with [source] imu = \"mavlink\" (our clock)"
+    )]
+    LiveGroundTruth,
+    #[error("cannot load the detector model {}: {err}", path.display())]
+    Detector { path: PathBuf, err: DetectorError },
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    #[error(transparent)]
+    Target(#[from] TargetError),
+    #[error("[frontend] backend = \"gpu\": {0}")]
+    Gpu(crate::gpu::GpuError),
+    #[error("cannot start the {0} thread: {1}")]
+    Spawn(&'static str, std::io::Error),
+}
+
+/// Everything a run needs, opened and checked.
+pub(super) struct Opened {
+    /// The source folder, for logs.
+    pub root: PathBuf,
+    pub seq: EurocSequence,
+    pub cam0: CameraCalibration,
+    /// cam1's calibration when stereo is on.
+    pub cam1: Option<CameraCalibration>,
+    /// Stereo on (`[frontend] stereo`) and possible (cam1 and stereo pairs in the folder).
+    pub stereo: bool,
+    /// `[source] imu = "mavlink"`: the IMU comes from PX4, frames replay live on our clock.
+    pub live_imu: bool,
+    pub odometry: Box<dyn Odometry>,
+    /// The detector and the folder's depth0 stream (None without one), when `[target] model`.
+    pub detector: Option<(Detector, Option<DepthStream>)>,
+    pub link: Option<Arc<Link>>,
+    /// `[mavlink] t_flu_imu`: the IMU body in PX4's FLU body.
+    pub t_flu_imu: Isometry3<f64>,
+}
+
+/// Checks `cfg`'s combinations, opens the source folder, makes the estimator from it, loads
+/// the detector and opens the link.
+pub(super) fn open(
+    cfg: &Config,
+    make_odometry: impl FnOnce(&EurocSequence) -> Result<Box<dyn Odometry>, ServiceError>,
+) -> Result<Opened, ServiceError> {
+    if cfg.follow.enabled && cfg.target.model.as_os_str().is_empty() {
+        return Err(ServiceError::FollowWithoutModel);
+    }
+    if cfg.follow.enabled && cfg.mavlink.url.is_empty() {
+        return Err(ServiceError::FollowWithoutLink);
+    }
+    let live_imu = cfg.source.imu == ImuSourceKind::Mavlink;
+    if live_imu {
+        if cfg.mavlink.url.is_empty() {
+            return Err(ServiceError::MavlinkImuWithoutLink);
+        }
+        if cfg.source.speed != 1.0 {
+            return Err(ServiceError::LiveSpeed(cfg.source.speed));
+        }
+        if cfg.service.odometry == OdometryKind::GroundTruth {
+            return Err(ServiceError::LiveGroundTruth);
+        }
+    }
+    if cfg.source.path.as_os_str().is_empty() {
+        return Err(ServiceError::NoSource);
+    }
+    let root = cfg.source.path.clone();
+    let seq = EurocSequence::open(&root, &cfg.read_options())?;
+    let cam0 = seq
+        .cam0
+        .as_ref()
+        .ok_or_else(|| ServiceError::MissingStream(root.clone(), "cam0"))?
+        .calib
+        .clone();
+    if seq.imu.is_none() && !live_imu {
+        return Err(ServiceError::MissingStream(root.clone(), "imu0"));
+    }
+    let stereo = cfg.frontend.stereo && seq.cam1.is_some() && !seq.stereo_pairs.is_empty();
+    let cam1 = seq
+        .cam1
+        .as_ref()
+        .filter(|_| stereo)
+        .map(|c| c.calib.clone());
+    let odometry = make_odometry(&seq)?;
+    tracing::warn!("estimator: {}", odometry.name());
+    let detector = if cfg.target.model.as_os_str().is_empty() {
+        None
+    } else {
+        Some(open_detector(cfg, &root, stereo)?)
+    };
+    let link = open_link(cfg)?;
+    let t_flu_imu = cfg.mounting().expect("validated with the config");
+    Ok(Opened {
+        root,
+        seq,
+        cam0,
+        cam1,
+        stereo,
+        live_imu,
+        odometry,
+        detector,
+        link,
+        t_flu_imu,
+    })
+}
+
+/// `[target] model` and the folder's depth0 stream (with neither depth nor stereo, detections
+/// cannot be localised: said once here).
+fn open_detector(
+    cfg: &Config,
+    root: &std::path::Path,
+    stereo: bool,
+) -> Result<(Detector, Option<DepthStream>), ServiceError> {
+    let opts = DetectorOptions {
+        threads: cfg.target.detector_threads,
+        ..DetectorOptions::default()
+    };
+    let d = Detector::from_file(&cfg.target.model, opts).map_err(|err| ServiceError::Detector {
+        path: cfg.target.model.clone(),
+        err,
+    })?;
+    let depth = DepthStream::open(root)?;
+    if depth.is_none() {
+        if stereo {
+            tracing::info!(
+                "{}: no depth0 stream; the target's range comes from stereo matches in its box",
+                root.display()
+            );
+        } else {
+            tracing::warn!(
+                "{}: no depth0 stream and no stereo; detections cannot be localised",
+                root.display()
+            );
+        }
+    }
+    Ok((d, depth))
+}
+
+/// `[mavlink] url`, or None (estimates then go nowhere).
+fn open_link(cfg: &Config) -> Result<Option<Arc<Link>>, ServiceError> {
+    if cfg.mavlink.url.is_empty() {
+        tracing::info!("no [mavlink] url: estimates are not sent anywhere");
+        return Ok(None);
+    }
+    let l = Link::open(
+        &cfg.mavlink.url,
+        cfg.mavlink.system_id,
+        cfg.mavlink.component_id,
+    )?;
+    tracing::info!(
+        "MAVLink on {} as system {} component {}",
+        l.url(),
+        cfg.mavlink.system_id,
+        cfg.mavlink.component_id
+    );
+    Ok(Some(Arc::new(l)))
+}
