@@ -20,6 +20,10 @@ if [ -z "${BIN:-}" ]; then
 fi
 rm -rf "$out"
 mkdir -p "$out"
+# The estimator's per-frame time budget (`max_solve_ms`) cuts iterations on a busy machine, which
+# would make trajectories depend on the load: the fingerprint runs without it.
+cfg="$out/no-budget.toml"
+printf '[estimator]\nmax_solve_ms = 0.0\n' > "$cfg"
 
 # Hash of every file under a folder (paths relative, sorted), so a folder reads as one line.
 hash_dir() { (cd "$1" && find . -type f -print0 | sort -z | xargs -0 sha256sum | sha256sum | cut -c1-64); }
@@ -43,7 +47,7 @@ for s in sim_vicon sim_hall sim_real_imu; do
   for mode in stereo mono; do
     flag=()
     [ "$mode" = mono ] && flag=(--mono)
-    "$BIN" -q euroc "$out/$s" "${flag[@]}" --out "$out/vio_${s}_$mode" > /dev/null
+    "$BIN" -q --config "$cfg" euroc "$out/$s" "${flag[@]}" --out "$out/vio_${s}_$mode" > /dev/null
     line "vio.$s.$mode" "$(hash_file "$out/vio_${s}_$mode/trajectory.tum")"
     line "vio.$s.$mode.imu_rate" "$(hash_file "$out/vio_${s}_$mode/trajectory_imu_rate.tum")"
   done
@@ -57,7 +61,7 @@ if [ -d "$shared/data/euroc/V1_01_micro" ]; then
   line track.v1_01_micro "$(hash_file "$out/tracks_v101.csv")"
   "$BIN" -q info "$shared/data/euroc/V1_01_micro" --json > "$out/info.json"
   line info.v1_01_micro "$(hash_file "$out/info.json")"
-  "$BIN" -q euroc "$shared/data/euroc/V1_01_micro" --out "$out/vio_v101" > /dev/null
+  "$BIN" -q --config "$cfg" euroc "$shared/data/euroc/V1_01_micro" --out "$out/vio_v101" > /dev/null
   line vio.v1_01_micro "$(hash_file "$out/vio_v101/trajectory.tum")"
 else
   line track.v1_01_micro skipped
