@@ -40,6 +40,8 @@ enum Command {
     Eval(cli::eval::Args),
     /// Write a synthetic EuRoC sequence: rendered stereo images, IMU and ground truth.
     Simulate(cli::simulate::Args),
+    /// Render a YOLO training set of the simulator's target (images, labels, data.yaml).
+    Dataset(cli::dataset::Args),
     /// Visual-inertial odometry on an EuRoC sequence (or a folder of them): trajectory, ATE, timing.
     Euroc(cli::euroc::Args),
     /// Run the visual front end alone on a sequence (features, tracks, timing).
@@ -73,6 +75,7 @@ fn main() -> ExitCode {
                 Command::Info(a) => cli::info::run(&ctx, a),
                 Command::Eval(a) => cli::eval::run(&ctx, a),
                 Command::Simulate(a) => cli::simulate::run(&ctx, a),
+                Command::Dataset(a) => cli::dataset::run(&ctx, a),
                 Command::Track(a) => cli::track::run(&ctx, a),
                 Command::Euroc(a) => cli::euroc::run(&ctx, a),
                 Command::Detect(a) => cli::detect::run(&ctx, a),

@@ -1,5 +1,6 @@
 //! Subcommands and what they share: the loaded config and logging.
 
+pub mod dataset;
 pub mod demo;
 pub mod detect;
 pub mod euroc;

@@ -8,6 +8,7 @@ pub mod render;
 pub mod scenarios;
 pub mod scene;
 pub mod spline;
+pub mod target_dataset;
 pub mod texture;
 
 use std::io::Write as _;
