@@ -50,10 +50,13 @@ def run_bench(out, *args):
 def assert_columns_close(got, want):
     got, want = got.reshape(-1, got.shape[-1]), want.reshape(-1, want.shape[-1])
     assert got.shape == want.shape
+    worst = 0.0
     for c in range(want.shape[1]):
         scale = max(1.0, float(np.abs(want[:, c]).max()))
         err = float(np.abs(got[:, c] - want[:, c]).max())
         assert err <= 1e-3 * scale, f"column {c}: max error {err} (scale {scale})"
+        worst = max(worst, err / scale)
+    print(f"worst column error / scale: {worst:.2e}")
 
 
 def test_safetensors_names_are_the_builders(tmp_path):
