@@ -17,6 +17,7 @@ mod rig;
 pub mod scenarios;
 pub mod scene;
 pub mod spline;
+pub mod target_dataset;
 pub mod texture;
 mod world;
 mod write;
