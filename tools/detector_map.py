@@ -2,13 +2,15 @@
 """COCO mAP of `rpeod detect` on a YOLO-format image set, scored with pycocotools.
 
 usage: detector_map.py [--rpeod BIN] [--model ONNX] [--images DIR] [--labels DIR] [--out DETS.json]
-                       [--threads N] [--reference reference.json]
+                       [--threads N] [--reference reference.json] [--max-diff D]
 
 Runs `rpeod detect --json` with YOLOv5 val.py settings (conf 0.001, IoU 0.6, max 300), converts the
 labels to COCO ground truth exactly as shared/tools/detector_ref.py does (same image ids: the sorted
 file list), writes the detections as a COCO results JSON and prints one JSON line with mAP50 and
-mAP50-95 (and the reference figures and differences when --reference is given). Needs numpy and
-pycocotools (install them into a throwaway venv, e.g. /tmp/venv).
+mAP50-95 (and the reference figures and differences when --reference is given). With --max-diff
+it exits 1 when either mAP differs from the reference by more than D (CI runs it with 0.001, the
+agreement README states). Needs numpy and pycocotools (install them into a throwaway venv, e.g.
+/tmp/venv).
 """
 import argparse
 import glob
@@ -59,6 +61,8 @@ def main():
     ap.add_argument('--reference', default=os.path.join(SHARED, 'models', 'yolov5n', 'reference.json'))
     ap.add_argument('--out', default=None, help='write the COCO-format detections here')
     ap.add_argument('--threads', type=int, default=0)
+    ap.add_argument('--max-diff', type=float, default=None,
+                    help='fail unless |mAP - reference| <= this for mAP50 and mAP50-95')
     a = ap.parse_args()
 
     images = sorted(glob.glob(os.path.join(a.images, '*.jpg')) + glob.glob(os.path.join(a.images, '*.png')))
@@ -111,6 +115,13 @@ def main():
         res.update({'ref_mAP50': ref['mAP50'], 'ref_mAP50_95': ref['mAP50_95'],
                     'diff_mAP50': res['mAP50'] - ref['mAP50'], 'diff_mAP50_95': res['mAP50_95'] - ref['mAP50_95']})
     print(json.dumps(res))
+    if a.max_diff is not None:
+        if 'ref_mAP50' not in res:
+            sys.exit(f'--max-diff needs the reference figures ({a.reference} not found)')
+        off = {k: res[f'diff_{k}'] for k in ('mAP50', 'mAP50_95') if not abs(res[f'diff_{k}']) <= a.max_diff}
+        if off:
+            sys.exit(f'mAP differs from the reference by more than {a.max_diff}: {off}')
+        print(f'mAP within {a.max_diff} of the reference')
 
 
 if __name__ == '__main__':
