@@ -11,6 +11,10 @@ use super::kernels;
 use super::onnx::load_model;
 use super::plan::{Op, Plan, PlanOptions, Slot, ValueId};
 
+/// Most floats all buffers of one engine may hold (16 GiB): far above any detector's activations,
+/// far below what a corrupt shape asks for.
+pub const MAX_FLOATS: usize = 1 << 32;
+
 /// A planned model ready to run.
 pub struct Engine {
     plan: Plan,
@@ -35,7 +39,13 @@ impl Engine {
                 reason: other.to_string(),
             },
         })?;
-        Engine::new(plan, threads)
+        Engine::new(plan, threads).map_err(|e| match e {
+            DetectorError::Model(reason) => DetectorError::Onnx {
+                path: path.display().to_string(),
+                reason,
+            },
+            other => other,
+        })
     }
 
     /// Allocates the plan's buffers and a pool of `threads` workers (0: all cores).
@@ -50,6 +60,18 @@ impl Engine {
             .thread_name(|i| format!("rpeod-det-{i}"))
             .build()
             .map_err(|e| DetectorError::Model(format!("cannot start {threads} threads: {e}")))?;
+        // A corrupt shape can plan to petabytes; refuse that instead of aborting on allocation.
+        let floats = plan
+            .buffer_lens
+            .iter()
+            .try_fold(0usize, |sum, &n| sum.checked_add(n))
+            .and_then(|sum| sum.checked_add(plan.scratch_len.checked_mul(threads)?));
+        if floats.is_none_or(|n| n > MAX_FLOATS) {
+            return Err(DetectorError::Model(format!(
+                "the plan needs {} floats of buffers, more than the {MAX_FLOATS} allowed (a wrong shape?)",
+                floats.map_or("too many".to_string(), |n| n.to_string())
+            )));
+        }
         let buffers = plan.buffer_lens.iter().map(|&n| vec![0.0; n]).collect();
         let scratch = vec![0.0; plan.scratch_len * threads];
         Ok(Engine {

@@ -323,7 +323,14 @@ impl Detector {
             input_hw: Some((opts.size, opts.size)),
         };
         let engine = Engine::from_file(model, &plan_opts, opts.threads)?;
-        Detector::new(engine, opts)
+        // A model that plans but is no YOLOv5 head: the error names the file.
+        Detector::new(engine, opts).map_err(|e| match e {
+            DetectorError::Model(reason) => DetectorError::Onnx {
+                path: model.display().to_string(),
+                reason,
+            },
+            other => other,
+        })
     }
 
     /// Wraps a planned engine; its first output must be `[1, n, 5 + classes]`.
