@@ -1,5 +1,5 @@
 //! The evaluation must reproduce evo and rpg_trajectory_evaluation on the shared reference case
-//! (`shared/data/eval/V1_02_rpg`, values in shared/README.md) to 1e-9 relative, in the library
+//! (`shared/data/eval/V1_02_rpg`, values in shared/README.md) to 1e-14 relative, in the library
 //! and through `rpeod eval --json`.
 
 mod common;
@@ -13,7 +13,7 @@ const SE3: f64 = 0.06491964058008368;
 const SIM3: f64 = 0.06187063208562845;
 const ROT_SE3_DEG: f64 = 3.02124508013928;
 const POSYAW: f64 = 0.06544980098966469;
-const TOL: f64 = 1e-9;
+const TOL: f64 = 1e-14;
 
 fn case() -> Option<(std::path::PathBuf, std::path::PathBuf)> {
     let dir = shared("data/eval/V1_02_rpg")?;

@@ -55,7 +55,7 @@ except ImportError as _e:  # pragma: no cover
              "/tmp/evo-venv && /tmp/evo-venv/bin/pip install evo\nand run "
              "this script with /tmp/evo-venv/bin/python")
 
-REL_TOL = 1e-9
+REL_TOL = 1e-12
 ABS_TOL = 1e-12
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
