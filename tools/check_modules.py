@@ -27,12 +27,8 @@ from collections import defaultdict
 # what removes it. The folder is '' for top-level modules. Keep this empty where possible; an entry
 # whose cycle is gone is reported so it can be deleted.
 ALLOWED = {
-    ('', frozenset({'config', 'link'})):
-        'config validates the link URL, link/follow reads FollowConfig; goes when FollowConfig moves to link/',
     ('detector', frozenset({'kernels', 'plan'})):
         'the planner reads kernel limits, kernels read the IR; goes when the IR and limits share one module',
-    ('service', frozenset({'pipeline', 'vio_odometry'})):
-        'vio_odometry returns pipeline::ServiceError; goes with the pipeline split',
 }
 
 IDENT = re.compile(r'[A-Za-z_][A-Za-z0-9_]*')

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
-use rpeod::dataset::{EurocSequence, Trajectory, trajectory::read_trajectory};
+use rpeod::dataset::{Trajectory, trajectory::read_trajectory};
 use rpeod::eval::{AlignMode, EvalOptions, EvalReport, RpeUnit, evaluate, plot::plot_evaluation};
 use rpeod::types::s_to_ns;
 

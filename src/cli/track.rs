@@ -6,7 +6,6 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 use rpeod::config::Backend;
-use rpeod::dataset::EurocSequence;
 use rpeod::dataset::euroc::load_image;
 use rpeod::frontend::Tracker;
 use rpeod::gpu::GpuContext;

@@ -19,8 +19,8 @@
 //! - [`queue`]: the drop-oldest frame queue;
 //! - [`stats`]: counters and latency percentiles for the status line.
 
-pub mod config;
 pub mod control;
+pub mod error;
 pub mod notify;
 pub mod odometry;
 pub mod pipeline;
@@ -35,8 +35,8 @@ mod supervisor;
 pub mod vio_odometry;
 
 pub use control::Control;
+pub use error::ServiceError;
 pub use odometry::{GroundTruthOdometry, Odometry, ground_truth_odometry};
 pub use pipeline::{run, run_with};
 pub use report::RunReport;
-pub use startup::ServiceError;
 pub use vio_odometry::{VioOdometry, vio_odometry};

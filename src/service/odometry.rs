@@ -5,7 +5,7 @@
 //! [`EstimatorOutput`] (world z-up, body = IMU frame). The sliding-window VIO will implement
 //! it ([`super::VioOdometry`]); [`GroundTruthOdometry`] replays ground truth instead.
 
-use super::startup::ServiceError;
+use super::error::ServiceError;
 use crate::dataset::{EurocSequence, GroundTruthState};
 use crate::estimator::EstimatorOutput;
 use crate::frontend::FrameFeatures;

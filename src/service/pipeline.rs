@@ -34,12 +34,13 @@ use crossbeam_channel::bounded;
 use mavlink::dialects::common::{MavCmd, MavResult};
 
 use super::control::Control;
+use super::error::ServiceError;
 use super::odometry::{Odometry, ground_truth_odometry};
 use super::queue::drop_oldest;
 use super::report::RunReport;
 use super::shared::{Estimate, Shared, Stamped};
 use super::stages::{detector, estimator, frontend, ingest, link_rx, link_tx};
-use super::startup::{self, Opened, ServiceError};
+use super::startup::{self, Opened};
 use super::supervisor::supervise;
 use super::vio_odometry::vio_odometry;
 use crate::config::{Config, OdometryKind};

@@ -48,12 +48,22 @@ pub struct RunReport {
     pub imu_mavlink: Option<MavlinkImuStats>,
 }
 
+/// How a run ended.
+pub(super) struct Outcome {
+    /// "signal" (the service's `Control`), "duration" or "end of source".
+    pub stop_reason: &'static str,
+    /// When the service began running (after READY=1).
+    pub running: Instant,
+    /// From the stop request to every thread joined, s.
+    pub stop_s: f64,
+}
+
 impl RunReport {
     /// The report of a run of `estimator` that stopped for `stop_reason`, from the shared
     /// counters once every thread is joined.
     pub(super) fn collect(
         shared: &Shared,
-        run: &super::supervisor::Outcome,
+        run: &Outcome,
         estimator: &'static str,
         live_imu: bool,
         frames_dropped: u64,

@@ -9,20 +9,10 @@ use std::time::{Duration, Instant};
 
 use super::control::Control;
 use super::notify::{Notifier, watchdog_interval};
-use super::report::status_line;
+use super::report::{Outcome, status_line};
 use super::shared::{Shared, lock};
 use super::stages::Stage;
 use crate::config::Config;
-
-/// How a run ended.
-pub(super) struct Outcome {
-    /// "signal" (the [`Control`]), "duration" or "end of source".
-    pub stop_reason: &'static str,
-    /// When the service began running (after READY=1).
-    pub running: Instant,
-    /// From the stop request to every thread joined, s.
-    pub stop_s: f64,
-}
 
 /// Supervises `threads` until a stop, then stops and joins them. `start` is when start-up
 /// began (for the log), `root` the source folder, `frames_dropped` the front end queue's drops.

@@ -9,7 +9,7 @@ use crate::types::ImuSample;
 use crate::vio::{VioCore, imu_params};
 
 use super::Odometry;
-use super::startup::ServiceError;
+use super::error::ServiceError;
 use crate::config::Config;
 
 /// The sliding-window VIO with `[estimator]` (the default, `[service] odometry = "vio"`).

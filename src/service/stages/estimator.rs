@@ -12,9 +12,9 @@ use super::{Stage, spawn};
 use crate::estimator::EstimatorOutput;
 use crate::frontend::FrameFeatures;
 use crate::service::control::Control;
+use crate::service::error::ServiceError;
 use crate::service::odometry::Odometry;
 use crate::service::shared::{Estimate, POLL, POSE_HISTORY_NS, Shared, Stamped, lock};
-use crate::service::startup::ServiceError;
 use crate::service::stats::Counters;
 use crate::types::ImuSample;
 

@@ -15,8 +15,8 @@ use crate::config::{Backend, Config};
 use crate::dataset::player::Frame;
 use crate::frontend::{FrameFeatures, Tracker};
 use crate::gpu::GpuContext;
+use crate::service::error::ServiceError;
 use crate::service::shared::{POLL, Shared, Stamped, lock};
-use crate::service::startup::ServiceError;
 use crate::service::stats::Counters;
 use crate::target::StereoDepths;
 

@@ -12,10 +12,10 @@ use crate::config::Config;
 use crate::dataset::player::Frame;
 use crate::dataset::{EurocSequence, Event};
 use crate::link::clock::monotonic_ns;
+use crate::service::error::ServiceError;
 use crate::service::queue::DropOldestSender;
 use crate::service::shared::{Shared, Stamped, lock};
 use crate::service::source::{EurocReplay, ReplayCamera, Source};
-use crate::service::startup::ServiceError;
 use crate::service::stats::Counters;
 use crate::types::{ImuSample, TimestampNs};
 

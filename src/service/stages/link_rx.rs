@@ -16,8 +16,8 @@ use crate::link::connection::LinkCounters;
 use crate::link::highres_imu::HighresImuIngest;
 use crate::link::timesync::{TimesyncKind, classify};
 use crate::link::{Link, messages};
+use crate::service::error::ServiceError;
 use crate::service::shared::{Shared, Stamped, lock};
-use crate::service::startup::ServiceError;
 use crate::service::stats::Counters;
 use crate::types::ImuSample;
 

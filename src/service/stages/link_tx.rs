@@ -16,8 +16,8 @@ use crate::link::follow::{FollowController, OffboardRequester, Request, setpoint
 use crate::link::highres_imu::HIGHRES_IMU_ID;
 use crate::link::message_interval::IntervalRequester;
 use crate::link::{Link, messages};
+use crate::service::error::ServiceError;
 use crate::service::shared::{Estimate, Shared, lock};
-use crate::service::startup::ServiceError;
 use crate::service::stats::Counters;
 use crate::types::TimestampNs;
 

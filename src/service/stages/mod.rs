@@ -16,7 +16,7 @@ pub(super) mod link_tx;
 
 use std::thread::JoinHandle;
 
-use super::startup::ServiceError;
+use super::error::ServiceError;
 
 /// A running stage: its thread's name (for the supervisor and the logs) and handle.
 pub(super) type Stage = (&'static str, JoinHandle<()>);

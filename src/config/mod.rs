@@ -2,9 +2,11 @@
 //! or section is fine, but an unknown key is an error: a typo must not silently fall back to a
 //! default on a flying vehicle.
 //!
-//! Each section's type and the checks of its own keys live with the module that owns it
-//! (re-exported here); this module holds the whole file: loading, the error type, and the checks
-//! that span sections.
+//! Each stage's section type and the checks of its own keys live with the module that owns it
+//! (re-exported here), so no stage imports `config`; the sections of the service, which reads the
+//! whole configuration, are in [`service`] here (a section type under `service/` would make
+//! `config` and `service` import each other). This module holds the whole file: loading, the
+//! error type, and the checks that span sections.
 
 use std::path::{Path, PathBuf};
 
@@ -12,16 +14,16 @@ use serde::{Deserialize, Serialize};
 
 use crate::link::config::IDENTITY_4X4;
 
+pub mod service;
+
 pub use crate::dataset::PlayerConfig;
 /// `[dataset]` is the reader's own options.
 pub use crate::dataset::ReadOptions as DatasetConfig;
 pub use crate::eval::EvalConfig;
 pub use crate::frontend::{Backend, FrontendConfig};
 pub use crate::link::config::{EUROC_T_FLU_IMU, FollowConfig, MavlinkConfig};
-pub use crate::service::config::{
-    ImuSourceKind, OdometryKind, ServiceConfig, SourceConfig, SourceKind,
-};
 pub use crate::target::TargetConfig;
+pub use service::{ImuSourceKind, OdometryKind, ServiceConfig, SourceConfig, SourceKind};
 
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
