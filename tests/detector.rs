@@ -7,11 +7,12 @@ use std::path::{Path, PathBuf};
 
 use common::{assert_clean_failure, rpeod, shared, stderr, stdout};
 use prost::Message;
+use rpeod::detector::ir::Op;
 use rpeod::detector::onnx::{
     AttributeProto, Dimension, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
     TensorShapeProto, TypeProto, TypeProtoTensor, ValueInfoProto, decode_model,
 };
-use rpeod::detector::plan::{Op, Plan};
+use rpeod::detector::plan::Plan;
 use rpeod::detector::{Detector, DetectorError, DetectorOptions, Engine, PlanOptions};
 
 fn model() -> Option<PathBuf> {

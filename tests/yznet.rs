@@ -10,11 +10,12 @@ use std::collections::HashMap;
 use common::{assert_clean_failure, rpeod};
 use rpeod::detector::arch_spec::ArchSpec;
 use rpeod::detector::graph_builder::Weights;
+use rpeod::detector::ir::{Bcast, Op};
 use rpeod::detector::onnx::{
     AttributeProto, Dimension, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
     TensorShapeProto, TypeProto, TypeProtoTensor, ValueInfoProto,
 };
-use rpeod::detector::plan::{Bcast, Op, Plan};
+use rpeod::detector::plan::Plan;
 use rpeod::detector::tensor::from_proto;
 use rpeod::detector::yznet::{self, make_divisible};
 use rpeod::detector::{DetectorError, Engine, PlanOptions};

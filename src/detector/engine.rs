@@ -7,9 +7,10 @@
 use std::path::Path;
 
 use super::DetectorError;
+use super::ir::{Op, Slot, Step, ValueId};
 use super::kernels;
 use super::onnx::load_model;
-use super::plan::{Op, Plan, PlanOptions, Slot, ValueId};
+use super::plan::{Plan, PlanOptions};
 
 /// A planned model ready to run.
 pub struct Engine {
@@ -138,7 +139,7 @@ impl Engine {
 
 fn run_step(
     plan: &Plan,
-    step: &super::plan::Step,
+    step: &Step,
     buffers: &mut [Vec<f32>],
     scratch: &mut [f32],
     threads: usize,

@@ -12,7 +12,8 @@ use wgpu::util::DeviceExt as _;
 
 use super::DetectorError;
 use super::activation::Act;
-use super::plan::{Bcast, BinKind, Op, Plan, Slot, ValueId};
+use super::ir::{Bcast, BinKind, Op, Slot, ValueId};
+use super::plan::Plan;
 use crate::gpu::{GpuContext, GpuError};
 
 /// Elements per workgroup (`@workgroup_size(64)` in the shader).
@@ -343,7 +344,7 @@ impl GpuEngine {
                     }
                 }
                 Op::Transpose { perm, .. } => {
-                    let (_, index) = super::plan::transpose_index(&shape(step.inputs[0]), perm);
+                    let (_, index) = super::tensor::transpose_index(&shape(step.inputs[0]), perm);
                     let t = upload(&mut owned, bytemuck::cast_slice(&u32s(&index)?), read_only);
                     let total = len(out0);
                     let p = params(&[total], [0.0; 4])?;

@@ -10,15 +10,16 @@
 use rayon::prelude::*;
 
 use super::activation::{Act, bias_act};
-use super::plan::{Bcast, BinKind, ConvParams, PoolParams};
+use super::ir::{Bcast, BinKind, ConvParams, MAX_POOL_WIDTH, MAX_RANK, PoolParams};
 
-/// `dst[m, n] = lhs[m, k] x rhs[k, n]`, all row-major with the given row strides.
+/// `dst[m, n] = lhs[m, k] x rhs[k, n]`, all row-major with the given row strides: the `gemm`
+/// crate's path of the convolution (public for `benches/gemm.rs`).
 ///
 /// # Safety
 /// `dst` must be valid for writes at `i * dst_rs + j` (`i < m`, `j < n`), `lhs` for reads at
 /// `i * lhs_rs + l` and `rhs` at `l * rhs_rs + j` (`l < k`), and `dst` must not overlap either.
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_rm(
+pub unsafe fn gemm_rm(
     m: usize,
     n: usize,
     k: usize,
@@ -428,9 +429,6 @@ pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threa
     }
 }
 
-/// Widest input [`maxpool`] handles (the planner checks it).
-pub const MAX_POOL_WIDTH: usize = 4096;
-
 /// Max pooling with `-inf` padding (NCHW, `planes` = n * c).
 pub fn maxpool(
     p: &PoolParams,
@@ -585,9 +583,6 @@ pub fn split_part(
             .for_each(work);
     }
 }
-
-/// Highest rank [`transpose`] handles (the planner checks it).
-pub const MAX_RANK: usize = 8;
 
 /// General transpose: output axis `d` is input axis `perm[d]`. The innermost output axis runs
 /// in a tight strided loop.
@@ -1044,11 +1039,11 @@ mod tests {
         let x: Vec<f32> = (0..120).map(|i| i as f32).collect();
         let mut y = vec![0.0; 120];
         transpose(&x, &shape, &perm, &mut y);
-        let (_, idx) = crate::detector::plan::transpose_index(&shape, &perm);
+        let (_, idx) = crate::detector::tensor::transpose_index(&shape, &perm);
         let want: Vec<f32> = idx.iter().map(|&i| x[i]).collect();
         assert_eq!(y, want);
         // The Detect head's permutation, as a blocked batched 2-D transpose.
-        use crate::detector::plan::as_batched_2d;
+        use crate::detector::tensor::as_batched_2d;
         for (shape, perm) in [
             (vec![1, 3, 5, 4, 7], vec![0, 1, 3, 4, 2]),
             (vec![2, 19, 33], vec![0, 2, 1]),
@@ -1062,7 +1057,7 @@ mod tests {
             let mut y2 = vec![0.0; n];
             transpose_2d(&x, b, &mut y2, 2);
             assert_eq!(y, y2);
-            let (_, idx) = crate::detector::plan::transpose_index(&shape, &perm);
+            let (_, idx) = crate::detector::tensor::transpose_index(&shape, &perm);
             let want: Vec<f32> = idx.iter().map(|&i| x[i]).collect();
             assert_eq!(y, want, "{shape:?} {perm:?}");
         }

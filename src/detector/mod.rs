@@ -12,6 +12,7 @@ pub mod arch_spec;
 pub mod engine;
 pub mod gpu_engine;
 pub mod graph_builder;
+pub mod ir;
 pub mod kernels;
 /// Compiled only where AVX-512 is stable in the compiler (cfg `rpeod_avx512`, see build.rs).
 #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
@@ -55,6 +56,4 @@ pub enum DetectorError {
     Weights { origin: String, reason: String },
     #[error(transparent)]
     Gpu(#[from] crate::gpu::GpuError),
-    #[error("backend `{0}` is not implemented yet (only `cpu` is available)")]
-    BackendNotImplemented(String),
 }

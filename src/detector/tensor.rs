@@ -1,8 +1,10 @@
-//! Plan-time tensors: initializers, `Constant` nodes and everything folded from them.
+//! Plan-time tensors (initializers, `Constant` nodes and everything folded from them) and the
+//! index arithmetic on shapes (strides, broadcasting, transposes).
 //!
-//! Only the planner uses these; inference works on flat `f32` buffers. Integer tensors exist
-//! because the shape arithmetic of exported graphs (Shape -> Slice -> Cast -> Concat -> Resize)
-//! is `int64`, and it must fold to constants before the runtime plan is built.
+//! Only the planner holds these tensors; inference works on flat `f32` buffers. Integer tensors
+//! exist because the shape arithmetic of exported graphs (Shape -> Slice -> Cast -> Concat ->
+//! Resize) is `int64`, and it must fold to constants before the runtime plan is built. The index
+//! helpers are shared by the planner, the kernels' tests and the GPU engine.
 
 use super::DetectorError;
 use super::onnx::{TensorProto, data_type};
@@ -251,4 +253,42 @@ pub fn norm_axis(axis: i64, rank: usize) -> Option<usize> {
     let r = rank as i64;
     let a = if axis < 0 { axis + r } else { axis };
     (0..r).contains(&a).then_some(a as usize)
+}
+
+/// `(b, r, c)` when transposing `shape` by `perm` is `[b, r, c] -> [b, c, r]` after merging
+/// axes that stay adjacent and dropping unit axes.
+pub fn as_batched_2d(shape: &[usize], perm: &[usize]) -> Option<(usize, usize, usize)> {
+    // Runs of output axes that are consecutive input axes: (first input axis, size).
+    let mut groups: Vec<(usize, usize, usize)> = Vec::new(); // (start, end, size)
+    for &p in perm.iter().filter(|&&p| shape[p] != 1) {
+        match groups.last_mut() {
+            Some(g) if g.1 == p || (g.1..p).all(|a| shape[a] == 1) && g.1 <= p => {
+                g.1 = p + 1;
+                g.2 *= shape[p];
+            }
+            _ => groups.push((p, p + 1, shape[p])),
+        }
+    }
+    match groups[..] {
+        [g1, g2] if g2.0 < g1.0 => Some((1, g2.2, g1.2)),
+        [g0, g1, g2] if g0.0 < g2.0 && g2.0 < g1.0 => Some((g0.2, g2.2, g1.2)),
+        _ => None,
+    }
+}
+
+/// Output shape and, per output element, the source flat index of a transpose.
+pub fn transpose_index(shape: &[usize], perm: &[usize]) -> (Vec<usize>, Vec<usize>) {
+    let out: Vec<usize> = perm.iter().map(|&p| shape[p]).collect();
+    let st = strides(shape);
+    let ost = strides(&out);
+    let n: usize = out.iter().product();
+    let idx = (0..n)
+        .map(|flat| {
+            perm.iter()
+                .enumerate()
+                .map(|(d, &p)| (flat / ost[d]) % out[d] * st[p])
+                .sum()
+        })
+        .collect();
+    (out, idx)
 }
