@@ -15,6 +15,12 @@ use rpeod::detector::onnx::{
 use rpeod::detector::plan::Plan;
 use rpeod::detector::{Detector, DetectorError, DetectorOptions, Engine, PlanOptions};
 
+/// The first golden row against onnxruntime: box columns in pixels, score columns absolute.
+/// Measured with the AVX-512 micro-kernel: 2.9e-6 px and 6.0e-8; the margins leave room for the
+/// `gemm` crate's AVX2 path (another summation order) on CPUs without AVX-512.
+const BOX_TOL_PX: f64 = 1e-3;
+const SCORE_TOL: f64 = 1e-4;
+
 fn model() -> Option<PathBuf> {
     shared("models/yolov5n/yolov5n.onnx")
 }
@@ -47,22 +53,20 @@ fn golden_output_matches_onnxruntime() {
         .iter()
         .map(|v| v.as_f64().unwrap())
         .collect();
-    // Errors relative to the value scale: box coordinates are pixels (up to 640), scores 0..1.
-    let scale = first.iter().fold(1.0f64, |m, v| m.max(v.abs()));
-    let max_err = first
-        .iter()
-        .zip(out)
-        .map(|(w, g)| (w - *g as f64).abs())
-        .fold(0.0, f64::max);
+    // Box columns are pixels (up to 640), scores 0..1: each part against its own absolute
+    // tolerance, so a score error cannot hide behind the box scale.
+    let got: Vec<f64> = out[..first.len()].iter().map(|&v| v as f64).collect();
+    let (box_err, score_err) = common::box_score_errors(&first, &got, 85);
     let sum: f64 = out.iter().map(|&v| v as f64).sum();
     let abs_sum: f64 = out.iter().map(|&v| (v as f64).abs()).sum();
     let want_sum = r["golden_output0_sum"].as_f64().unwrap();
     let want_abs = r["golden_output0_abs_sum"].as_f64().unwrap();
     eprintln!(
-        "golden: max abs error {max_err:.3e} (scale {scale}), sum {sum} vs {want_sum}, \
-         abs_sum {abs_sum} vs {want_abs}"
+        "golden: max abs error boxes {box_err:.3e} px, scores {score_err:.3e}, sum {sum} vs \
+         {want_sum}, abs_sum {abs_sum} vs {want_abs}"
     );
-    assert!(max_err <= 1e-3 * scale, "first-12 max error {max_err}");
+    assert!(box_err <= BOX_TOL_PX, "first-row box error {box_err} px");
+    assert!(score_err <= SCORE_TOL, "first-row score error {score_err}");
     assert!(common::rel(sum, want_sum) < 1e-5, "sum {sum} vs {want_sum}");
     assert!(
         common::rel(abs_sum, want_abs) < 1e-5,

@@ -67,6 +67,25 @@ pub fn rel(a: f64, b: f64) -> f64 {
     (a - b).abs() / b.abs().max(1e-300)
 }
 
+/// Max abs differences of two YOLO head outputs (rows of `row_len`: x, y, w, h in pixels, then
+/// objectness and class scores in [0, 1]), as (box columns, score columns), so each part gets
+/// a tolerance in its own unit. `a` may be shorter than a whole row (a golden prefix).
+#[allow(dead_code)]
+pub fn box_score_errors(a: &[f64], b: &[f64], row_len: usize) -> (f64, f64) {
+    assert_eq!(a.len(), b.len());
+    let (mut boxes, mut scores) = (0.0f64, 0.0f64);
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        let e = (x - y).abs();
+        let part = if i % row_len < 4 {
+            &mut boxes
+        } else {
+            &mut scores
+        };
+        *part = part.max(e);
+    }
+    (boxes, scores)
+}
+
 /// Set in CI: a GPU test that finds no adapter fails instead of skipping.
 pub const REQUIRE_GPU_ENV: &str = "RPEOD_REQUIRE_GPU";
 
