@@ -354,56 +354,42 @@ mod tests {
         f32_tensor, i64_tensor, int, ints, node, out_shape, plan,
     };
 
-    fn node_named(e: &DetectorError) -> String {
-        match e {
-            DetectorError::Node { node, .. } | DetectorError::UnsupportedOp { node, .. } => {
-                node.clone()
-            }
+    /// The error of planning one node `name` of type `op` on an input `x` of `dims`, with the
+    /// node's label checked.
+    fn one_node_error(
+        name: &str,
+        op: &str,
+        inputs: &[&str],
+        init: Vec<TensorProto>,
+        dims: &[i64],
+    ) -> String {
+        let e = plan(
+            vec![node(name, op, inputs, &["y"], vec![])],
+            init,
+            dims,
+            &["y"],
+        )
+        .unwrap_err();
+        let label = match &e {
+            DetectorError::Node { node, .. } | DetectorError::UnsupportedOp { node, .. } => node,
             other => panic!("not a node error: {other}"),
-        }
+        };
+        assert_eq!(label, &format!("{name} ({op})"));
+        e.to_string()
     }
 
     #[test]
     fn errors_name_the_node() {
-        let e = plan(
-            vec![node("bn", "BatchNormalization", &["x"], &["y"], vec![])],
-            vec![],
-            &[1, 2, 2, 2],
-            &["y"],
-        )
-        .unwrap_err();
-        assert_eq!(node_named(&e), "bn (BatchNormalization)");
-        assert!(
-            e.to_string().contains("Conv"),
-            "lists what is supported: {e}"
-        );
-        let e = plan(
-            vec![node("a", "Add", &["x", "nowhere"], &["y"], vec![])],
-            vec![],
-            &[1, 2],
-            &["y"],
-        )
-        .unwrap_err();
-        assert_eq!(node_named(&e), "a (Add)");
-        assert!(e.to_string().contains("`nowhere` is not defined"), "{e}");
+        let e = one_node_error("bn", "BatchNormalization", &["x"], vec![], &[1, 2, 2, 2]);
+        assert!(e.contains("Conv"), "lists what is supported: {e}");
+        let e = one_node_error("a", "Add", &["x", "nowhere"], vec![], &[1, 2]);
+        assert!(e.contains("`nowhere` is not defined"), "{e}");
         // Weights computed at run time.
-        let e = plan(
-            vec![node("c", "Conv", &["x", "x"], &["y"], vec![])],
-            vec![],
-            &[1, 1, 1, 1],
-            &["y"],
-        )
-        .unwrap_err();
-        assert_eq!(node_named(&e), "c (Conv)");
-        assert!(e.to_string().contains("must be a constant"), "{e}");
-        let e = plan(
-            vec![node("m", "Mul", &["x", "k"], &["y"], vec![])],
-            vec![f32_tensor("k", &[3], &[1.0; 3])],
-            &[1, 2],
-            &["y"],
-        )
-        .unwrap_err();
-        assert_eq!(node_named(&e), "m (Mul)");
+        let e = one_node_error("c", "Conv", &["x", "x"], vec![], &[1, 1, 1, 1]);
+        assert!(e.contains("must be a constant"), "{e}");
+        let k = vec![f32_tensor("k", &[3], &[1.0; 3])];
+        let e = one_node_error("m", "Mul", &["x", "k"], k, &[1, 2]);
+        assert!(e.contains("do not broadcast"), "{e}");
     }
 
     #[test]

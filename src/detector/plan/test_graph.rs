@@ -148,26 +148,17 @@ pub fn out_shape(p: &Plan, name: &str) -> Vec<usize> {
 
 /// A 1x1 convolution of `c` channels on a 4x4 map, no activation (for hand-built steps).
 pub fn pointwise_conv(c: usize) -> crate::detector::ir::ConvParams {
-    crate::detector::ir::ConvParams {
-        n: 1,
-        cin: c,
-        h: 4,
-        w: 4,
-        cout: c,
-        oh: 4,
-        ow: 4,
-        kh: 1,
-        kw: 1,
-        sh: 1,
-        sw: 1,
-        ph: 0,
-        pw: 0,
-        dh: 1,
-        dw: 1,
-        group: 1,
-        weight: vec![1.0; c * c],
-        bias: vec![0.0; c],
-        act: crate::detector::activation::Act::None,
+    let w = f32_tensor("w", &[c as i64, c as i64, 1, 1], &vec![1.0; c * c]);
+    let p = plan(
+        vec![node("c", "Conv", &["x", "w"], &["y"], vec![])],
+        vec![w],
+        &[1, c as i64, 4, 4],
+        &["y"],
+    )
+    .expect("a 1x1 conv plans");
+    match &p.steps[0].op {
+        crate::detector::ir::Op::Conv(params) => (**params).clone(),
+        other => panic!("not a conv: {other:?}"),
     }
 }
 
