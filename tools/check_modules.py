@@ -27,8 +27,6 @@ from collections import defaultdict
 # what removes it. The folder is '' for top-level modules. Keep this empty where possible; an entry
 # whose cycle is gone is reported so it can be deleted.
 ALLOWED = {
-    ('detector', frozenset({'kernels', 'plan'})):
-        'the planner reads kernel limits, kernels read the IR; goes when the IR and limits share one module',
 }
 
 IDENT = re.compile(r'[A-Za-z_][A-Za-z0-9_]*')

@@ -1,6 +1,6 @@
 //! Plan-time evaluation of a node whose inputs are all constants.
 
-use super::lower::{RUNTIME_OPS, node_err, to_usize};
+use super::node::{RUNTIME_OPS, node_err, to_usize};
 use super::shapes::{concat_shape, reshape_like, split_axis, split_shapes, transpose_perm};
 use crate::detector::DetectorError;
 use crate::detector::onnx::{NodeProto, data_type};

@@ -4,6 +4,7 @@
 use std::collections::HashMap;
 
 use super::fold::fold;
+use super::node::{RUNTIME_OPS, node_err, to_usize};
 use super::shapes::{
     concat_shape, repeat_run, reshape_like, split_axis, split_shapes, transpose_perm,
 };
@@ -15,10 +16,6 @@ use crate::detector::tensor::{
     ConstTensor, as_batched_2d, broadcast_index, broadcast_shape, from_proto,
 };
 
-/// Operators the engine runs (after folding); listed in "unsupported operator" errors.
-pub const RUNTIME_OPS: &str = "Conv, Gemm, MatMul (constant B), Relu, Sigmoid, HardSigmoid, \
-     HardSwish, Add, Sub, Mul, Div, Pow, Concat, MaxPool, GlobalAveragePool, Resize (nearest), \
-     Reshape, Flatten, Squeeze, Unsqueeze, Identity, Transpose, Split, Slice, Gather; plus, on constants, Constant, ConstantOfShape, Shape, Cast, Floor, Ceil, Sqrt, Neg";
 
 /// A value during planning: known data, or a runtime tensor.
 #[derive(Clone, Debug)]
@@ -32,26 +29,6 @@ pub(super) struct Planner {
     pub(super) steps: Vec<Step>,
     pub(super) env: HashMap<String, Val>,
     pub(super) folded: usize,
-}
-
-pub(super) fn node_err(node: &NodeProto, reason: impl Into<String>) -> DetectorError {
-    DetectorError::Node {
-        node: node.label(),
-        reason: reason.into(),
-    }
-}
-
-pub(super) fn to_usize(
-    v: &[i64],
-    node: &NodeProto,
-    what: &str,
-) -> Result<Vec<usize>, DetectorError> {
-    v.iter()
-        .map(|&x| {
-            usize::try_from(x)
-                .map_err(|_| node_err(node, format!("{what} has a negative value {x}")))
-        })
-        .collect()
 }
 
 impl Planner {

@@ -18,6 +18,7 @@ mod fold;
 mod fuse;
 mod lower;
 mod memory;
+mod node;
 mod shapes;
 mod spatial;
 #[cfg(test)]
@@ -33,7 +34,7 @@ use fuse::fuse_activations;
 use lower::{Planner, Val};
 use memory::assign_buffers;
 
-pub use lower::RUNTIME_OPS;
+pub use node::RUNTIME_OPS;
 
 /// Planning choices.
 #[derive(Clone, Debug, Default)]

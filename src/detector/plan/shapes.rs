@@ -1,7 +1,7 @@
 //! Shape inference of the shape-only and data-movement operators (shared by lowering and
 //! folding): broadcasting runs, padding, concatenation, split, transpose and reshape targets.
 
-use super::lower::{node_err, to_usize};
+use super::node::{node_err, to_usize};
 use crate::detector::DetectorError;
 use crate::detector::onnx::NodeProto;
 use crate::detector::tensor::{ConstTensor, norm_axis};

@@ -1,7 +1,8 @@
 //! Lowering of the operators with a window or weights: convolution (and Gemm/MatMul, planned as
 //! 1x1 convolutions so they share its GEMM), max pooling and nearest-neighbour resize.
 
-use super::lower::{Planner, node_err, to_usize};
+use super::lower::Planner;
+use super::node::{node_err, to_usize};
 use super::shapes::conv_pads;
 use crate::detector::DetectorError;
 use crate::detector::activation::Act;
