@@ -16,7 +16,6 @@ use crate::detector::tensor::{
     ConstTensor, as_batched_2d, broadcast_index, broadcast_shape, from_proto,
 };
 
-
 /// A value during planning: known data, or a runtime tensor.
 #[derive(Clone, Debug)]
 pub(super) enum Val {
