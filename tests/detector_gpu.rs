@@ -1,5 +1,6 @@
 //! The detector's GPU engine against the CPU engine on the same plans: the shared YOLOv5n on the
-//! golden input (raw `output0`, max abs error <= 1e-3 of the output's scale) and the built YZNet
+//! golden input (raw `output0`: boxes within 1e-2 px, objectness and class scores within 1e-4,
+//! each judged on its own) and the built YZNet
 //! graphs (depthwise, squeeze-and-excitation, pooling, fully connected). Skips with a printed
 //! reason without a wgpu adapter unless `RPEOD_REQUIRE_GPU` is set (CI runs lavapipe).
 
@@ -15,6 +16,21 @@ use rpeod::detector::{Engine, PlanOptions, yznet};
 /// Runs `plan` on both engines with the golden input (`runs` times on the GPU); returns
 /// (max abs error, scale) per output.
 fn compare(ctx: &rpeod::gpu::GpuContext, plan: Plan, runs: usize) -> Vec<(f32, f32)> {
+    outputs(ctx, plan, runs)
+        .iter()
+        .map(|(c, g)| {
+            let scale = c.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let err = c
+                .iter()
+                .zip(g)
+                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            (err, scale)
+        })
+        .collect()
+}
+
+/// Both engines' outputs (CPU, GPU) on the golden input, the GPU run `runs` times.
+fn outputs(ctx: &rpeod::gpu::GpuContext, plan: Plan, runs: usize) -> Vec<(Vec<f32>, Vec<f32>)> {
     let mut cpu = Engine::new(plan.clone(), 2).unwrap();
     let input: Vec<f32> = (0..cpu.input_mut().len())
         .map(|i| ((i as u64 * 7919) % 256) as f32 / 255.0)
@@ -33,12 +49,7 @@ fn compare(ctx: &rpeod::gpu::GpuContext, plan: Plan, runs: usize) -> Vec<(f32, f
             let (c, cs) = cpu.output(i).unwrap();
             let (g, gs) = gpu.output(i).unwrap();
             assert_eq!(cs, gs);
-            let scale = c.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-            let err = c
-                .iter()
-                .zip(g)
-                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-            (err, scale)
+            (c.to_vec(), g.to_vec())
         })
         .collect()
 }
@@ -53,18 +64,19 @@ fn yolov5n_gpu_matches_cpu_on_the_golden_input() {
     let plan = Plan::new(&model, &PlanOptions::default()).unwrap();
     let t = std::time::Instant::now();
     // One run: YOLOv5n takes tens of seconds on lavapipe with two loaded cores.
-    let res = compare(&ctx, plan, 1);
+    let res = outputs(&ctx, plan, 1);
+    let (c, g) = &res[0];
+    let wide = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
+    // output0 rows: x, y, w, h in input pixels, then objectness and 80 class scores in [0, 1].
+    // Judged apart: one relative bound lets a score be off by most of its range.
+    let (boxes, scores) = common::box_score_errors(&wide(c), &wide(g), 85);
     eprintln!(
-        "yolov5n on {}: {res:?} ({:.1} s)",
+        "yolov5n on {}: boxes {boxes:e} px, scores {scores:e} ({:.1} s)",
         ctx.info.name,
         t.elapsed().as_secs_f64()
     );
-    let (err, scale) = res[0];
-    assert!(scale > 1.0, "scale {scale}");
-    assert!(
-        err <= 1e-3 * scale,
-        "output0: max abs error {err}, scale {scale}"
-    );
+    assert!(boxes <= 1e-2, "output0 boxes: max abs error {boxes} px");
+    assert!(scores <= 1e-4, "output0 scores: max abs error {scores}");
 }
 
 #[test]

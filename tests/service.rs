@@ -243,7 +243,8 @@ fn service_against_a_fake_autopilot() {
     assert_eq!(j["timesync_bad_replies"], 0);
     assert!(f(&j, "timesync_requests_from_rpeod") >= 5.0);
     let offset = f(&r, "timesync_offset_ns");
-    assert!((offset - 5e9).abs() < 5e6, "offset {offset} ns");
+    // README: within 1 ms of the truth on loopback (0.3 ms measured with the machine loaded).
+    assert!((offset - 5e9).abs() < 1e6, "offset {offset} ns");
     // Malformed bytes (garbage, a truncated frame, a bad checksum) were sent three times and
     // rpeod kept answering and streaming after the last of them.
     assert_eq!(j["garbage_sent"], 3);
@@ -617,7 +618,8 @@ fn mavlink_imu_against_a_fake_autopilot() {
         "TIMESYNC offset in use {offset} ns: {:.3} ms from the fake's 5 s",
         (offset - 5e9) * 1e-6
     );
-    assert!((offset - 5e9).abs() < 5e6, "offset {offset} ns");
+    // README: within 1 ms of the truth on loopback (0.3 ms measured with the machine loaded).
+    assert!((offset - 5e9).abs() < 1e6, "offset {offset} ns");
     assert!(f(&r, "frames_in") >= 115.0, "{r}");
 
     // ODOMETRY against the ground truth at ODOMETRY's own time (after EKF2's initial yaw and

@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 
 use super::fold::fold;
-use super::node::{RUNTIME_OPS, node_err, to_usize};
+use super::node::{RUNTIME_OPS, node_err};
 use super::shapes::{
     concat_shape, repeat_run, reshape_like, split_axis, split_shapes, transpose_perm,
 };
