@@ -235,6 +235,35 @@ pub(super) fn mirror_lower(m: &mut DMatrix<f64>) {
         }
     }
 }
+/// The landmarks' elimination from the calibration rows of `scratch.hs`, `scratch.gs` (damped as
+/// in `schur`): `H_gg -= hlg hlg^T / hll`, `H_gp -= hlg hpl^T / hll`, `g_g -= hlg gl / hll`.
+pub(super) fn schur_calib(sc: &mut Scratch, lambda: f64, gdim: usize) {
+    let goff = sc.hs.nrows() - gdim;
+    sc.calib_rows.clear(goff / FRAME_DOF);
+    match gdim {
+        1 => schur_calib_fixed::<1>(sc, lambda),
+        6 => schur_calib_fixed::<6>(sc, lambda),
+        _ => schur_calib_fixed::<MAX_GLOBAL>(sc, lambda),
+    }
+    sc.calib_rows.add_to(&mut sc.hs, &mut sc.gs, goff, gdim);
+}
+
+fn schur_calib_fixed<const G: usize>(sc: &mut Scratch, lambda: f64) {
+    let rows = &mut sc.calib_rows;
+    for (b, c) in sc.blocks.iter().zip(&sc.hlg) {
+        let c = c.fixed_rows::<G>(0);
+        let cs = c * (-1.0 / (b.hll * (1.0 + lambda) + 1e-9));
+        let mut hgg = rows.hgg.fixed_view_mut::<G, G>(0, 0);
+        hgg += cs * c.transpose();
+        let mut gg = rows.gg.fixed_rows_mut::<G>(0);
+        gg += cs * b.gl;
+        for &(slot, v) in &sc.hpl[b.start..b.start + b.len] {
+            let mut r = rows.per_slot[slot].fixed_rows_mut::<G>(0);
+            r += cs * v.transpose();
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -331,35 +360,6 @@ mod tests {
                 );
             }
             w.restore();
-        }
-    }
-}
-
-/// The landmarks' elimination from the calibration rows of `scratch.hs`, `scratch.gs` (damped as
-/// in `schur`): `H_gg -= hlg hlg^T / hll`, `H_gp -= hlg hpl^T / hll`, `g_g -= hlg gl / hll`.
-pub(super) fn schur_calib(sc: &mut Scratch, lambda: f64, gdim: usize) {
-    let goff = sc.hs.nrows() - gdim;
-    sc.calib_rows.clear(goff / FRAME_DOF);
-    match gdim {
-        1 => schur_calib_fixed::<1>(sc, lambda),
-        6 => schur_calib_fixed::<6>(sc, lambda),
-        _ => schur_calib_fixed::<MAX_GLOBAL>(sc, lambda),
-    }
-    sc.calib_rows.add_to(&mut sc.hs, &mut sc.gs, goff, gdim);
-}
-
-fn schur_calib_fixed<const G: usize>(sc: &mut Scratch, lambda: f64) {
-    let rows = &mut sc.calib_rows;
-    for (b, c) in sc.blocks.iter().zip(&sc.hlg) {
-        let c = c.fixed_rows::<G>(0);
-        let cs = c * (-1.0 / (b.hll * (1.0 + lambda) + 1e-9));
-        let mut hgg = rows.hgg.fixed_view_mut::<G, G>(0, 0);
-        hgg += cs * c.transpose();
-        let mut gg = rows.gg.fixed_rows_mut::<G>(0);
-        gg += cs * b.gl;
-        for &(slot, v) in &sc.hpl[b.start..b.start + b.len] {
-            let mut r = rows.per_slot[slot].fixed_rows_mut::<G>(0);
-            r += cs * v.transpose();
         }
     }
 }
