@@ -133,3 +133,45 @@ fn info_with_camchain_and_imu_yaml() {
     let o = common::rpeod(&["info", seq, "--imu-yaml", "/nonexistent/imu.yaml"]);
     common::assert_clean_failure(&o, &["/nonexistent/imu.yaml"]);
 }
+
+#[test]
+fn calibration_section_of_the_config() {
+    let (Some(chain), Some(seq)) = (
+        common::shared("data/calib/euroc-camchain-imucam.yaml"),
+        common::shared("data/euroc/V1_01_micro"),
+    ) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    // The same camchain with a 5 ms time shift and an edited intrinsic, named by the config.
+    let edited = dir.path().join("camchain.yaml");
+    let text = std::fs::read_to_string(&chain)
+        .unwrap()
+        .replace("timeshift_cam_imu: 0.0", "timeshift_cam_imu: 0.005")
+        .replace("458.654", "460.0");
+    std::fs::write(&edited, text).unwrap();
+    let cfg = dir.path().join("config.toml");
+    std::fs::write(
+        &cfg,
+        format!("[calibration]\ncamchain = {:?}\n", edited.to_str().unwrap()),
+    )
+    .unwrap();
+    let o = common::rpeod(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "info",
+        seq.to_str().unwrap(),
+        "--json",
+    ]);
+    let j = common::json(&o);
+    assert_eq!(j["calibration"]["cam0"]["intrinsics"]["fx"], 460.0);
+    // An unknown key in the section is refused, naming it.
+    std::fs::write(&cfg, "[calibration]\ncamchian = \"x\"\n").unwrap();
+    let o = common::rpeod(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "info",
+        seq.to_str().unwrap(),
+    ]);
+    common::assert_clean_failure(&o, &["camchian"]);
+}

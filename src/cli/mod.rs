@@ -55,13 +55,24 @@ impl Context {
         })
     }
 
-    /// Reads the Kalibr files named on the command line. The camchain's `timeshift_cam_imu`
+    /// Reads the Kalibr files named on the command line or in `[calibration]`. The camchain's
+    /// `timeshift_cam_imu`
     /// becomes the estimator's time offset (`t_imu = t_cam + td`, the same convention).
     pub fn with_calibration(
         mut self,
         camchain: Option<&Path>,
         imu_yaml: Option<&Path>,
     ) -> anyhow::Result<Self> {
+        // The command line over `[calibration]`; kept in the config so `rpeod run` applies it too.
+        let cal = &mut self.config.calibration;
+        if let Some(p) = camchain {
+            cal.camchain = Some(p.to_path_buf());
+        }
+        if let Some(p) = imu_yaml {
+            cal.imu = Some(p.to_path_buf());
+        }
+        let (camchain, imu_yaml) = (cal.camchain.clone(), cal.imu.clone());
+        let (camchain, imu_yaml) = (camchain.as_deref(), imu_yaml.as_deref());
         self.calibration =
             CalibrationOverride::read(camchain, imu_yaml).context("cannot import calibration")?;
         if let Some(td) = self.calibration.time_offset_s() {

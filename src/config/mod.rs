@@ -19,6 +19,7 @@ pub mod service;
 pub use crate::dataset::PlayerConfig;
 /// `[dataset]` is the reader's own options.
 pub use crate::dataset::ReadOptions as DatasetConfig;
+pub use crate::dataset::kalibr::CalibrationConfig;
 pub use crate::eval::EvalConfig;
 pub use crate::frontend::{Backend, FrontendConfig};
 pub use crate::link::config::{EUROC_T_FLU_IMU, FollowConfig, MavlinkConfig};
@@ -54,6 +55,7 @@ pub struct Config {
     pub follow: FollowConfig,
     pub target: TargetConfig,
     pub service: ServiceConfig,
+    pub calibration: CalibrationConfig,
 }
 
 /// `[log]`

@@ -164,6 +164,17 @@ pub fn parse_imu_yaml(path: &Path, text: &str) -> Result<ImuCalibration, Dataset
     })
 }
 
+/// `[calibration]`: Kalibr files that replace every opened sequence's `sensor.yaml` figures (the
+/// global `--camchain` / `--imu-yaml` options take precedence).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CalibrationConfig {
+    /// Kalibr `camchain-imucam.yaml`.
+    pub camchain: Option<PathBuf>,
+    /// Kalibr `imu.yaml`.
+    pub imu: Option<PathBuf>,
+}
+
 /// An imported calibration that replaces a sequence's `sensor.yaml` figures: what
 /// `--camchain` / `--imu-yaml` give every subcommand.
 #[derive(Debug, Clone, Default)]

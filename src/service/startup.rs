@@ -13,6 +13,7 @@ use super::odometry::Odometry;
 use crate::calib::CameraCalibration;
 use crate::config::{Config, ImuSourceKind, OdometryKind};
 use crate::dataset::EurocSequence;
+use crate::dataset::kalibr::CalibrationOverride;
 use crate::detector::{Detector, DetectorOptions};
 use crate::link::Link;
 use crate::target::DepthStream;
@@ -65,7 +66,11 @@ pub(super) fn open(
         return Err(ServiceError::NoSource);
     }
     let root = cfg.source.path.clone();
-    let seq = EurocSequence::open(&root, &cfg.read_options())?;
+    let mut seq = EurocSequence::open(&root, &cfg.read_options())?;
+    // `[calibration]` (the CLI's --camchain / --imu-yaml land there): Kalibr's figures replace
+    // the folder's; the camchain's time shift is already the estimator's time offset.
+    let cal = &cfg.calibration;
+    CalibrationOverride::read(cal.camchain.as_deref(), cal.imu.as_deref())?.apply(&mut seq)?;
     let cam0 = seq
         .cam0
         .as_ref()
