@@ -68,7 +68,8 @@ fn yolov5n_gpu_matches_cpu_on_the_golden_input() {
     let (c, g) = &res[0];
     let wide = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
     // output0 rows: x, y, w, h in input pixels, then objectness and 80 class scores in [0, 1].
-    // Judged apart: one relative bound lets a score be off by most of its range.
+    // Judged apart: one relative bound lets a score be off by most of its range. Lavapipe reads
+    // 2.7e-3 px and 2.7e-6 (the GPU's float order and FMA differ from the CPU's).
     let (boxes, scores) = common::box_score_errors(&wide(c), &wide(g), 85);
     eprintln!(
         "yolov5n on {}: boxes {boxes:e} px, scores {scores:e} ({:.1} s)",
