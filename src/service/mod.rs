@@ -8,6 +8,7 @@
 //! - `stages`: one module per thread (ingest, front end, estimator, detector, MAVLink rx/tx);
 //! - `shared`: what the threads share (counters, the newest estimate, pose history, target);
 //! - `supervisor`: READY, health, watchdog, status line, the stop and the join;
+//! - [`health`]: [`health::VisionState`] (initialising, tracking, degraded, lost), shared;
 //! - [`report`]: the status line and the [`RunReport`];
 //! - [`control`]: [`Control`], the stop/reset handle (SIGTERM/SIGINT/SIGHUP stop, SIGUSR1 reset);
 //! - [`notify`]: sd_notify (READY, STATUS, WATCHDOG, STOPPING) over `$NOTIFY_SOCKET`;
@@ -21,6 +22,7 @@
 
 pub mod control;
 pub mod error;
+pub mod health;
 pub mod notify;
 pub mod odometry;
 pub mod pipeline;

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::Sender;
 use nalgebra::Isometry3;
 
+use super::health::SharedVisionState;
 use super::stats::{Counters, Latencies};
 use crate::config::Config;
 use crate::estimator::EstimatorOutput;
@@ -66,6 +67,9 @@ pub(super) struct Shared {
     pub frontend_work: Latencies,
     pub estimator_work: Latencies,
     pub latest: Mutex<Option<Estimate>>,
+    /// The vision health (set by the supervisor's health check; read by the link and reports).
+    #[allow(dead_code)] // the health check that sets it lands next
+    pub vision: SharedVisionState,
     /// Recent body poses `T_w_b` by sensor time, for localising detections.
     pub poses: Mutex<VecDeque<(TimestampNs, Isometry3<f64>)>>,
     /// The front end's stereo-triangulated features of recent frames (the target's range when
@@ -101,6 +105,7 @@ impl Shared {
             frontend_work: Latencies::default(),
             estimator_work: Latencies::default(),
             latest: Mutex::new(None),
+            vision: SharedVisionState::default(),
             poses: Mutex::new(VecDeque::new()),
             stereo_points: Mutex::new(VecDeque::new()),
             target: Mutex::new(TargetTrack::new(TrackParams::from_config(&cfg.target))),
