@@ -53,7 +53,7 @@ enum Command {
     Euroc(cli::euroc::Args),
     /// Run the visual front end alone on a sequence (features, tracks, timing).
     Track(cli::track::Args),
-    /// Detect objects in images with a YOLOv5 ONNX model (CPU engine).
+    /// Detect objects in images with a YOLOv5 ONNX model (CPU, or GPU with --backend gpu).
     Detect(cli::detect::Args),
     /// The onboard service: replay/sensors -> front end -> estimator -> MAVLink to PX4 (+ follow).
     Run(cli::run::Args),

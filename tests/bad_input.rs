@@ -181,7 +181,7 @@ fn bad_sensor_yaml_names_the_key() {
 fn bad_config() {
     let (d, seq) = fixture();
     let cfg = d.path().join("bad.toml");
-    std::fs::write(&cfg, "[player]\nspeed = 1.0\nsped = 2.0\n").unwrap();
+    std::fs::write(&cfg, "[source]\nspeed = 1.0\nsped = 2.0\n").unwrap();
     let o = rpeod(&[
         "--config",
         cfg.to_str().unwrap(),

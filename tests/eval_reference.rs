@@ -139,4 +139,17 @@ fn plots_are_written_as_svg_and_png() {
         bad.to_str().unwrap(),
     ]);
     common::assert_clean_failure(&o, &["plot.pdf", "unsupported plot format"]);
+    // A missing folder is named, without plotters' nested error wording.
+    let missing = dir.path().join("no/such/plot.svg");
+    let o = rpeod(&[
+        "eval",
+        "--gt",
+        gt,
+        "--est",
+        est,
+        "--plot",
+        missing.to_str().unwrap(),
+    ]);
+    common::assert_clean_failure(&o, &["no/such", "does not exist"]);
+    assert!(!common::stderr(&o).contains("backend error"));
 }

@@ -256,6 +256,7 @@ fn load_engine(
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
+    /// ONNX model (a YOLOv5 export); or --arch to build one.
     #[arg(long, value_name = "FILE", required_unless_present = "arch")]
     pub model: Option<PathBuf>,
     #[command(flatten)]
@@ -399,6 +400,7 @@ pub fn bench(_ctx: &Context, args: BenchArgs) -> anyhow::Result<()> {
 
 #[derive(clap::Args)]
 pub struct InfoArgs {
+    /// ONNX model to plan; or --arch to build one.
     #[arg(long, value_name = "FILE", required_unless_present = "arch")]
     pub model: Option<PathBuf>,
     #[command(flatten)]

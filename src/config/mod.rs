@@ -16,7 +16,6 @@ use crate::link::config::IDENTITY_4X4;
 
 pub mod service;
 
-pub use crate::dataset::PlayerConfig;
 /// `[dataset]` is the reader's own options.
 pub use crate::dataset::ReadOptions as DatasetConfig;
 pub use crate::dataset::kalibr::CalibrationConfig;
@@ -46,7 +45,6 @@ pub enum ConfigError {
 pub struct Config {
     pub log: LogConfig,
     pub dataset: DatasetConfig,
-    pub player: PlayerConfig,
     pub frontend: FrontendConfig,
     pub estimator: crate::estimator::EstimatorParams,
     pub eval: EvalConfig,
@@ -90,19 +88,50 @@ impl LogConfig {
 
 impl Config {
     /// Loads and validates a config file.
+    ///
+    /// Relative paths in the file resolve against the file's folder: under systemd the working
+    /// directory is `/`, and the folder is what the file's author saw.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|err| ConfigError::Io {
             path: path.to_path_buf(),
             err,
         })?;
-        Self::parse(path, &text)
+        let mut cfg = Self::parse(path, &text)?;
+        cfg.resolve_relative_paths(path.parent().unwrap_or(Path::new("")));
+        Ok(cfg)
+    }
+
+    /// Joins every relative path key onto `base` (empty paths stay empty: "none configured").
+    pub fn resolve_relative_paths(&mut self, base: &Path) {
+        let fix = |p: &mut PathBuf| {
+            if !p.as_os_str().is_empty() && p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        fix(&mut self.source.path);
+        fix(&mut self.target.model);
+        for p in [&mut self.calibration.camchain, &mut self.calibration.imu]
+            .into_iter()
+            .flatten()
+        {
+            fix(p);
+        }
     }
 
     /// Parses and validates config text (`path` labels errors).
     pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            path: path.to_path_buf(),
-            msg: e.to_string().trim_end().to_string(),
+        let cfg: Config = toml::from_str(text).map_err(|e| {
+            let mut msg = e.to_string().trim_end().to_string();
+            if msg.contains("unknown field `player`") {
+                msg.push_str(
+                    "\n(there is no [player] section: offline commands replay as fast as \
+                     possible; the service's replay pace is `source.speed`)",
+                );
+            }
+            ConfigError::Parse {
+                path: path.to_path_buf(),
+                msg,
+            }
         })?;
         cfg.validate(path)?;
         Ok(cfg)
@@ -114,7 +143,6 @@ impl Config {
         let first_bad = self
             .dataset
             .invalid()
-            .or_else(|| self.player.invalid())
             .or_else(|| self.eval.invalid())
             .or_else(|| self.frontend.invalid())
             .or_else(|| {
@@ -193,6 +221,26 @@ mod tests {
     }
 
     #[test]
+    fn relative_paths_resolve_against_the_config_folder() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("c.toml");
+        std::fs::write(
+            &p,
+            "[source]\npath = \"seq\"\n[target]\nmodel = \"/abs/m.onnx\"\n\
+             [calibration]\ncamchain = \"k/camchain.yaml\"\n",
+        )
+        .unwrap();
+        let c = Config::load(&p).unwrap();
+        assert_eq!(c.source.path, d.path().join("seq"));
+        assert_eq!(c.target.model, Path::new("/abs/m.onnx"));
+        assert_eq!(
+            c.calibration.camchain.as_deref(),
+            Some(d.path().join("k/camchain.yaml").as_path())
+        );
+        assert!(c.calibration.imu.is_none());
+    }
+
+    #[test]
     fn unknown_keys_and_bad_values_name_the_key_and_file() {
         let p = Path::new("my.toml");
         let e = Config::parse(p, "[eval]\nmax_dif_s = 0.02\n")
@@ -204,10 +252,12 @@ mod tests {
         );
         let e = Config::parse(p, "[evaluation]\n").unwrap_err().to_string();
         assert!(e.contains("evaluation"), "{e}");
-        let e = Config::parse(p, "[player]\nspeed = -1.0\n")
+        // The offline commands always replay as fast as possible; the service's pace is
+        // `[source] speed`, which the error points to.
+        let e = Config::parse(p, "[player]\nspeed = 1.0\n")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("player.speed"), "{e}");
+        assert!(e.contains("player") && e.contains("source.speed"), "{e}");
         let e = Config::parse(p, "[eval]\nalign = \"affine\"\n")
             .unwrap_err()
             .to_string();

@@ -15,5 +15,5 @@ pub mod trajectory;
 pub use error::DatasetError;
 pub use euroc::{CameraStream, EurocSequence, ImageRow, ReadOptions, StereoPair};
 pub use euroc_writer::EurocWriter;
-pub use player::{Event, Player, PlayerConfig, PlayerOptions};
+pub use player::{Event, Player, PlayerOptions};
 pub use trajectory::{GroundTruthState, Trajectory};

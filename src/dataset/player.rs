@@ -35,33 +35,6 @@ impl Default for PlayerOptions {
     }
 }
 
-/// `[player]`: how `rpeod` subcommands replay a recording.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct PlayerConfig {
-    /// Replay speed relative to the recording (1.0 = real time); 0 = as fast as possible.
-    pub speed: f64,
-}
-
-impl Default for PlayerConfig {
-    fn default() -> Self {
-        PlayerConfig { speed: 0.0 }
-    }
-}
-
-impl PlayerConfig {
-    /// The first `[player]` key with a value the player cannot use, and why.
-    pub fn invalid(&self) -> Option<(&'static str, String)> {
-        if !(self.speed.is_finite() && self.speed >= 0.0) {
-            return Some((
-                "player.speed",
-                "must be a finite number >= 0 (0 = as fast as possible)".into(),
-            ));
-        }
-        None
-    }
-}
-
 /// A camera frame: cam0, and cam1 when replaying stereo.
 #[derive(Debug, Clone)]
 pub struct Frame {

@@ -57,9 +57,17 @@ pub fn plot_evaluation(ev: &Evaluation, path: &Path, title: &str) -> Result<(), 
         .map(str::to_ascii_lowercase);
     let size = (1200, 1000);
     ensure_font()?;
+    let folder = path.parent().filter(|p| !p.as_os_str().is_empty());
+    if let Some(f) = folder.filter(|f| !f.is_dir()) {
+        return Err(PlotError::Draw {
+            path: path.to_path_buf(),
+            msg: format!("the folder {} does not exist", f.display()),
+        });
+    }
+    // plotters nests its errors ("backend error: Drawing backend error: ..."): keep the cause.
     let draw_err = |e: String| PlotError::Draw {
         path: path.to_path_buf(),
-        msg: e,
+        msg: e.rsplit("error: ").next().unwrap_or(&e).to_string(),
     };
     match ext.as_deref() {
         Some("svg") => {

@@ -34,12 +34,22 @@ pub enum LinkUrl {
 impl LinkUrl {
     /// Parses `udpin:HOST:PORT`, `udpout:HOST:PORT` or `serial:DEVICE:BAUD`.
     pub fn parse(url: &str) -> Result<LinkUrl, LinkError> {
-        let bad = || LinkError::Url(url.to_string());
-        let (scheme, rest) = url.split_once(':').ok_or_else(bad)?;
+        let bad = |why: String| LinkError::Url {
+            url: url.to_string(),
+            why,
+        };
+        let (scheme, rest) = url
+            .split_once(':')
+            .ok_or_else(|| bad("no scheme (udpin:, udpout: or serial:)".into()))?;
         let host_port = |rest: &str| -> Result<String, LinkError> {
-            let (host, port) = rest.rsplit_once(':').ok_or_else(bad)?;
-            if host.is_empty() || port.parse::<u16>().is_err() {
-                return Err(bad());
+            let (host, port) = rest
+                .rsplit_once(':')
+                .ok_or_else(|| bad(format!("`{rest}` has no `:PORT`")))?;
+            if host.is_empty() {
+                return Err(bad("the host is empty (e.g. 0.0.0.0 or 127.0.0.1)".into()));
+            }
+            if port.parse::<u16>().is_err() {
+                return Err(bad(format!("the port `{port}` is not a number 0-65535")));
             }
             Ok(rest.to_string())
         };
@@ -47,17 +57,25 @@ impl LinkUrl {
             "udpin" => Ok(LinkUrl::UdpIn(host_port(rest)?)),
             "udpout" => Ok(LinkUrl::UdpOut(host_port(rest)?)),
             "serial" => {
-                let (device, baud) = rest.rsplit_once(':').ok_or_else(bad)?;
-                let baud = baud.parse::<u32>().map_err(|_| bad())?;
-                if device.is_empty() || baud == 0 {
-                    return Err(bad());
+                let (device, baud) = rest
+                    .rsplit_once(':')
+                    .ok_or_else(|| bad(format!("`{rest}` has no `:BAUD`")))?;
+                if device.is_empty() {
+                    return Err(bad("the device is empty (e.g. /dev/ttyS1)".into()));
                 }
-                Ok(LinkUrl::Serial {
-                    device: device.to_string(),
-                    baud,
-                })
+                match baud.parse::<u32>() {
+                    Ok(b) if b > 0 => Ok(LinkUrl::Serial {
+                        device: device.to_string(),
+                        baud: b,
+                    }),
+                    _ => Err(bad(format!(
+                        "the baud rate `{baud}` is not a positive number (e.g. 921600)"
+                    ))),
+                }
             }
-            _ => Err(bad()),
+            other => Err(bad(format!(
+                "unknown scheme `{other}` (udpin, udpout or serial)"
+            ))),
         }
     }
 }
@@ -203,15 +221,21 @@ mod tests {
                 baud: 921600
             }
         );
-        for bad in [
-            "",
-            "udp:1.2.3.4:5",
-            "udpin:1.2.3.4",
-            "udpin::5",
-            "udpout:h:99999",
-            "serial:/dev/x:fast",
+        // Each error names the part that is wrong.
+        for (bad, part) in [
+            ("", "no scheme"),
+            ("udp:1.2.3.4:5", "unknown scheme `udp`"),
+            ("udpin:1.2.3.4", "no `:PORT`"),
+            ("udpin::5", "host is empty"),
+            ("udpout:h:99999", "port `99999`"),
+            ("serial:/dev/x:fast", "baud rate `fast`"),
+            ("serial::57600", "device is empty"),
         ] {
-            assert!(LinkUrl::parse(bad).is_err(), "{bad}");
+            let e = LinkUrl::parse(bad).unwrap_err().to_string();
+            assert!(
+                e.contains(part) && e.contains("expected udpin"),
+                "{bad}: {e}"
+            );
         }
     }
 

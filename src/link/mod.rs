@@ -32,9 +32,9 @@ pub use connection::{Link, LinkUrl};
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
     #[error(
-        "`{0}` is not a MAVLink URL (expected udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD)"
+        "`{url}` is not a MAVLink URL: {why} (expected udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE:BAUD)"
     )]
-    Url(String),
+    Url { url: String, why: String },
     #[error("cannot open MAVLink link {url}: {err}")]
     Open { url: String, err: std::io::Error },
     #[error("cannot send {what} on {url}: {msg}")]

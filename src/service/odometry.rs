@@ -22,6 +22,10 @@ pub trait Odometry: Send {
     fn frame(&mut self, f: &FrameFeatures) -> Option<EstimatorOutput>;
     /// What this is, for logs and the status line.
     fn name(&self) -> &'static str;
+    /// Why running with this estimator deserves a warning at start (None: a normal start).
+    fn start_warning(&self) -> Option<&'static str> {
+        None
+    }
     /// Asks for a re-initialisation (the next estimates count one more reset). Default: none.
     fn request_reset(&mut self) {}
 }
@@ -130,6 +134,12 @@ impl Odometry for GroundTruthOdometry {
 
     fn name(&self) -> &'static str {
         "ground-truth replay (not VIO)"
+    }
+
+    fn start_warning(&self) -> Option<&'static str> {
+        Some(
+            "the recording's ground truth is sent as the estimate: this is not visual-inertial odometry",
+        )
     }
 
     fn request_reset(&mut self) {

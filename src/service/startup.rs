@@ -87,7 +87,10 @@ pub(super) fn open(
         .filter(|_| stereo)
         .map(|c| c.calib.clone());
     let odometry = make_odometry(&seq)?;
-    tracing::warn!("estimator: {}", odometry.name());
+    match odometry.start_warning() {
+        Some(w) => tracing::warn!("estimator: {}: {w}", odometry.name()),
+        None => tracing::info!("estimator: {}", odometry.name()),
+    }
     let detector = if cfg.target.model.as_os_str().is_empty() {
         None
     } else {
