@@ -82,6 +82,9 @@ pub fn run_with(
     let (ack_tx, ack_rx) = bounded::<(MavCmd, MavResult)>(16);
     let mut threads = Vec::new();
 
+    // The GPU opens (hundreds of ms) before ingest starts, so no frame waits on it and a
+    // failure leaves no thread running.
+    let gpu = frontend::gpu(cfg)?;
     let (source, depth_shift) = ingest::source(cfg, o.seq, stereo, live_imu);
     let live_imu_tx = live_imu.then(|| imu_tx.clone());
     threads.push(ingest::start(
@@ -91,7 +94,6 @@ pub fn run_with(
         frame_tx,
         o.detector.is_some().then_some(det_tx),
     )?);
-    let gpu = frontend::gpu(cfg)?;
     let setup = frontend::FrontendSetup {
         stereo,
         cam0: o.cam0.clone(),
