@@ -665,18 +665,26 @@ fn mavlink_frames() {
     fuzz("MAVLink", &bases, 1500, false, check);
 }
 
-/// The real receive path: mutated datagrams into a `udpin` [`rpeod::link::Link`], then a valid
-/// HEARTBEAT that must still come through.
+/// The real receive path: mutated datagrams into a `udpin` [`rpeod::link::Link`] listening to
+/// autopilot (1, 42), then a valid HEARTBEAT from it that must still come through.
 #[test]
 fn mavlink_link_survives_mutated_datagrams() {
-    use rpeod::link::Link;
+    use mavlink::dialects::common::{HEARTBEAT_DATA, MavAutopilot, MavMessage, MavType};
     use rpeod::link::connection::LinkCounters;
+    use rpeod::link::{Link, LinkOptions};
     let port = std::net::UdpSocket::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
         .unwrap()
         .port();
-    let server = Link::open(&format!("udpin:127.0.0.1:{port}"), 1, 197).unwrap();
+    let o = LinkOptions {
+        system_id: 1,
+        component_id: 197,
+        // A component id the mutated stream does not use, so only this HEARTBEAT counts.
+        autopilot: Some((1, 42)),
+        signing: None,
+    };
+    let server = Link::open_with(&format!("udpin:127.0.0.1:{port}"), &o).unwrap();
     let raw = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut rng = rng_for("MAVLink datagrams");
     let base = mavlink_stream(&mut rng, true);
@@ -688,24 +696,29 @@ fn mavlink_link_survives_mutated_datagrams() {
                 .unwrap();
         }
     }
-    // A component id the mutated stream does not use, so only this HEARTBEAT counts.
     let client = Link::open(&format!("udpout:127.0.0.1:{port}"), 1, 42).unwrap();
+    let px4 = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        ..HEARTBEAT_DATA::default()
+    });
     let mut counters = LinkCounters::default();
     let started = Instant::now();
     let mut heard = false;
     while !heard && started.elapsed() < Duration::from_secs(20) {
-        client.send(&rpeod::link::messages::heartbeat()).unwrap();
+        client.send(&px4).unwrap();
         while let Some((h, m)) = server.recv(&mut counters) {
-            let heartbeat = matches!(m, mavlink::dialects::common::MavMessage::HEARTBEAT(_));
+            let heartbeat = matches!(m, MavMessage::HEARTBEAT(_));
             heard |= heartbeat && (h.system_id, h.component_id) == (1, 42);
         }
     }
-    eprintln!(
-        "link: {sent} mutated datagrams, {} messages received, {} receive errors",
-        counters.received, counters.recv_errors
-    );
+    eprintln!("link: {sent} mutated datagrams, counted {counters:?}");
     assert!(
         heard,
         "the HEARTBEAT after the mutated datagrams never came through"
+    );
+    assert!(
+        counters.garbage_bytes > 0,
+        "mutated datagrams must count as garbage: {counters:?}"
     );
 }

@@ -9,7 +9,7 @@ mod common;
 
 use std::io::Read as _;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use rpeod::sim::{SimOptions, simulate};
@@ -62,6 +62,93 @@ fn free_udp_port() -> u16 {
 fn f(j: &serde_json::Value, k: &str) -> f64 {
     j[k].as_f64()
         .unwrap_or_else(|| panic!("`{k}` missing in {j}"))
+}
+
+/// A python with pymavlink, or None once the skip is reported.
+fn pymavlink_or_skip() -> Option<PathBuf> {
+    let python = python_with_pymavlink();
+    if python.is_none() {
+        skip_or_panic("no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
+    }
+    python
+}
+
+/// `seconds` of the simulator's flight (10 Hz cameras, the shared photos) in `dir/seq`.
+fn simulated(dir: &Path, seconds: f64) -> PathBuf {
+    let seq = dir.join("seq");
+    let opts = SimOptions {
+        seconds,
+        rate_cam_hz: 10.0,
+        photos: common::shared("data/images"),
+        ..SimOptions::default()
+    };
+    simulate(&seq, &opts, &|_, _| {}).unwrap();
+    seq
+}
+
+/// `rpeod --config CFG run --source euroc:SOURCE --mavlink udpin:127.0.0.1:PORT EXTRA..`, its
+/// log in `log`.
+fn spawn_rpeod(cfg: &Path, source: &Path, port: u16, extra: &[&str], log: &Path) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_rpeod"))
+        .args(["--config", cfg.to_str().unwrap(), "run"])
+        .args(["--source", &format!("euroc:{}", source.display())])
+        .args(["--mavlink", &format!("udpin:127.0.0.1:{port}")])
+        .args(extra)
+        .env_remove("RUST_LOG")
+        .env_remove("NOTIFY_SOCKET")
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .unwrap()
+}
+
+/// `tools/fake_autopilot.py` on PORT for `duration_s` with SEQ's ground truth and `extra`
+/// options, run to its end.
+fn run_fake(python: &Path, port: u16, duration_s: u32, seq: &Path, extra: &[&str]) -> Output {
+    Command::new(python)
+        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
+        .args([
+            "--port",
+            &port.to_string(),
+            "--duration",
+            &duration_s.to_string(),
+        ])
+        .args(["--sequence", seq.to_str().unwrap()])
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn assert_fake_ok(fake: &Output, log: &Path) {
+    assert!(
+        fake.status.success(),
+        "fake autopilot failed:\n{}\nrpeod log:\n{}",
+        common::stderr(fake),
+        std::fs::read_to_string(log).unwrap_or_default()
+    );
+}
+
+/// The fake's JSON, rpeod's report and its log, once rpeod exited with `status`; both must
+/// have ended well. The two reports are printed for the test's output.
+fn reports(
+    fake: &Output,
+    rpeod: &mut Child,
+    status: ExitStatus,
+    log_path: &Path,
+) -> (serde_json::Value, serde_json::Value, String) {
+    assert_fake_ok(fake, log_path);
+    let log = std::fs::read_to_string(log_path).unwrap_or_default();
+    let mut out = String::new();
+    let mut stdout = rpeod.stdout.take().unwrap();
+    stdout.read_to_string(&mut out).unwrap();
+    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
+    assert!(!log.contains("panicked"), "{log}");
+    let j: serde_json::Value = serde_json::from_str(common::stdout(fake).trim()).unwrap();
+    let r: serde_json::Value = serde_json::from_str(out.trim())
+        .unwrap_or_else(|e| panic!("rpeod's report is not JSON ({e}): {out}\n{log}"));
+    println!("fake autopilot: {j}");
+    println!("rpeod report: {r}");
+    (j, r, log)
 }
 
 /// The whole service, once: odometry, heartbeat, timesync, follow setpoints, OFFBOARD/arm
@@ -133,6 +220,8 @@ fn service_against_a_fake_autopilot() {
             "--height",
             &height.to_string(),
         ])
+        // A ground station and random datagrams from another port throughout the flight.
+        .arg("--foreign")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -250,6 +339,24 @@ fn service_against_a_fake_autopilot() {
     assert_eq!(j["garbage_sent"], 3);
     assert!(f(&j, "replies_after_garbage") >= 1.0);
     assert!(f(&j, "odometry_after_garbage") >= 30.0);
+    // The foreign sender (system 42 and random datagrams from its own port) got nothing from
+    // rpeod while the autopilot kept its rates (above and below), and all of it was counted.
+    assert!(f(&j, "foreign_sent") >= 80.0 && f(&j, "foreign_garbage_sent") >= 80.0);
+    assert_eq!(
+        j["foreign_received"], 0,
+        "rpeod answered the foreign sender"
+    );
+    let link = &r["link"];
+    // (Counted from when rpeod was first heard: its socket was open by then.)
+    assert!(
+        f(link, "foreign") + f(link, "before_lock") >= f(&j, "foreign_sent_heard"),
+        "foreign messages not counted: {link}"
+    );
+    assert!(
+        f(link, "garbage_bytes") >= f(&j, "foreign_garbage_bytes_heard")
+            && f(link, "bad_frames") >= 3.0,
+        "garbage not counted: {link}"
+    );
     // Follow: position + yaw setpoints at >= 10 Hz in LOCAL_NED, at the standoff from the
     // target's ground truth while it is tracked.
     assert!(
@@ -480,24 +587,12 @@ fn camera_only_copy(seq: &Path, out: &Path) {
 #[test]
 fn mavlink_imu_against_a_fake_autopilot() {
     let _serial = serial();
-    let Some(python) = python_with_pymavlink() else {
-        skip_or_panic("no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
+    let Some(python) = pymavlink_or_skip() else {
         return;
     };
     let dir = tempfile::tempdir().unwrap();
-    let seq = dir.path().join("seq");
     let seconds = 12.0;
-    simulate(
-        &seq,
-        &SimOptions {
-            seconds,
-            rate_cam_hz: 10.0,
-            photos: common::shared("data/images"),
-            ..SimOptions::default()
-        },
-        &|_, _| {},
-    )
-    .unwrap();
+    let seq = simulated(dir.path(), seconds);
     let cam = dir.path().join("cam");
     camera_only_copy(&seq, &cam);
     assert!(!cam.join("mav0/imu0/data.csv").exists());
@@ -516,34 +611,23 @@ fn mavlink_imu_against_a_fake_autopilot() {
     .unwrap();
     let port = free_udp_port();
     let log_path = dir.path().join("rpeod.log");
-    let mut rpeod = Command::new(env!("CARGO_BIN_EXE_rpeod"))
-        .args(["--config", cfg.to_str().unwrap(), "run"])
-        .args(["--source", &format!("euroc:{}", cam.display())])
-        .args(["--mavlink", &format!("udpin:127.0.0.1:{port}")])
-        .env_remove("RUST_LOG")
-        .env_remove("NOTIFY_SOCKET")
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(&log_path).unwrap())
-        .spawn()
-        .unwrap();
-    let fake = Command::new(&python)
-        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
-        .args(["--port", &port.to_string(), "--duration", "15"])
-        .args(["--sequence", seq.to_str().unwrap()])
-        .args(["--imu-epoch-mono-ns", &epoch.to_string()])
-        .args(["--ignore-interval-requests", "1", "--nan-imu", "3"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let fake = fake.wait_with_output().unwrap();
-    let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
-    assert!(
-        fake.status.success(),
-        "fake autopilot failed:\n{}\nrpeod log:\n{}",
-        common::stderr(&fake),
-        log()
+    let mut rpeod = spawn_rpeod(&cfg, &cam, port, &[], &log_path);
+    let epoch_arg = epoch.to_string();
+    let fake = run_fake(
+        &python,
+        port,
+        15,
+        &seq,
+        &[
+            "--imu-epoch-mono-ns",
+            &epoch_arg,
+            "--ignore-interval-requests",
+            "1",
+            "--nan-imu",
+            "3",
+        ],
     );
+    assert_fake_ok(&fake, &log_path);
     // rpeod ends by itself with the camera (12 s after the epoch).
     let t = Instant::now();
     let status = loop {
@@ -552,25 +636,12 @@ fn mavlink_imu_against_a_fake_autopilot() {
         }
         if t.elapsed() > Duration::from_secs(10) {
             let _ = rpeod.kill();
-            panic!("rpeod did not end with its camera:\n{}", log());
+            let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+            panic!("rpeod did not end with its camera:\n{log}");
         }
         std::thread::sleep(Duration::from_millis(20));
     };
-    let mut out = String::new();
-    rpeod
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    let log = log();
-    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
-    assert!(!log.contains("panicked"), "{log}");
-    let j: serde_json::Value = serde_json::from_str(common::stdout(&fake).trim()).unwrap();
-    let r: serde_json::Value = serde_json::from_str(out.trim())
-        .unwrap_or_else(|e| panic!("rpeod's report is not JSON ({e}): {out}\n{log}"));
-    println!("fake autopilot: {j}");
-    println!("rpeod report: {r}");
+    let (j, r, log) = reports(&fake, &mut rpeod, status, &log_path);
     for l in log
         .lines()
         .filter(|l| l.contains("status:") || l.contains("WARN") || l.contains("HIGHRES"))
@@ -662,4 +733,97 @@ fn mavlink_imu_combinations_are_refused() {
     common::assert_clean_failure(&o, &["speed must be 1.0"]);
     let o = common::rpeod(&["run", "--source", &src, "--imu", "serial"]);
     common::assert_clean_failure(&o, &["--imu serial"]);
+}
+
+/// MAVLink 2 signing against pymavlink's: rpeod's frames verify with the shared key, the
+/// autopilot's signed ones are heard, and its unsigned and replayed TIMESYNC requests are
+/// refused (never answered) and counted.
+#[test]
+fn signed_link_against_a_fake_autopilot() {
+    let _serial = serial();
+    let Some(python) = pymavlink_or_skip() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    // Longer than the fake's 6 s, with room for its start on a loaded machine.
+    let seq = simulated(dir.path(), 12.0);
+    let key_hex = "5e".repeat(16) + &"c7".repeat(16);
+    let key = dir.path().join("mavlink.key");
+    std::fs::write(&key, format!("{key_hex}\n")).unwrap();
+    let state = dir.path().join("state");
+    let cfg = dir.path().join("config.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[mavlink]\nsigning_key = \"{}\"\nsigning_link_id = 3\nsigning_state_dir = \"{}\"\n\
+             [service]\nstatus_interval_s = 2.0\n",
+            key.display(),
+            state.display()
+        ),
+    )
+    .unwrap();
+    let port = free_udp_port();
+    let log_path = dir.path().join("rpeod.log");
+    let mut rpeod = spawn_rpeod(&cfg, &seq, port, &["--speed", "1"], &log_path);
+    let fake = run_fake(
+        &python,
+        port,
+        6,
+        &seq,
+        &[
+            "--signing-key",
+            &key_hex,
+            "--signing-link-id",
+            "1",
+            "--inject-unsigned",
+            "4",
+            "--replay",
+            "3",
+        ],
+    );
+    nix::sys::signal::kill(
+        nix::unistd::Pid::from_raw(rpeod.id() as i32),
+        nix::sys::signal::Signal::SIGTERM,
+    )
+    .unwrap();
+    let status = rpeod.wait().unwrap();
+    let (j, r, _log) = reports(&fake, &mut rpeod, status, &log_path);
+    // rpeod's side verified by pymavlink: everything signed with the key, nothing refused.
+    assert_eq!(j["rpeod_unsigned_or_bad"], 0, "{j}");
+    assert!(
+        f(&j, "odometry_hz") >= 30.0,
+        "ODOMETRY at {} Hz",
+        j["odometry_hz"]
+    );
+    assert!(
+        f(&j, "rpeod_signed_ok") >= f(&j, "odometry"),
+        "signed {} of {} ODOMETRY",
+        j["rpeod_signed_ok"],
+        j["odometry"]
+    );
+    // The autopilot's signed side heard: its requests answered, its offset measured.
+    assert!(f(&j, "timesync_replies") >= 0.8 * (f(&j, "timesync_requests_sent") - 1.0));
+    assert!(r["timesync_offset_ns"].as_f64().is_some(), "{r}");
+    // Unsigned and replayed requests never answered, and counted as such.
+    assert_eq!(
+        (f(&j, "unsigned_sent"), f(&j, "replay_sent")),
+        (4.0, 3.0),
+        "{j}"
+    );
+    assert_eq!(
+        (j["unsigned_answered"].clone(), j["replay_answered"].clone()),
+        (0.into(), 0.into())
+    );
+    let link = &r["link"];
+    assert!(f(link, "unsigned_rejected") >= 4.0, "{link}");
+    assert!(f(link, "replayed_rejected") >= 3.0, "{link}");
+    // The fake's corrupted HEARTBEAT (its last byte flipped, here the signature's) fails the
+    // signature, not the checksum.
+    assert!(
+        (1.0..=f(&j, "garbage_sent")).contains(&f(link, "bad_signature")),
+        "{link}"
+    );
+    // The timestamp reservation is on disk for the next run.
+    let stored = std::fs::read_to_string(state.join("mavlink-signing-timestamp")).unwrap();
+    assert!(stored.trim().parse::<u64>().is_ok(), "{stored:?}");
 }

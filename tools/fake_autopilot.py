@@ -20,6 +20,14 @@ HIGHRES_IMU with NaN fields (rpeod must skip and count them). rpeod then stamps 
 estimate's time on its clock, so positions are also compared with the ground truth AT THAT TIME
 (`pos_err_time_*`), which the space-nearest comparison below cannot see.
 
+`--signing-key HEX` signs everything it sends (pymavlink's MAVLink 2 signing) and refuses what
+rpeod sends unsigned or badly signed (`rpeod_unsigned_or_bad`, `rpeod_signed_ok`); with it,
+`--inject-unsigned N` sends N unsigned TIMESYNC requests and `--replay N` re-sends N earlier signed
+ones byte for byte: rpeod must answer none of them (`unsigned_answered`, `replay_answered`).
+`--foreign` adds a second sender on its own port: a ground station (system 42, MAV_TYPE_GCS)
+sending HEARTBEATs and TIMESYNC requests at 5 Hz and random garbage datagrams at 10 Hz; whatever
+rpeod sends to it is counted (`foreign_received`, which must stay 0).
+
 ODOMETRY positions are compared with the sequence's ground truth converted to NED/FRD by the
 nearest ground-truth sample (rpeod stamps ODOMETRY with its own clock, not the dataset's), after
 the initial alignment PX4's EKF2 would also make: the first ODOMETRY (the simulated vehicle hovers
@@ -31,6 +39,7 @@ import bisect
 import json
 import math
 import os
+import random
 import sys
 import time
 
@@ -109,6 +118,11 @@ def main():
                     help="stream HIGHRES_IMU: CLOCK_MONOTONIC time of the first cam0 frame")
     ap.add_argument("--ignore-interval-requests", type=int, default=0)
     ap.add_argument("--nan-imu", type=int, default=0)
+    ap.add_argument("--signing-key", default=None, help="64 hex digits: sign, and require signatures")
+    ap.add_argument("--signing-link-id", type=int, default=0)
+    ap.add_argument("--inject-unsigned", type=int, default=0)
+    ap.add_argument("--replay", type=int, default=0)
+    ap.add_argument("--foreign", action="store_true")
     a = ap.parse_args()
 
     gt = read_csv(os.path.join(a.sequence, "mav0/state_groundtruth_estimate0/data.csv"))
@@ -159,6 +173,15 @@ def main():
     conn = mavutil.mavlink_connection(
         f"udpout:127.0.0.1:{a.port}", source_system=1, source_component=1, dialect="common"
     )
+    if a.signing_key is not None:
+        conn.setup_signing(bytes.fromhex(a.signing_key), sign_outgoing=True,
+                           link_id=a.signing_link_id)
+    foreign = None
+    if a.foreign:
+        foreign = mavutil.mavlink_connection(
+            f"udpout:127.0.0.1:{a.port}", source_system=42, source_component=190, dialect="common"
+        )
+    rnd = random.Random(16)
     off_ns = int(a.clock_offset_s * 1e9)
 
     def our_clock():
@@ -176,7 +199,17 @@ def main():
         "odometry_after_garbage": 0,
         "imu_sent": 0, "imu_nan_sent": 0, "interval_requests": [], "imu_stride": None,
         "odometry_time_matched": 0,
+        "rpeod_signed_ok": 0, "rpeod_unsigned_or_bad": 0, "unsigned_sent": 0, "unsigned_answered": 0,
+        "replay_sent": 0, "replay_answered": 0, "foreign_sent": 0, "foreign_garbage_sent": 0,
+        "foreign_received": 0, "foreign_sent_heard": 0, "foreign_garbage_bytes_heard": 0,
     }
+    heard_rpeod = False  # rpeod's socket is open: what is sent from now on reaches it
+    unsigned_ts = set()  # ts1 of unsigned requests: rpeod must not answer them
+    signed_raw = []  # (ts1, bytes) of signed requests, for replays
+    replayed_ts = set()  # ts1 whose original was answered and whose copy was sent
+    next_inject = time.monotonic() + 1.5
+    next_foreign = time.monotonic()
+    next_foreign_garbage = time.monotonic()
     imu_next = 0  # the next recorded IMU sample (samples happen whether or not they are sent)
     imu_stride = None  # None until SET_MESSAGE_INTERVAL asked for HIGHRES_IMU
     imu_first_sent = None
@@ -228,9 +261,50 @@ def main():
         if now >= next_ts:
             ts1 = our_clock()
             pending_ts[ts1] = time.monotonic_ns()
-            conn.mav.timesync_send(0, ts1)
+            if a.signing_key is not None and len(signed_raw) < a.replay:
+                buf = conn.mav.timesync_encode(0, ts1).pack(conn.mav)
+                conn.write(buf)
+                signed_raw.append((ts1, bytes(buf)))
+            else:
+                conn.mav.timesync_send(0, ts1)
             res["timesync_requests_sent"] += 1
             next_ts += 0.5
+        if a.signing_key is not None and now >= next_inject:
+            next_inject += 0.5
+            if res["unsigned_sent"] < a.inject_unsigned:
+                ts1 = our_clock() + 1  # never a pending request's
+                unsigned_ts.add(ts1)
+                conn.mav.signing.sign_outgoing = False
+                conn.mav.timesync_send(0, ts1)
+                conn.mav.signing.sign_outgoing = True
+                res["unsigned_sent"] += 1
+            answered = [(t, b) for t, b in signed_raw if t not in pending_ts and t not in replayed_ts]
+            if answered and res["replay_sent"] < a.replay:
+                t, b = answered[0]
+                replayed_ts.add(t)
+                conn.write(b)
+                res["replay_sent"] += 1
+        if foreign is not None:
+            if now >= next_foreign:
+                next_foreign += 0.2
+                foreign.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                foreign.mav.timesync_send(0, our_clock())
+                res["foreign_sent"] += 2
+                if heard_rpeod:
+                    res["foreign_sent_heard"] += 2
+            if now >= next_foreign_garbage:
+                next_foreign_garbage += 0.1
+                junk = bytes(rnd.randrange(256) for _ in range(rnd.randrange(1, 300)))
+                foreign.write(junk)
+                res["foreign_garbage_sent"] += 1
+                if heard_rpeod:
+                    res["foreign_garbage_bytes_heard"] += len(junk)
+            while True:
+                fm = foreign.recv_match(blocking=False)
+                if fm is None:
+                    break
+                if fm.get_type() != "BAD_DATA":
+                    res["foreign_received"] += 1
         if garbage_at and now >= garbage_at[0]:
             garbage_at.pop(0)
             # Random bytes, a truncated MAVLink 2 frame, and a heartbeat with a broken CRC.
@@ -245,9 +319,14 @@ def main():
         if m is None:
             continue
         t_rx = time.monotonic() - start
+        heard_rpeod = True
         typ = m.get_type()
         if typ == "BAD_DATA":
+            if "signature" in str(getattr(m, "reason", "")):
+                res["rpeod_unsigned_or_bad"] += 1
             continue
+        if a.signing_key is not None and getattr(m, "_signed", False):
+            res["rpeod_signed_ok"] += 1
         src = (m.get_srcSystem(), m.get_srcComponent())
         if src not in res["sysid_compid"]:
             res["sysid_compid"].append(src)
@@ -308,6 +387,10 @@ def main():
             if m.tc1 == 0:
                 res["timesync_requests_from_rpeod"] += 1
                 conn.mav.timesync_send(our_clock(), m.ts1)
+            elif m.ts1 in unsigned_ts:
+                res["unsigned_answered"] += 1
+            elif m.ts1 in replayed_ts:
+                res["replay_answered"] += 1
             elif m.ts1 in pending_ts:
                 sent = pending_ts.pop(m.ts1)
                 got = time.monotonic_ns()

@@ -8,15 +8,28 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MavlinkConfig {
-    /// `udpin:HOST:PORT` (listen; replies go to the last sender), `udpout:HOST:PORT` or
+    /// `udpin:HOST:PORT` (listen; replies go to the autopilot's address), `udpout:HOST:PORT` or
     /// `serial:DEVICE:BAUD`; empty disables the link.
     pub url: String,
     /// The vehicle's system id: ours too (a companion computer shares the vehicle's id).
     pub system_id: u8,
     /// Our component id (197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY).
     pub component_id: u8,
+    /// The autopilot's system id; 0: the link locks onto the first autopilot HEARTBEAT
+    /// (not a ground station, not MAV_AUTOPILOT_INVALID). Otherwise only
+    /// (`autopilot_system_id`, `autopilot_component_id`) is listened to.
+    pub autopilot_system_id: u8,
     /// The autopilot's component id, target of commands and setpoints.
     pub autopilot_component_id: u8,
+    /// A MAVLink 2 signing key file (32 raw bytes or 64 hex digits); empty: no signing.
+    pub signing_key: String,
+    /// Our signing link id (per the spec, one per link of a system).
+    pub signing_link_id: u8,
+    /// With a key: refuse unsigned frames (and replays, always refused once signed).
+    pub signing_required: bool,
+    /// Where the signing timestamp is kept across restarts; empty: `$STATE_DIRECTORY` (set
+    /// by the unit's `StateDirectory=`), else /var/lib/rpeod.
+    pub signing_state_dir: String,
     /// HEARTBEAT rate, Hz.
     pub heartbeat_hz: f64,
     /// IMU-rate ODOMETRY is thinned to this rate, Hz; every frame estimate is sent as well.
@@ -49,7 +62,12 @@ impl Default for MavlinkConfig {
             url: String::new(),
             system_id: 1,
             component_id: 197,
+            autopilot_system_id: 0,
             autopilot_component_id: 1,
+            signing_key: String::new(),
+            signing_link_id: 0,
+            signing_required: true,
+            signing_state_dir: String::new(),
             heartbeat_hz: 1.0,
             odometry_max_hz: 50.0,
             timesync_hz: 1.0,
@@ -60,6 +78,40 @@ impl Default for MavlinkConfig {
 }
 
 impl MavlinkConfig {
+    /// The link options of this section: our ids, the autopilot's, signing.
+    pub fn link_options(&self) -> super::LinkOptions {
+        let signing = (!self.signing_key.is_empty()).then(|| super::SigningOptions {
+            key_file: self.signing_key.clone().into(),
+            link_id: self.signing_link_id,
+            required: self.signing_required,
+            state_dir: self.state_dir(),
+        });
+        super::LinkOptions {
+            system_id: self.system_id,
+            component_id: self.component_id,
+            autopilot: (self.autopilot_system_id != 0)
+                .then_some((self.autopilot_system_id, self.autopilot_component_id)),
+            signing,
+        }
+    }
+
+    /// `signing_state_dir`, else systemd's `$STATE_DIRECTORY` (its first entry), else
+    /// /var/lib/rpeod.
+    fn state_dir(&self) -> std::path::PathBuf {
+        if !self.signing_state_dir.is_empty() {
+            return self.signing_state_dir.clone().into();
+        }
+        std::env::var("STATE_DIRECTORY")
+            .ok()
+            .and_then(|v| {
+                v.split(':')
+                    .next()
+                    .filter(|s| !s.is_empty())
+                    .map(Into::into)
+            })
+            .unwrap_or_else(|| "/var/lib/rpeod".into())
+    }
+
     /// The first key with a value the link cannot work with, and why.
     pub fn invalid(&self) -> Option<(&'static str, String)> {
         let bad = |key, msg: &str| Some((key, msg.to_string()));
@@ -73,6 +125,9 @@ impl MavlinkConfig {
                 "mavlink.system_id",
                 "and mavlink.component_id must be 1..=255",
             );
+        }
+        if self.autopilot_component_id == 0 {
+            return bad("mavlink.autopilot_component_id", "must be 1..=255");
         }
         if !(self.heartbeat_hz.is_finite() && self.heartbeat_hz > 0.0 && self.heartbeat_hz <= 10.0)
         {

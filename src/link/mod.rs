@@ -4,8 +4,11 @@
 //! - [`messages`]: builders for every message we send (HEARTBEAT, ODOMETRY, TIMESYNC,
 //!   COMMAND_LONG, SET_POSITION_TARGET_LOCAL_NED), pure functions unit-tested field by field;
 //! - [`timesync`]: answering PX4's TIMESYNC and estimating the offset to its clock;
-//! - [`connection`]: [`Link`], the opened connection with our own header and a receive that
-//!   never fails on bad bytes;
+//! - [`connection`]: [`Link`], the opened connection (our own sockets) with our own header, a
+//!   receive that never fails on bad bytes and counts them;
+//! - [`framing`]: MAVLink frames split from the bytes (garbage counted) and encoded;
+//! - [`peer`]: the autopilot the link listens to, by its ids, and its address;
+//! - [`signing`]: MAVLink 2 signing, its key file and its timestamp kept across restarts;
 //! - [`follow`]: the follow controller and the OFFBOARD / arm request state machine;
 //! - [`highres_imu`]: PX4's HIGHRES_IMU turned into our IMU samples (FRD -> FLU, the
 //!   autopilot's clock -> ours through the TIMESYNC offset, bad samples counted and skipped);
@@ -20,13 +23,16 @@ pub mod config;
 pub mod connection;
 pub mod follow;
 pub mod frames;
+pub mod framing;
 pub mod highres_imu;
 pub mod message_interval;
 pub mod messages;
+pub mod peer;
+pub mod signing;
 pub mod timesync;
 
 pub use config::{FollowConfig, MavlinkConfig};
-pub use connection::{Link, LinkUrl};
+pub use connection::{Link, LinkOptions, LinkUrl, SigningOptions};
 
 /// Why the link could not be opened or used.
 #[derive(Debug, thiserror::Error)]
@@ -37,6 +43,16 @@ pub enum LinkError {
     Url(String),
     #[error("cannot open MAVLink link {url}: {err}")]
     Open { url: String, err: std::io::Error },
+    #[error("MAVLink signing key {path}: {why}")]
+    SigningKey {
+        path: std::path::PathBuf,
+        why: String,
+    },
+    #[error("MAVLink signing state {path}: {why}")]
+    SigningState {
+        path: std::path::PathBuf,
+        why: String,
+    },
     #[error("cannot send {what} on {url}: {msg}")]
     Send {
         url: String,

@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use super::shared::{Shared, lock};
 use super::stats::{Counters, Percentiles};
+use crate::link::connection::LinkCounters;
 use crate::link::highres_imu::MavlinkImuStats;
 
 /// What a run did (printed as JSON by `rpeod run`).
@@ -41,8 +42,9 @@ pub struct RunReport {
     pub heartbeats_sent: u64,
     pub timesync_answered: u64,
     pub timesync_offset_ns: Option<i64>,
-    pub link_received: u64,
-    pub link_errors: u64,
+    /// What the link's receive saw: messages from the autopilot, and what it threw away
+    /// (garbage, other senders, frames refused by signing).
+    pub link: LinkCounters,
     /// With `[source] imu = "mavlink"`: HIGHRES_IMU received, used, skipped by reason, and the
     /// TIMESYNC offset applied.
     pub imu_mavlink: Option<MavlinkImuStats>,
@@ -98,8 +100,7 @@ impl RunReport {
             heartbeats_sent: Counters::get(&c.heartbeats_sent),
             timesync_answered: Counters::get(&c.timesync_answered),
             timesync_offset_ns: lock(&shared.timesync).offset_ns(),
-            link_received: Counters::get(&c.link_received),
-            link_errors: Counters::get(&c.link_errors),
+            link: *lock(&shared.link),
             imu_mavlink: *lock(&shared.imu_mavlink),
         }
     }
@@ -144,7 +145,7 @@ pub(super) fn status_line(
         ),
     };
     format!(
-        "{} frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}); latency frame->odometry median {:.1} ms p99 {:.1} ms (queue {:.1}, front end {:.1}, estimator {:.2} ms), imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link rx {} bad {}{}",
+        "{} frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}); latency frame->odometry median {:.1} ms p99 {:.1} ms (queue {:.1}, front end {:.1}, estimator {:.2} ms), imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link {}{}",
         if healthy { "healthy" } else { "UNHEALTHY" },
         Counters::get(&c.frames_in),
         dropped,
@@ -168,8 +169,29 @@ pub(super) fn status_line(
                 "{:.3} ms",
                 o as f64 * 1e-6
             )),
-        Counters::get(&c.link_received),
-        Counters::get(&c.link_errors),
+        link_summary(&lock(&shared.link)),
         imu,
     )
+}
+
+/// The link's counters for the status line: what came from the autopilot, what was refused.
+fn link_summary(l: &LinkCounters) -> String {
+    let mut s = format!(
+        "rx {}, ignored {} from other senders, garbage {} B ({} bad frames)",
+        l.received,
+        l.foreign + l.before_lock,
+        l.garbage_bytes,
+        l.bad_frames
+    );
+    let refused = l.unsigned_rejected + l.replayed_rejected + l.bad_signature;
+    if refused > 0 {
+        s += &format!(
+            ", refused unsigned {} replayed {} bad signature {}",
+            l.unsigned_rejected, l.replayed_rejected, l.bad_signature
+        );
+    }
+    if l.socket_errors > 0 {
+        s += &format!(", socket errors {}", l.socket_errors);
+    }
+    s
 }

@@ -16,6 +16,7 @@ use super::stats::{Counters, Latencies};
 use crate::config::Config;
 use crate::estimator::EstimatorOutput;
 use crate::link::clock::monotonic_ns;
+use crate::link::connection::LinkCounters;
 use crate::link::highres_imu::MavlinkImuStats;
 use crate::link::timesync::TimeSync;
 use crate::target::{StereoPoint, TargetTrack, TrackParams};
@@ -79,6 +80,8 @@ pub(super) struct Shared {
     pub timesync: Mutex<TimeSync>,
     /// The autopilot's (system, component), once its HEARTBEAT was heard.
     pub autopilot: Mutex<Option<(u8, u8)>>,
+    /// What the link's receive saw and threw away (set by the receive thread).
+    pub link: Mutex<LinkCounters>,
     pub ingest_s: Mutex<Option<f64>>,
     /// The MAVLink IMU ingest's counters (`[source] imu = "mavlink"`), else None.
     pub imu_mavlink: Mutex<Option<MavlinkImuStats>>,
@@ -111,6 +114,7 @@ impl Shared {
             target: Mutex::new(TargetTrack::new(TrackParams::from_config(&cfg.target))),
             timesync: Mutex::new(TimeSync::new()),
             autopilot: Mutex::new(None),
+            link: Mutex::new(LinkCounters::default()),
             ingest_s: Mutex::new(None),
             imu_mavlink: Mutex::new(live_imu.then(MavlinkImuStats::default)),
             imu_queue_full: AtomicBool::new(false),

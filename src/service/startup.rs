@@ -147,16 +147,21 @@ fn open_link(cfg: &Config) -> Result<Option<Arc<Link>>, ServiceError> {
         tracing::info!("no [mavlink] url: estimates are not sent anywhere");
         return Ok(None);
     }
-    let l = Link::open(
-        &cfg.mavlink.url,
-        cfg.mavlink.system_id,
-        cfg.mavlink.component_id,
-    )?;
+    let o = cfg.mavlink.link_options();
+    let l = Link::open_with(&cfg.mavlink.url, &o)?;
+    let signing = match &o.signing {
+        None => {
+            "unsigned (whoever can reach the link can inject MAVLink: see [mavlink] signing_key)"
+                .to_string()
+        }
+        Some(s) if s.required => format!("signed (link id {}), unsigned refused", s.link_id),
+        Some(s) => format!("signed (link id {}), unsigned accepted", s.link_id),
+    };
     tracing::info!(
-        "MAVLink on {} as system {} component {}",
+        "MAVLink on {} as system {} component {}, {signing}",
         l.url(),
-        cfg.mavlink.system_id,
-        cfg.mavlink.component_id
+        o.system_id,
+        o.component_id
     );
     Ok(Some(Arc::new(l)))
 }

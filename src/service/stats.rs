@@ -20,8 +20,6 @@ pub struct Counters {
     pub detector_runs: AtomicU64,
     pub detections: AtomicU64,
     pub target_updates: AtomicU64,
-    pub link_received: AtomicU64,
-    pub link_errors: AtomicU64,
 }
 
 impl Counters {

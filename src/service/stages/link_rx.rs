@@ -42,13 +42,11 @@ fn receive(
 ) {
     let mut ingest = HighresImuIngest::new();
     let mut counters = LinkCounters::default();
-    let mut seen = (0u64, 0u64);
     while !shared.stopped() {
         let got = link.recv(&mut counters);
         let c = &shared.counters;
-        Counters::add(&c.link_received, counters.received - seen.0);
-        Counters::add(&c.link_errors, counters.recv_errors - seen.1);
-        seen = (counters.received, counters.recv_errors);
+        *lock(&shared.link) = counters;
+        // Only the autopilot's messages come out of the link (see link::peer).
         let Some((h, m)) = got else { continue };
         let from = (h.system_id.min(255) as u8, h.component_id);
         match m {
