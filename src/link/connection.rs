@@ -85,7 +85,8 @@ pub struct LinkCounters {
     pub before_lock: u64,
     /// With signing required: unsigned (or MAVLink 1) frames refused.
     pub unsigned_rejected: u64,
-    /// With signing: frames whose timestamp was not newer than their stream's (replays).
+    /// With signing: frames whose timestamp was not newer than their stream's (replays), or
+    /// that start a stream more than a minute behind our timestamp.
     pub replayed_rejected: u64,
     /// With signing: frames whose signature does not match our key.
     pub bad_signature: u64,
@@ -354,6 +355,13 @@ impl Link {
                     c.replayed_rejected += 1;
                     return None;
                 }
+                Verdict::StaleStream => {
+                    c.replayed_rejected += 1;
+                    if let (Transport::UdpIn(_), Some(a)) = (&self.transport, from) {
+                        lock(&self.peer).bootstrap_addr(a);
+                    }
+                    return None;
+                }
                 Verdict::BadSignature => {
                     c.bad_signature += 1;
                     return None;
@@ -583,5 +591,53 @@ mod tests {
         bad.signing.as_mut().unwrap().key_file = dir.path().join("missing.key");
         let e = Link::open_with("udpin:127.0.0.1:0", &bad).err().unwrap();
         assert!(e.to_string().contains("missing.key"), "{e}");
+    }
+
+    /// An autopilot whose signing timestamp lags ours by 10 minutes (no real-time clock): its
+    /// frames are refused as the spec says, but ours go to it, and once it has caught up (the
+    /// spec has it raise its timestamp to ours) it is heard.
+    #[test]
+    fn a_lagging_signed_autopilot_is_sent_to_until_it_catches_up() {
+        let dir = tempfile::tempdir().unwrap();
+        let key_file = dir.path().join("key");
+        std::fs::write(&key_file, [9u8; 32]).unwrap();
+        let port = peer().local_addr().unwrap().port();
+        let o = LinkOptions {
+            system_id: 1,
+            component_id: 197,
+            autopilot: None,
+            signing: Some(SigningOptions {
+                key_file: key_file.clone(),
+                link_id: 0,
+                required: true,
+                state_dir: dir.path().join("state"),
+            }),
+        };
+        let server = Link::open_with(&format!("udpin:127.0.0.1:{port}"), &o).unwrap();
+        let to = ("127.0.0.1", port);
+        let key = SigningKey::from_file(&key_file).unwrap();
+        let px4 = peer();
+        let hb = heartbeat_of(MavType::MAV_TYPE_QUADROTOR, MavAutopilot::MAV_AUTOPILOT_PX4);
+        let signed = |t: u64| {
+            let sign = |b: &[u8]| key.sign(b);
+            let sig = Signature {
+                link_id: 0,
+                timestamp: t,
+            };
+            encode(hdr(1, 1), &hb, Some((sig, &sign)))
+        };
+        let lagging = wall_clock_units() - 600 * 100_000;
+        px4.send_to(&signed(lagging), to).unwrap();
+        let mut c = LinkCounters::default();
+        assert!(drain(&server, &mut c).is_empty());
+        assert_eq!(c.replayed_rejected, 1);
+        assert_eq!(server.autopilot(), None);
+        assert!(server.send(&messages::heartbeat()).unwrap());
+        let ours = frames_at(&px4);
+        assert_eq!(ours.len(), 1, "our frame went to the lagging autopilot");
+        let caught_up = ours[0].signature().unwrap().timestamp + 1;
+        px4.send_to(&signed(caught_up), to).unwrap();
+        assert_eq!(drain(&server, &mut c).len(), 1);
+        assert_eq!(server.autopilot(), Some((1, 1)));
     }
 }

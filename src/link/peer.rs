@@ -52,6 +52,17 @@ impl PeerLock {
         self.addr
     }
 
+    /// Sends to `addr` while no autopilot frame was accepted yet (`udpin`): a correctly signed
+    /// autopilot whose signing timestamp lags ours is heard only once it has seen ours.
+    pub fn bootstrap_addr(&mut self, addr: SocketAddr) {
+        if self.addr.is_none() {
+            tracing::info!(
+                "{addr} signs with our key but its timestamp is over a minute behind ours: sending to it so that it catches up"
+            );
+            self.addr = Some(addr);
+        }
+    }
+
     /// Admits `msg` from `from` (system, component) that arrived from `addr` (None on serial;
     /// ignored when the address is fixed).
     pub fn admit(

@@ -15,7 +15,8 @@
 //!   `STATE_DIR/mavlink-signing-timestamp` (written before any timestamp past it is used; a
 //!   restart starts from the stored reservation), so a crash never loses the high-water mark;
 //! - replay: per stream (link id, system, component) a timestamp must be newer than the last
-//!   accepted one; a new stream more than a minute older than our timestamp is refused.
+//!   accepted one; a new stream more than a minute older than our timestamp is refused
+//!   ([`Verdict::StaleStream`]).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -101,8 +102,13 @@ pub enum Verdict {
     Accept,
     /// Unsigned (or MAVLink 1) while signing is required.
     Unsigned,
-    /// A timestamp not newer than its stream's last, or a new stream from the past.
+    /// A timestamp not newer than its stream's last.
     Replayed,
+    /// Correctly signed, but a new stream more than a minute behind our timestamp: refused
+    /// as the spec says (it may be a recording), yet evidence of a peer with our key whose
+    /// timestamp lags ours (an autopilot without a real-time clock): the link sends to it so
+    /// that it catches up (the spec has a receiver raise its timestamp to the newest accepted).
+    StaleStream,
     /// The signature does not match our key.
     BadSignature,
 }
@@ -229,16 +235,17 @@ impl Signing {
             frame.header.system_id.min(255) as u8,
             frame.header.component_id,
         );
-        let fresh = match self.streams.get(&stream) {
-            Some(&last) => sig.timestamp > last,
-            None => sig.timestamp + NEW_STREAM_SLACK >= self.timestamp,
+        let stale = match self.streams.get(&stream) {
+            Some(&last) if sig.timestamp <= last => return Verdict::Replayed,
+            Some(_) => false,
+            None => sig.timestamp + NEW_STREAM_SLACK < self.timestamp,
         };
-        if !fresh {
-            return Verdict::Replayed;
-        }
         let (covered, value) = frame.signed_parts();
         if self.key.sign(covered) != value {
             return Verdict::BadSignature;
+        }
+        if stale {
+            return Verdict::StaleStream;
         }
         self.streams.insert(stream, sig.timestamp);
         self.timestamp = self.timestamp.max(sig.timestamp);
@@ -315,7 +322,8 @@ mod tests {
         // Another stream (component) starts on its own; one from two minutes ago does not.
         assert_eq!(s.check(&signed(&key, 2, now - 10, 2)), Verdict::Accept);
         let old = now - 2 * NEW_STREAM_SLACK;
-        assert_eq!(s.check(&signed(&key, 9, old, 1)), Verdict::Replayed);
+        assert_eq!(s.check(&signed(&key, 9, old, 1)), Verdict::StaleStream);
+        assert_eq!(s.check(&signed(&key, 9, old + 1, 1)), Verdict::StaleStream);
         let other = SigningKey::new([2u8; 32]);
         assert_eq!(
             s.check(&signed(&other, 2, now + 5, 1)),
