@@ -110,6 +110,14 @@ impl Config {
         };
         fix(&mut self.source.path);
         fix(&mut self.target.model);
+        for s in [
+            &mut self.mavlink.signing_key,
+            &mut self.mavlink.signing_state_dir,
+        ] {
+            let mut p = PathBuf::from(&*s);
+            fix(&mut p);
+            *s = p.to_string_lossy().into_owned();
+        }
         for p in [&mut self.calibration.camchain, &mut self.calibration.imu]
             .into_iter()
             .flatten()
@@ -227,7 +235,8 @@ mod tests {
         std::fs::write(
             &p,
             "[source]\npath = \"seq\"\n[target]\nmodel = \"/abs/m.onnx\"\n\
-             [calibration]\ncamchain = \"k/camchain.yaml\"\n",
+             [calibration]\ncamchain = \"k/camchain.yaml\"\n\
+             [mavlink]\nsigning_key = \"keys/px4.key\"\n",
         )
         .unwrap();
         let c = Config::load(&p).unwrap();
@@ -238,6 +247,11 @@ mod tests {
             Some(d.path().join("k/camchain.yaml").as_path())
         );
         assert!(c.calibration.imu.is_none());
+        assert_eq!(
+            Path::new(&c.mavlink.signing_key),
+            d.path().join("keys/px4.key")
+        );
+        assert!(c.mavlink.signing_state_dir.is_empty());
     }
 
     #[test]
