@@ -525,6 +525,29 @@ mod tests {
         assert!(frames_at(&px4).is_empty());
     }
 
+    /// A `udpin` link on a free port requiring signatures with the key in `key_file`.
+    fn signed_server(
+        key_file: &std::path::Path,
+        autopilot: Option<(u8, u8)>,
+        link_id: u8,
+        dir: &std::path::Path,
+    ) -> (LinkOptions, Link, u16) {
+        let port = peer().local_addr().unwrap().port();
+        let o = LinkOptions {
+            system_id: 1,
+            component_id: 197,
+            autopilot,
+            signing: Some(SigningOptions {
+                key_file: key_file.to_path_buf(),
+                link_id,
+                required: true,
+                state_dir: dir.join("state"),
+            }),
+        };
+        let server = Link::open_with(&format!("udpin:127.0.0.1:{port}"), &o).unwrap();
+        (o, server, port)
+    }
+
     /// Signing required: a signed peer with our key is heard and our frames verify with its
     /// key; unsigned, replayed and wrongly signed frames are counted and dropped.
     #[test]
@@ -532,19 +555,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let key_file = dir.path().join("key");
         std::fs::write(&key_file, "a1".repeat(32)).unwrap();
-        let port = peer().local_addr().unwrap().port();
-        let o = LinkOptions {
-            system_id: 1,
-            component_id: 197,
-            autopilot: Some((1, 1)),
-            signing: Some(SigningOptions {
-                key_file: key_file.clone(),
-                link_id: 4,
-                required: true,
-                state_dir: dir.path().join("state"),
-            }),
-        };
-        let server = Link::open_with(&format!("udpin:127.0.0.1:{port}"), &o).unwrap();
+        let (o, server, port) = signed_server(&key_file, Some((1, 1)), 4, dir.path());
         let to = ("127.0.0.1", port);
         let px4 = peer();
         let key = SigningKey::from_file(&key_file).unwrap();
@@ -601,19 +612,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let key_file = dir.path().join("key");
         std::fs::write(&key_file, [9u8; 32]).unwrap();
-        let port = peer().local_addr().unwrap().port();
-        let o = LinkOptions {
-            system_id: 1,
-            component_id: 197,
-            autopilot: None,
-            signing: Some(SigningOptions {
-                key_file: key_file.clone(),
-                link_id: 0,
-                required: true,
-                state_dir: dir.path().join("state"),
-            }),
-        };
-        let server = Link::open_with(&format!("udpin:127.0.0.1:{port}"), &o).unwrap();
+        let (_, server, port) = signed_server(&key_file, None, 0, dir.path());
         let to = ("127.0.0.1", port);
         let key = SigningKey::from_file(&key_file).unwrap();
         let px4 = peer();
