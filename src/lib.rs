@@ -9,6 +9,7 @@
 //! `i64` nanoseconds, SI units everywhere.
 
 pub mod calib;
+pub mod camera;
 pub mod config;
 pub mod dataset;
 pub mod detector;

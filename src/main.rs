@@ -57,6 +57,10 @@ enum Command {
     Detect(cli::detect::Args),
     /// The onboard service: replay/sensors -> front end -> estimator -> MAVLink to PX4 (+ follow).
     Run(cli::run::Args),
+    /// Live cameras -> an EuRoC ASL folder (replay, benchmarks, Kalibr calibration).
+    Record(cli::record::Args),
+    /// List V4L2 cameras with their formats, sizes and rates (what a camera URL needs).
+    Devices(cli::devices::Args),
     /// Time the detector's inference (median and p95 latency).
     DetectBench(cli::detect::BenchArgs),
     /// What the planner makes of an ONNX model: layers, output shapes, parameter count.
@@ -89,6 +93,8 @@ fn main() -> ExitCode {
                 Command::Euroc(a) => cli::euroc::run(&ctx, a),
                 Command::Detect(a) => cli::detect::run(&ctx, a),
                 Command::Run(a) => cli::run::run(&ctx, a),
+                Command::Record(a) => cli::record::run(&ctx, a),
+                Command::Devices(a) => cli::devices::run(&ctx, a),
                 Command::DetectBench(a) => cli::detect::bench(&ctx, a),
                 Command::ModelInfo(a) => cli::detect::info(&ctx, a),
             }

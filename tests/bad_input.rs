@@ -279,3 +279,71 @@ fn bad_trajectories() {
     ]);
     assert!(common::json(&o)["ate_rmse_m"].as_f64().unwrap() < 1e-12);
 }
+
+/// Live cameras without a camera (no CI machine has one): every path that can be taken without
+/// a device ends in a clean message naming the URL, device or file.
+#[test]
+fn live_cameras_without_a_device() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    let o = rpeod(&["devices", "--dir", d]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        common::stdout(&o).starts_with("no V4L2 devices"),
+        "{}",
+        common::stdout(&o)
+    );
+    let o = rpeod(&["devices", "--dir", d, "--json"]);
+    assert_eq!(common::stdout(&o).trim(), "[]");
+
+    let mav = ["--mavlink", "udpout:127.0.0.1:9"];
+    let o = rpeod(
+        &[
+            &["run", "--camera", "v4l2:/dev/video0?format=RGB3"][..],
+            &mav,
+        ]
+        .concat(),
+    );
+    assert_clean_failure(&o, &["format=RGB3", "GREY"]);
+    // A calibration is needed before any device is touched.
+    let o = rpeod(&[&["run", "--camera", "v4l2:/dev/video0"][..], &mav].concat());
+    assert_clean_failure(&o, &["--camchain"]);
+
+    let chain = dir.path().join("camchain.yaml");
+    std::fs::write(
+        &chain,
+        "cam0:\n  T_cam_imu: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n  camera_model: pinhole\n  \
+         distortion_coeffs: [0, 0, 0, 0]\n  distortion_model: radtan\n  \
+         intrinsics: [400, 400, 320, 240]\n  resolution: [640, 480]\n  timeshift_cam_imu: 0.0\n",
+    )
+    .unwrap();
+    let imu = dir.path().join("imu.yaml");
+    std::fs::write(
+        &imu,
+        "accelerometer_noise_density: 0.002\naccelerometer_random_walk: 0.0004\n\
+         gyroscope_noise_density: 0.0002\ngyroscope_random_walk: 0.00003\nupdate_rate: 200.0\n",
+    )
+    .unwrap();
+    let absent = dir.path().join("video7");
+    let url = format!("v4l2:{}", absent.display());
+    let cal = [
+        "--camchain",
+        chain.to_str().unwrap(),
+        "--imu-yaml",
+        imu.to_str().unwrap(),
+    ];
+    let o = rpeod(&[&cal[..], &["run", "--camera", &url], &mav].concat());
+    assert_clean_failure(&o, &["video7", "cannot open"]);
+    let out = dir.path().join("rec");
+    let o = rpeod(&[
+        "record",
+        "--camera",
+        &url,
+        "--out",
+        out.to_str().unwrap(),
+        "--duration",
+        "1",
+    ]);
+    assert_clean_failure(&o, &["video7", "cannot open"]);
+    assert!(!out.join("mav0").exists());
+}

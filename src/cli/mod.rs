@@ -3,9 +3,11 @@
 pub mod dataset;
 pub mod demo;
 pub mod detect;
+pub mod devices;
 pub mod euroc;
 pub mod eval;
 pub mod info;
+pub mod record;
 pub mod run;
 pub mod simulate;
 pub mod track;

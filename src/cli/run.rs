@@ -13,6 +13,11 @@ pub struct Args {
     /// Sensor source, `euroc:DIR` (replay of an ASL folder); overrides [source].
     #[arg(long, value_name = "euroc:DIR")]
     pub source: Option<String>,
+    /// Live camera URL (`v4l2:/dev/videoN?width=..&height=..&fps=..&format=..&layout=sbs`; see
+    /// `rpeod devices`); twice for a two-device stereo rig, cam0 first. Sets [source] kind =
+    /// "camera" and cameras; the IMU then comes from PX4 (--imu mavlink is implied).
+    #[arg(long = "camera", value_name = "URL")]
+    pub cameras: Vec<String>,
     /// Where the IMU comes from: `euroc` (the replayed folder's imu0) or `mavlink` (PX4's
     /// HIGHRES_IMU on the --mavlink link; the folder's frames then replay live on our clock);
     /// overrides [source] imu.
@@ -47,6 +52,15 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
         );
         cfg.source.kind = SourceKind::Euroc;
         cfg.source.path = PathBuf::from(path);
+    }
+    if !a.cameras.is_empty() {
+        anyhow::ensure!(
+            a.source.is_none(),
+            "--camera and --source exclude each other"
+        );
+        cfg.source.kind = SourceKind::Camera;
+        cfg.source.cameras = a.cameras.clone();
+        cfg.source.imu = ImuSourceKind::Mavlink;
     }
     if let Some(imu) = &a.imu {
         cfg.source.imu = match imu.as_str() {

@@ -12,6 +12,8 @@ use serde::{Deserialize, Serialize};
 pub enum SourceKind {
     /// Replay of an EuRoC ASL folder at `speed` x wall-clock (the stand-in for live sensors).
     Euroc,
+    /// Live cameras (`cameras`: V4L2 URLs), with the IMU from PX4 (`imu = "mavlink"`).
+    Camera,
 }
 
 /// Where `rpeod run` gets its IMU samples.
@@ -46,6 +48,15 @@ pub struct SourceConfig {
     pub frame_queue: usize,
     /// IMU samples waiting for the estimator (never dropped; 4000 = 20 s at 200 Hz).
     pub imu_queue: usize,
+    /// With `kind = "camera"`: the camera URLs, cam0 first (`v4l2:/dev/videoN?...`, see
+    /// `camera::url`); one device (mono, or stereo with `layout=sbs` / `format=Y8I`) or two.
+    pub cameras: Vec<String>,
+    /// Two devices' frames closer than this form a stereo pair, ns.
+    pub stereo_tolerance_ns: i64,
+    /// A camera without a frame for this long is closed and reopened, s.
+    pub stall_timeout_s: f64,
+    /// Reopening a lost camera backs off, doubling from 0.25 s up to this, s.
+    pub reopen_max_s: f64,
 }
 
 impl Default for SourceConfig {
@@ -58,6 +69,10 @@ impl Default for SourceConfig {
             speed: 1.0,
             frame_queue: 4,
             imu_queue: 4000,
+            cameras: Vec::new(),
+            stereo_tolerance_ns: 1_000_000,
+            stall_timeout_s: 2.0,
+            reopen_max_s: 5.0,
         }
     }
 }
@@ -84,7 +99,56 @@ impl SourceConfig {
                 "must be >= 0 (a CLOCK_MONOTONIC time in ns; 0 = at start)",
             );
         }
+        for url in &self.cameras {
+            if let Err(e) = crate::camera::CameraUrl::parse(url) {
+                return Some(("source.cameras", e.to_string()));
+            }
+        }
+        if self.cameras.len() > 2 {
+            return bad(
+                "source.cameras",
+                "one camera (mono or one stereo device) or two (cam0, cam1)",
+            );
+        }
+        if self.kind == SourceKind::Camera && self.cameras.is_empty() {
+            return bad(
+                "source.cameras",
+                "kind = \"camera\" needs at least one URL (e.g. \"v4l2:/dev/video0\")",
+            );
+        }
+        if self.stereo_tolerance_ns < 0 {
+            return bad("source.stereo_tolerance_ns", "must be >= 0");
+        }
+        let pos = |x: f64| x.is_finite() && x > 0.0;
+        if !pos(self.stall_timeout_s) {
+            return bad(
+                "source.stall_timeout_s",
+                "must be a positive number of seconds",
+            );
+        }
+        if !(self.reopen_max_s.is_finite() && self.reopen_max_s >= 0.25) {
+            return bad("source.reopen_max_s", "must be >= 0.25 s");
+        }
         None
+    }
+
+    /// The live-camera keys as the camera rig takes them.
+    pub fn rig_options(&self) -> crate::camera::RigOptions {
+        use std::time::Duration;
+        crate::camera::RigOptions {
+            stereo_tolerance_ns: self.stereo_tolerance_ns,
+            stall_timeout: Duration::from_secs_f64(self.stall_timeout_s),
+            reopen_min: Duration::from_millis(250),
+            reopen_max: Duration::from_secs_f64(self.reopen_max_s),
+        }
+    }
+
+    /// The parsed camera URLs (validated with the config).
+    pub fn camera_urls(&self) -> Result<Vec<crate::camera::CameraUrl>, crate::camera::CameraError> {
+        self.cameras
+            .iter()
+            .map(|u| crate::camera::CameraUrl::parse(u))
+            .collect()
     }
 }
 
@@ -143,5 +207,59 @@ impl ServiceConfig {
             return bad("service.duration_s", "must be >= 0 s (0 = no limit)");
         }
         None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn invalid(f: impl FnOnce(&mut SourceConfig)) -> Option<&'static str> {
+        let mut s = SourceConfig::default();
+        f(&mut s);
+        s.invalid().map(|(k, _)| k)
+    }
+
+    #[test]
+    fn camera_keys_are_checked() {
+        assert_eq!(invalid(|_| {}), None);
+        assert_eq!(
+            invalid(|s| s.kind = SourceKind::Camera),
+            Some("source.cameras")
+        );
+        assert_eq!(
+            invalid(|s| {
+                s.kind = SourceKind::Camera;
+                s.cameras = vec!["v4l2:/dev/video0?layout=sbs".into()];
+            }),
+            None
+        );
+        assert_eq!(
+            invalid(|s| s.cameras = vec!["v4l2:/dev/video0?format=RGB3".into()]),
+            Some("source.cameras")
+        );
+        assert_eq!(
+            invalid(|s| s.cameras = vec!["v4l2:/dev/video0".into(); 3]),
+            Some("source.cameras")
+        );
+        assert_eq!(
+            invalid(|s| s.stereo_tolerance_ns = -1),
+            Some("source.stereo_tolerance_ns")
+        );
+        assert_eq!(
+            invalid(|s| s.stall_timeout_s = 0.0),
+            Some("source.stall_timeout_s")
+        );
+        assert_eq!(
+            invalid(|s| s.reopen_max_s = 0.1),
+            Some("source.reopen_max_s")
+        );
+        let parsed: SourceConfig = toml::from_str(
+            "kind = \"camera\"\ncameras = [\"v4l2:/dev/video0\", \"v4l2:/dev/video2\"]\nstereo_tolerance_ns = 500000\n",
+        )
+        .unwrap();
+        assert_eq!(parsed.camera_urls().unwrap().len(), 2);
+        assert_eq!(parsed.rig_options().stereo_tolerance_ns, 500_000);
+        assert!(toml::from_str::<SourceConfig>("camera = \"v4l2:/dev/video0\"\n").is_err());
     }
 }

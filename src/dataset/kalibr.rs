@@ -245,6 +245,55 @@ impl CalibrationOverride {
     }
 }
 
+impl CalibrationOverride {
+    /// A sequence without data that holds only the imported calibration, for live sensors:
+    /// the cameras of the camchain (at `rate_hz`, Kalibr records no rate) and the IMU noise
+    /// model of `imu.yaml`, both required. `root` labels messages.
+    pub fn calibration_sequence(
+        &self,
+        root: &Path,
+        rate_hz: f64,
+    ) -> Result<super::EurocSequence, DatasetError> {
+        let chain = self.camchain.as_ref().ok_or_else(|| {
+            DatasetError::layout(root, "live cameras need a calibration: --camchain FILE")
+        })?;
+        let imu = self.imu.clone().ok_or_else(|| {
+            DatasetError::layout(
+                root,
+                "live cameras need an IMU noise model: --imu-yaml FILE",
+            )
+        })?;
+        let camera = |i: usize| {
+            chain.cameras.get(i).map(|c| super::euroc::CameraStream {
+                calib: c.calibration(rate_hz),
+                frames: Vec::new(),
+                listed_rows: 0,
+                missing_files: 0,
+            })
+        };
+        Ok(super::EurocSequence {
+            root: root.to_path_buf(),
+            name: chain.path.display().to_string(),
+            cam0: camera(0),
+            cam1: camera(1),
+            imu: Some(super::euroc::ImuStream {
+                calib: Some(imu),
+                samples: Vec::new(),
+                skipped_invalid: 0,
+            }),
+            groundtruth: None,
+            leica: None,
+            stereo_pairs: Vec::new(),
+            body_comment: None,
+            warnings: chain
+                .warnings
+                .iter()
+                .map(|w| format!("{}: {w}", chain.path.display()))
+                .collect(),
+        })
+    }
+}
+
 /// A mapping inside a file, with its key path for error messages (`cam1.intrinsics`).
 struct Node<'a> {
     path: &'a Path,
@@ -603,5 +652,36 @@ gyroscope_random_walk: 2.66e-05\nrostopic: /imu0\nupdate_rate: 200.0\n";
         .unwrap_err()
         .to_string();
         assert!(e.contains("`imu0.gyroscope_random_walk`: missing"), "{e}");
+    }
+
+    #[test]
+    fn a_calibration_sequence_holds_the_camchain_and_imu() {
+        let imu_text = "accelerometer_noise_density: 1.86e-03\naccelerometer_random_walk: 4.33e-04\n\
+gyroscope_noise_density: 1.87e-04\ngyroscope_random_walk: 2.66e-05\nupdate_rate: 200.0\n";
+        let chain = KalibrCamchain::parse(p(), CHAIN).unwrap();
+        let imu = parse_imu_yaml(Path::new("imu.yaml"), imu_text).unwrap();
+        let both = CalibrationOverride {
+            camchain: Some(chain.clone()),
+            imu: Some(imu.clone()),
+        };
+        let seq = both.calibration_sequence(Path::new("live"), 30.0).unwrap();
+        let cam0 = seq.cam0.as_ref().unwrap();
+        assert_eq!(cam0.calib, chain.cameras[0].calibration(30.0));
+        assert!(cam0.frames.is_empty());
+        assert_eq!(seq.cam1.as_ref().unwrap().calib.width, 640);
+        assert_eq!(seq.imu.as_ref().unwrap().calib.as_ref(), Some(&imu));
+        assert!(seq.stereo_pairs.is_empty());
+        let no_imu = CalibrationOverride {
+            camchain: Some(chain),
+            imu: None,
+        };
+        let e = no_imu
+            .calibration_sequence(Path::new("live"), 30.0)
+            .unwrap_err();
+        assert!(e.to_string().contains("--imu-yaml"), "{e}");
+        let e = CalibrationOverride::default()
+            .calibration_sequence(Path::new("live"), 30.0)
+            .unwrap_err();
+        assert!(e.to_string().contains("--camchain"), "{e}");
     }
 }

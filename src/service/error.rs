@@ -11,8 +11,14 @@ use crate::target::TargetError;
 /// Why the service could not start (once running, problems are logged, not fatal).
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
-    #[error("no source: set [source] path or pass --source euroc:DIR")]
+    #[error("no source: set [source] path or pass --source euroc:DIR (or --camera URL)")]
     NoSource,
+    #[error(transparent)]
+    Camera(#[from] crate::camera::CameraError),
+    #[error(
+        "[source] kind = \"camera\" takes its IMU from PX4: set [source] imu = \"mavlink\" (or pass --imu mavlink) and [mavlink] url"
+    )]
+    CameraWithoutMavlinkImu,
     #[error(transparent)]
     Dataset(#[from] DatasetError),
     #[error(

@@ -82,7 +82,7 @@ pub fn run_with(
     let (ack_tx, ack_rx) = bounded::<(MavCmd, MavResult)>(16);
     let mut threads = Vec::new();
 
-    let (source, depth_shift) = ingest::source(cfg, o.seq, stereo, live_imu);
+    let (source, depth_shift) = ingest::source(cfg, o.seq, o.rig, stereo, live_imu);
     let live_imu_tx = live_imu.then(|| imu_tx.clone());
     threads.push(ingest::start(
         shared.clone(),

@@ -1,11 +1,13 @@
-//! Where the pipeline's sensor data comes from. The ingest thread only knows [`Source`]: a live
-//! camera (V4L2, say) is another implementation delivering [`Event::Frame`]s stamped on our
-//! clock, and the pipeline does not change. The IMU comes either from the same source (the
+//! Where the pipeline's sensor data comes from. The ingest thread only knows [`Source`]: the
+//! live cameras ([`LiveCameras`], `crate::camera`) deliver [`Event::Frame`]s stamped on our
+//! clock just as the replays do, and the pipeline does not change. The IMU comes either from the same source (the
 //! EuRoC replay) or, with `[source] imu = "mavlink"`, from the autopilot link
 //! (`link::highres_imu`), which feeds the same IMU queue from the MAVLink receive thread.
 
 use std::time::Duration;
 
+use crate::camera::Rig;
+use crate::dataset::player::Frame;
 use crate::dataset::{EurocSequence, Event, Player, PlayerOptions};
 use crate::link::clock::monotonic_ns;
 use crate::types::TimestampNs;
@@ -146,5 +148,34 @@ impl Source for ReplayCamera {
             self.seq.root.display(),
             self.start_ns
         )
+    }
+}
+
+/// Live cameras (`[source] kind = "camera"`): the rig's frames on CLOCK_MONOTONIC, cam1 only
+/// when the run is stereo. A lost or stalled camera is reopened inside the rig; until it is
+/// back no frames come, and the health check sees that.
+pub struct LiveCameras {
+    pub rig: Rig,
+    pub stereo: bool,
+}
+
+impl Source for LiveCameras {
+    fn run(self: Box<Self>, stopped: &dyn Fn() -> bool, sink: &mut dyn FnMut(Event) -> bool) {
+        let stereo = self.stereo;
+        let mut index = 0;
+        self.rig.run(stopped, &mut |f| {
+            let frame = Frame {
+                t_ns: f.t_ns,
+                index,
+                cam0: f.cam0,
+                cam1: f.cam1.filter(|_| stereo),
+            };
+            index += 1;
+            sink(Event::Frame(frame))
+        });
+    }
+
+    fn describe(&self) -> String {
+        self.rig.describe()
     }
 }

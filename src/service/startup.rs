@@ -11,7 +11,8 @@ use nalgebra::Isometry3;
 use super::error::ServiceError;
 use super::odometry::Odometry;
 use crate::calib::CameraCalibration;
-use crate::config::{Config, ImuSourceKind, OdometryKind};
+use crate::camera::Rig;
+use crate::config::{Config, ImuSourceKind, OdometryKind, SourceKind};
 use crate::dataset::EurocSequence;
 use crate::dataset::kalibr::CalibrationOverride;
 use crate::detector::{Detector, DetectorOptions};
@@ -20,8 +21,10 @@ use crate::target::DepthStream;
 
 /// Everything a run needs, opened and checked.
 pub(super) struct Opened {
-    /// The source folder, for logs.
+    /// The source folder (or the first camera URL), for logs.
     pub root: PathBuf,
+    /// `[source] kind = "camera"`: the opened live cameras (formats negotiated, sizes checked).
+    pub rig: Option<Rig>,
     pub seq: EurocSequence,
     pub cam0: CameraCalibration,
     /// cam1's calibration when stereo is on.
@@ -62,15 +65,11 @@ pub(super) fn open(
             return Err(ServiceError::LiveGroundTruth);
         }
     }
-    if cfg.source.path.as_os_str().is_empty() {
-        return Err(ServiceError::NoSource);
+    let live_cameras = cfg.source.kind == SourceKind::Camera;
+    if live_cameras && !live_imu {
+        return Err(ServiceError::CameraWithoutMavlinkImu);
     }
-    let root = cfg.source.path.clone();
-    let mut seq = EurocSequence::open(&root, &cfg.read_options())?;
-    // `[calibration]` (the CLI's --camchain / --imu-yaml land there): Kalibr's figures replace
-    // the folder's; the camchain's time shift is already the estimator's time offset.
-    let cal = &cfg.calibration;
-    CalibrationOverride::read(cal.camchain.as_deref(), cal.imu.as_deref())?.apply(&mut seq)?;
+    let (root, seq) = open_sequence(cfg, live_cameras)?;
     let cam0 = seq
         .cam0
         .as_ref()
@@ -80,7 +79,24 @@ pub(super) fn open(
     if seq.imu.is_none() && !live_imu {
         return Err(ServiceError::MissingStream(root.clone(), "imu0"));
     }
-    let stereo = cfg.frontend.stereo && seq.cam1.is_some() && !seq.stereo_pairs.is_empty();
+    let rig = if live_cameras {
+        let cam1 = seq.cam1.as_ref().map(|c| &c.calib);
+        let urls = cfg.source.camera_urls()?;
+        let opener: crate::camera::rig::Opener = std::sync::Arc::new(crate::camera::v4l2::open);
+        Some(Rig::open(
+            &urls,
+            &cam0,
+            cam1,
+            opener,
+            cfg.source.rig_options(),
+        )?)
+    } else {
+        None
+    };
+    let stereo = match &rig {
+        Some(r) => cfg.frontend.stereo && r.stereo(),
+        None => cfg.frontend.stereo && seq.cam1.is_some() && !seq.stereo_pairs.is_empty(),
+    };
     let cam1 = seq
         .cam1
         .as_ref()
@@ -97,6 +113,7 @@ pub(super) fn open(
     let t_flu_imu = cfg.mounting().expect("validated with the config");
     Ok(Opened {
         root,
+        rig,
         seq,
         cam0,
         cam1,
@@ -107,6 +124,32 @@ pub(super) fn open(
         link,
         t_flu_imu,
     })
+}
+
+/// The sequence the run's calibration comes from, with `[calibration]` (the CLI's --camchain /
+/// --imu-yaml land there) applied: Kalibr's figures replace the folder's, and the camchain's
+/// time shift is already the estimator's time offset. Live cameras take it from `[source] path`
+/// when set (a recorded folder's sensor.yaml), else from the Kalibr files alone.
+fn open_sequence(
+    cfg: &Config,
+    live_cameras: bool,
+) -> Result<(PathBuf, EurocSequence), ServiceError> {
+    let cal = &cfg.calibration;
+    let imported = CalibrationOverride::read(cal.camchain.as_deref(), cal.imu.as_deref())?;
+    if live_cameras && cfg.source.path.as_os_str().is_empty() {
+        let root = PathBuf::from(cfg.source.cameras.join(" + "));
+        let urls = cfg.source.camera_urls()?;
+        let rate = urls.iter().find_map(|u| u.fps).unwrap_or(20.0);
+        let seq = imported.calibration_sequence(&root, rate)?;
+        return Ok((root, seq));
+    }
+    if cfg.source.path.as_os_str().is_empty() {
+        return Err(ServiceError::NoSource);
+    }
+    let root = cfg.source.path.clone();
+    let mut seq = EurocSequence::open(&root, &cfg.read_options())?;
+    imported.apply(&mut seq)?;
+    Ok((root, seq))
 }
 
 /// `[target] model` and the folder's depth0 stream (with neither depth nor stereo, detections

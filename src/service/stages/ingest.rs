@@ -8,6 +8,7 @@ use std::time::Instant;
 use crossbeam_channel::Sender;
 
 use super::{Stage, spawn};
+use crate::camera::Rig;
 use crate::config::Config;
 use crate::dataset::player::Frame;
 use crate::dataset::{EurocSequence, Event};
@@ -15,20 +16,23 @@ use crate::link::clock::monotonic_ns;
 use crate::service::error::ServiceError;
 use crate::service::queue::DropOldestSender;
 use crate::service::shared::{Shared, Stamped, lock};
-use crate::service::source::{EurocReplay, ReplayCamera, Source};
+use crate::service::source::{EurocReplay, LiveCameras, ReplayCamera, Source};
 use crate::service::stats::Counters;
 use crate::types::{ImuSample, TimestampNs};
 
-/// The source `cfg` asks for over `seq`, and the shift from its frames' times back onto the
-/// recording's (for the depth0 stream): with the MAVLink IMU the frames replay live on our
-/// clock, else the folder replays on its own clock (shift 0).
+/// The source `cfg` asks for over `seq` (or the opened live cameras `rig`), and the shift from
+/// its frames' times back onto the recording's (for the depth0 stream): with the MAVLink IMU
+/// the frames replay live on our clock, else the folder replays on its own clock (shift 0).
 pub(in crate::service) fn source(
     cfg: &Config,
     seq: EurocSequence,
+    rig: Option<Rig>,
     stereo: bool,
     live_imu: bool,
 ) -> (Box<dyn Source>, TimestampNs) {
-    let (source, depth_shift): (Box<dyn Source>, TimestampNs) = if live_imu {
+    let (source, depth_shift): (Box<dyn Source>, TimestampNs) = if let Some(rig) = rig {
+        (Box::new(LiveCameras { rig, stereo }), 0)
+    } else if live_imu {
         let start = match cfg.source.replay_start_mono_ns {
             0 => monotonic_ns(),
             t => t,
