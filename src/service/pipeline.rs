@@ -85,7 +85,7 @@ pub fn run_with(
     // The GPU opens (hundreds of ms) before ingest starts, so no frame waits on it and a
     // failure leaves no thread running.
     let gpu = frontend::gpu(cfg)?;
-    let (source, depth_shift) = ingest::source(cfg, o.seq, stereo, live_imu);
+    let (source, depth_shift) = ingest::source(cfg, o.seq, o.rig, stereo, live_imu);
     let live_imu_tx = live_imu.then(|| imu_tx.clone());
     threads.push(ingest::start(
         shared.clone(),
