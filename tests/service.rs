@@ -64,6 +64,89 @@ fn f(j: &serde_json::Value, k: &str) -> f64 {
         .unwrap_or_else(|| panic!("`{k}` missing in {j}"))
 }
 
+/// Times (ns) of a sequence's `mav0/<stream>/data.csv`.
+fn stream_times(seq: &Path, stream: &str) -> Vec<i64> {
+    std::fs::read_to_string(seq.join("mav0").join(stream).join("data.csv"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+        .map(|l| l.split(',').next().unwrap().trim().parse().unwrap())
+        .collect()
+}
+
+/// One ODOMETRY as the fake autopilot logged it.
+#[derive(Debug, Clone, Copy)]
+struct Odo {
+    rx_ns: i64,
+    stamp_ns: i64,
+    quality: i64,
+    pose_var: f64,
+}
+
+fn odometry_log(j: &serde_json::Value) -> Vec<Odo> {
+    j["odometry_log"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| Odo {
+            rx_ns: e[0].as_i64().unwrap(),
+            stamp_ns: e[1].as_i64().unwrap() * 1000,
+            quality: e[2].as_i64().unwrap(),
+            pose_var: e[3].as_f64().unwrap_or(f64::NAN),
+        })
+        .collect()
+}
+
+/// How far (ms) `stamp` is from the nearest of `times` moved onto our clock by `shift`.
+fn stamp_err_ms(stamp: i64, times: &[i64], shift: i64) -> f64 {
+    let t = stamp - shift;
+    let k = times.partition_point(|&x| x < t);
+    [k.checked_sub(1), Some(k)]
+        .into_iter()
+        .flatten()
+        .filter_map(|i| times.get(i))
+        .map(|&x| (x - t).abs() as f64 * 1e-6)
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// EKF2's view of the whole stream: nothing refused by its acceptance rule, no unknown
+/// covariance or failed quality, `time_usec` strictly increasing.
+fn assert_ekf2_accepts_all(j: &serde_json::Value) {
+    for k in [
+        "time_usec_non_increasing",
+        "ev_rejected_not_newer",
+        "ev_rejected_too_close",
+        "ev_quality_rejected",
+        "ev_nan_covariance",
+    ] {
+        assert_eq!(f(j, k), 0.0, "{k}: {j}");
+    }
+    assert_eq!(f(j, "ev_accepted"), f(j, "odometry"));
+}
+
+/// Every ODOMETRY's stamp (its state's measurement time on our clock) precedes its receipt by
+/// the autopilot (same machine, same CLOCK_MONOTONIC): a stamp from the future would be a
+/// wrong clock anchor.
+fn assert_measured_before_received(j: &serde_json::Value) {
+    let log = odometry_log(j);
+    let ahead = log.iter().filter(|o| o.stamp_ns > o.rx_ns).count();
+    let lag: Vec<f64> = log
+        .iter()
+        .map(|o| (o.rx_ns - o.stamp_ns) as f64 * 1e-6)
+        .collect();
+    println!(
+        "stamp -> received, ms: min {:.1} max {:.1}",
+        lag.iter().copied().fold(f64::INFINITY, f64::min),
+        lag.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+    );
+    assert_eq!(
+        ahead,
+        0,
+        "{ahead} of {} stamped after their receipt",
+        log.len()
+    );
+}
+
 /// The whole service, once: odometry, heartbeat, timesync, follow setpoints, OFFBOARD/arm
 /// requests, a forced reset, malformed input, and SIGTERM.
 #[test]
@@ -205,16 +288,40 @@ fn service_against_a_fake_autopilot() {
     );
     assert!((f(&j, "heartbeat_hz") - 1.0).abs() < 0.1);
     assert!(hb.iter().all(|h| h["type"] == 18 && h["autopilot"] == 8));
-    // ODOMETRY: rate, quaternions, frames, estimator, ground truth in NED/FRD.
+    // ODOMETRY: one per camera frame (10 Hz), each stamped with its frame's capture time on
+    // our clock, all accepted by EKF2's rule; quaternions, frames, estimator, ground truth.
     assert!(
-        f(&j, "odometry_hz") >= 30.0,
+        f(&j, "odometry_hz") >= 9.0,
         "ODOMETRY at {} Hz",
         j["odometry_hz"]
+    );
+    assert_ekf2_accepts_all(&j);
+    assert_measured_before_received(&j);
+    let shift = r["odometry_stamp_shift_ns"].as_i64().expect("stamp shift");
+    let (cam, imu) = (stream_times(&seq, "cam0"), stream_times(&seq, "imu0"));
+    let log_odo = odometry_log(&j);
+    let mut on_frames = 0;
+    for o in &log_odo {
+        let e = stamp_err_ms(o.stamp_ns, &cam, shift);
+        // A state propagated while vision was degraded (the reset) carries an IMU time.
+        assert!(
+            e < 1.0 || stamp_err_ms(o.stamp_ns, &imu, shift) < 1.0,
+            "stamp {} is {e} ms from any frame",
+            o.stamp_ns
+        );
+        on_frames += usize::from(e < 1.0);
+    }
+    // Only the reset's degraded stretch (if any) carries IMU-propagated states.
+    assert!(
+        (log_odo.len() - on_frames) as f64 <= f(&r, "odometry_degraded"),
+        "{on_frames} of {} on frames, {} degraded",
+        log_odo.len(),
+        r["odometry_degraded"]
     );
     assert!(f(&j, "quat_norm_err_max") < 1e-6);
     assert_eq!(j["bad_frames"], 0);
     assert_eq!(j["bad_estimator_type"], 0);
-    assert!(f(&j, "pos_err_samples") > 250.0);
+    assert!(f(&j, "pos_err_samples") > 60.0);
     // The sliding-window VIO against the simulator's ground truth (after PX4's initial
     // alignment, in the fake), through a forced reset half way.
     assert!(
@@ -232,7 +339,7 @@ fn service_against_a_fake_autopilot() {
         j["att_err_max_deg"]
     );
     assert!(
-        f(&j, "gt_progress") > 200.0,
+        f(&j, "gt_progress") > 50.0,
         "ODOMETRY must move along the trajectory"
     );
     assert!(f(&j, "quality_min") >= 1.0, "quality {}", j["quality_min"]);
@@ -249,7 +356,7 @@ fn service_against_a_fake_autopilot() {
     // rpeod kept answering and streaming after the last of them.
     assert_eq!(j["garbage_sent"], 3);
     assert!(f(&j, "replies_after_garbage") >= 1.0);
-    assert!(f(&j, "odometry_after_garbage") >= 30.0);
+    assert!(f(&j, "odometry_after_garbage") >= 10.0);
     // Follow: position + yaw setpoints at >= 10 Hz in LOCAL_NED, at the standoff from the
     // target's ground truth while it is tracked.
     assert!(
@@ -294,6 +401,15 @@ fn service_against_a_fake_autopilot() {
     // rpeod's own view.
     assert!(f(&r, "frames_in") >= 80.0);
     assert_eq!(r["estimator"], "sliding-window VIO");
+    assert_eq!(r["vision"]["state"], "tracking", "{}", r["vision"]);
+    assert!(
+        log.contains("vision tracking"),
+        "the status line names the state"
+    );
+    println!(
+        "latency: frame -> ODOMETRY {}, stamp -> ODOMETRY {}",
+        r["latency_frame_to_odometry"], r["latency_stamp_to_odometry"]
+    );
 }
 
 /// `--follow` without a model fails at start, naming the fix.
@@ -624,7 +740,17 @@ fn mavlink_imu_against_a_fake_autopilot() {
 
     // ODOMETRY against the ground truth at ODOMETRY's own time (after EKF2's initial yaw and
     // position alignment in the fake).
-    assert!(f(&j, "odometry_time_matched") > 300.0, "{j}");
+    assert!(f(&j, "odometry_time_matched") > 60.0, "{j}");
+    // Every stamp is a camera frame's capture time (the replay's due time on our clock).
+    assert_ekf2_accepts_all(&j);
+    assert_measured_before_received(&j);
+    let cam = stream_times(&seq, "cam0");
+    let shift = epoch - cam[0];
+    assert_eq!(r["odometry_stamp_shift_ns"], 0);
+    for o in odometry_log(&j) {
+        let e = stamp_err_ms(o.stamp_ns, &cam, shift);
+        assert!(e < 1.0, "stamp {} is {e} ms from any frame", o.stamp_ns);
+    }
     assert!(f(&j, "quality_min") >= 1.0, "quality {}", j["quality_min"]);
     assert!(
         f(&j, "pos_err_time_median") < 0.05 && f(&j, "pos_err_time_max") < 0.15,
@@ -638,7 +764,7 @@ fn mavlink_imu_against_a_fake_autopilot() {
         "attitude error median {} deg",
         j["att_err_time_median_deg"]
     );
-    assert!(f(&j, "gt_progress") > 200.0);
+    assert!(f(&j, "gt_progress") > 50.0);
 }
 
 /// Configurations the MAVLink IMU cannot run with are refused at start, naming the key.
@@ -662,4 +788,193 @@ fn mavlink_imu_combinations_are_refused() {
     common::assert_clean_failure(&o, &["speed must be 1.0"]);
     let o = common::rpeod(&["run", "--source", &src, "--imu", "serial"]);
     common::assert_clean_failure(&o, &["--imu serial"]);
+}
+
+/// A dead camera: from 10 s to 12 s of the recording every cam0 image is text (undecodable, so
+/// no frame reaches the estimator while the IMU goes on). Vision must turn degraded within
+/// 0.5 s of the last good frame (ODOMETRY then carries IMU-propagated states with a growing
+/// covariance and a falling quality), lost and ODOMETRY stopped within 1.5 s, and tracking
+/// again, with ODOMETRY, once frames return; EKF2's acceptance rule refuses nothing.
+#[test]
+fn a_dead_camera_degrades_stops_odometry_and_recovers() {
+    let _serial = serial();
+    let Some(python) = python_with_pymavlink() else {
+        skip_or_panic("no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    simulate(
+        &seq,
+        &SimOptions {
+            seconds: 15.0,
+            rate_cam_hz: 10.0,
+            photos: common::shared("data/images"),
+            ..SimOptions::default()
+        },
+        &|_, _| {},
+    )
+    .unwrap();
+    let cam = stream_times(&seq, "cam0");
+    // Late enough for the fake autopilot to be listening (python starts slowly on a loaded
+    // machine), with 3 s of frames after it.
+    let (dead_from, dead_to) = (cam[0] + 10_000_000_000, cam[0] + 12_000_000_000);
+    let mut killed = 0;
+    for &t in cam.iter().filter(|&&t| (dead_from..dead_to).contains(&t)) {
+        let png = seq.join(format!("mav0/cam0/data/{t}.png"));
+        assert!(png.is_file(), "{}", png.display());
+        std::fs::write(&png, "this camera is dead\n").unwrap();
+        killed += 1;
+    }
+    assert_eq!(killed, 20);
+    let cfg = dir.path().join("config.toml");
+    std::fs::write(&cfg, "[service]\nstatus_interval_s = 1.0\n").unwrap();
+    let port = free_udp_port();
+    let log_path = dir.path().join("rpeod.log");
+    let mut rpeod = Command::new(env!("CARGO_BIN_EXE_rpeod"))
+        .args(["--config", cfg.to_str().unwrap(), "run"])
+        .args(["--source", &format!("euroc:{}", seq.display())])
+        .args(["--mavlink", &format!("udpin:127.0.0.1:{port}")])
+        .env_remove("RUST_LOG")
+        .env_remove("NOTIFY_SOCKET")
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    let fake = Command::new(&python)
+        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
+        .args(["--port", &port.to_string(), "--duration", "16"])
+        .args(["--sequence", seq.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let fake = fake.wait_with_output().unwrap();
+    let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
+    assert!(
+        fake.status.success(),
+        "fake autopilot failed:\n{}\nrpeod log:\n{}",
+        common::stderr(&fake),
+        log()
+    );
+    if rpeod.try_wait().unwrap().is_none() {
+        let pid = nix::unistd::Pid::from_raw(rpeod.id() as i32);
+        nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).unwrap();
+    }
+    let status = rpeod.wait().unwrap();
+    let mut out = String::new();
+    rpeod
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    let log = log();
+    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
+    let j: serde_json::Value = serde_json::from_str(common::stdout(&fake).trim()).unwrap();
+    let r: serde_json::Value = serde_json::from_str(out.trim())
+        .unwrap_or_else(|e| panic!("rpeod's report is not JSON ({e}): {out}\n{log}"));
+    for l in log
+        .lines()
+        .filter(|l| l.contains("status:") || l.contains("vision"))
+    {
+        println!("{l}");
+    }
+    println!("vision: {}", r["vision"]);
+    println!(
+        "ODOMETRY gaps seen by the autopilot: {}",
+        j["odometry_gaps"]
+    );
+    assert_ekf2_accepts_all(&j);
+    assert_measured_before_received(&j);
+
+    // Our clock = the recording's + shift (the ODOMETRY stream's anchor). The reference is
+    // the autopilot's receipt of the last pre-blackout frame's ODOMETRY: fresh vision until
+    // then (health runs from the estimates' publication; their stamps carry the capture).
+    let shift = r["odometry_stamp_shift_ns"].as_i64().expect("stamp shift");
+    let (dead_from, first_back) = (
+        dead_from + shift,
+        cam.iter().find(|&&t| t >= dead_to).unwrap() + shift,
+    );
+    let odo = odometry_log(&j);
+    let good = *odo
+        .iter()
+        .rev()
+        .find(|o| o.stamp_ns < dead_from && stamp_err_ms(o.stamp_ns, &cam, shift) < 0.002)
+        .expect("a frame's ODOMETRY before the blackout");
+    let transitions: Vec<(i64, String)> = r["vision"]["log"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            (
+                t["mono_ns"].as_i64().unwrap(),
+                t["to"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    let after = |from: i64, to: &str| {
+        transitions
+            .iter()
+            .find(|(t, s)| *t > from && s == to)
+            .map(|(t, _)| *t)
+            .unwrap_or_else(|| panic!("no {to} after {from}: {transitions:?}"))
+    };
+    let s = |ns: i64| ns as f64 * 1e-9;
+    let degraded = after(good.rx_ns, "degraded");
+    let lost = after(degraded, "lost");
+    let back = after(lost, "tracking");
+    println!(
+        "last frame's ODOMETRY -> degraded {:.3} s, -> lost {:.3} s; frames back -> tracking {:.3} s",
+        s(degraded - good.rx_ns),
+        s(lost - good.rx_ns),
+        s(back - first_back)
+    );
+    assert!(
+        (0.28..=0.5).contains(&s(degraded - good.rx_ns)),
+        "degraded {:.3} s after the last frame's ODOMETRY",
+        s(degraded - good.rx_ns)
+    );
+    assert!(
+        s(lost - good.rx_ns) <= 1.5,
+        "lost after {:.3} s",
+        s(lost - good.rx_ns)
+    );
+
+    // What the autopilot saw: after the last frame, IMU-propagated states with growing
+    // variance and falling quality, then nothing until the camera is back.
+    let gap: Vec<&Odo> = odo
+        .iter()
+        .filter(|o| o.stamp_ns > good.stamp_ns && o.stamp_ns < first_back / 1000 * 1000)
+        .collect();
+    assert!(gap.len() >= 5, "propagated ODOMETRY in the gap: {gap:?}");
+    assert!(
+        gap.windows(2)
+            .all(|w| w[1].pose_var > w[0].pose_var && w[1].quality <= w[0].quality),
+        "{gap:?}"
+    );
+    assert!(
+        gap.last().unwrap().quality < good.quality,
+        "{gap:?} after {good:?}"
+    );
+    assert!(gap.first().unwrap().pose_var > good.pose_var);
+    let last_rx = gap.last().unwrap().rx_ns;
+    assert!(
+        s(last_rx - good.rx_ns) <= 1.5,
+        "ODOMETRY went on {:.3} s after the last frame's",
+        s(last_rx - good.rx_ns)
+    );
+    let resumed = odo
+        .iter()
+        .find(|o| o.stamp_ns >= first_back)
+        .expect("ODOMETRY once frames return");
+    assert!(
+        s(resumed.rx_ns - first_back) < 2.0,
+        "ODOMETRY resumed {:.3} s after the frames",
+        s(resumed.rx_ns - first_back)
+    );
+    assert!(f(&r, "odometry_degraded") >= 5.0, "{r}");
+    let seconds = &r["vision"]["seconds"];
+    assert!(seconds[2].as_f64().unwrap() > 0.5, "degraded {seconds}");
+    assert!(seconds[3].as_f64().unwrap() > 0.5, "lost {seconds}");
 }

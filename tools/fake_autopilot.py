@@ -20,6 +20,16 @@ HIGHRES_IMU with NaN fields (rpeod must skip and count them). rpeod then stamps 
 estimate's time on its clock, so positions are also compared with the ground truth AT THAT TIME
 (`pos_err_time_*`), which the space-nearest comparison below cannot see.
 
+ODOMETRY goes through EKF2's external-vision acceptance rule (PX4's
+`src/modules/ekf2/EKF/estimator_interface.cpp`, `setExtVisionData`): a sample is buffered only
+when its time is at least the minimum observation interval (`--ev-min-interval-us`, one EKF2
+update period: 10 ms by default) after the newest buffered one; the rest are counted as not
+newer (`ev_rejected_not_newer`) or too close (`ev_rejected_too_close`). With EKF2_EV_QMIN = 1
+(the README's advice) samples of quality < 1 are counted as `ev_quality_rejected`, and those with
+an unknown (NaN) covariance as `ev_nan_covariance`. `odometry_log` lists every ODOMETRY as
+[receipt CLOCK_MONOTONIC ns, time_usec, quality, first pose variance] and `odometry_gaps` the
+receipt gaps over 0.2 s as [start s, length s], so the test can see the stream's state changes.
+
 ODOMETRY positions are compared with the sequence's ground truth converted to NED/FRD by the
 nearest ground-truth sample (rpeod stamps ODOMETRY with its own clock, not the dataset's), after
 the initial alignment PX4's EKF2 would also make: the first ODOMETRY (the simulated vehicle hovers
@@ -109,6 +119,7 @@ def main():
                     help="stream HIGHRES_IMU: CLOCK_MONOTONIC time of the first cam0 frame")
     ap.add_argument("--ignore-interval-requests", type=int, default=0)
     ap.add_argument("--nan-imu", type=int, default=0)
+    ap.add_argument("--ev-min-interval-us", type=int, default=10000)
     a = ap.parse_args()
 
     gt = read_csv(os.path.join(a.sequence, "mav0/state_groundtruth_estimate0/data.csv"))
@@ -176,7 +187,13 @@ def main():
         "odometry_after_garbage": 0,
         "imu_sent": 0, "imu_nan_sent": 0, "interval_requests": [], "imu_stride": None,
         "odometry_time_matched": 0,
+        "ev_accepted": 0, "ev_rejected_not_newer": 0, "ev_rejected_too_close": 0,
+        "ev_quality_rejected": 0, "ev_nan_covariance": 0, "time_usec_non_increasing": 0,
+        "odometry_log": [], "odometry_gaps": [],
     }
+    ev_last_accepted = None  # time_usec of the newest sample EKF2 buffered
+    ev_prev_t = None  # time_usec of the previous ODOMETRY
+    ev_prev_rx = None
     imu_next = 0  # the next recorded IMU sample (samples happen whether or not they are sent)
     imu_stride = None  # None until SET_MESSAGE_INTERVAL asked for HIGHRES_IMU
     imu_first_sent = None
@@ -268,6 +285,27 @@ def main():
                 res["bad_estimator_type"] += 1
             res["reset_counters"].append(m.reset_counter)
             res["quality"].append(m.quality)
+            rx_ns = time.monotonic_ns()
+            pv = m.pose_covariance[0]
+            res["odometry_log"].append([rx_ns, m.time_usec, m.quality, None if math.isnan(pv) else pv])
+            if ev_prev_rx is not None and rx_ns - ev_prev_rx > 200_000_000:
+                res["odometry_gaps"].append([round((ev_prev_rx / 1e9) - start, 3),
+                                             round((rx_ns - ev_prev_rx) / 1e9, 3)])
+            ev_prev_rx = rx_ns
+            if ev_prev_t is not None and m.time_usec <= ev_prev_t:
+                res["time_usec_non_increasing"] += 1
+            ev_prev_t = m.time_usec
+            if math.isnan(m.pose_covariance[0]):
+                res["ev_nan_covariance"] += 1
+            if m.quality < 1:
+                res["ev_quality_rejected"] += 1
+            if ev_last_accepted is not None and m.time_usec <= ev_last_accepted:
+                res["ev_rejected_not_newer"] += 1
+            elif ev_last_accepted is not None and m.time_usec < ev_last_accepted + a.ev_min_interval_us:
+                res["ev_rejected_too_close"] += 1
+            else:
+                res["ev_accepted"] += 1
+                ev_last_accepted = m.time_usec
             q_odo = tuple(m.q)
             if imu_mode:
                 # rpeod stamps ODOMETRY with the estimate's time on its clock (CLOCK_MONOTONIC).

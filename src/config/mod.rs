@@ -24,7 +24,9 @@ pub use crate::eval::EvalConfig;
 pub use crate::frontend::{Backend, FrontendConfig};
 pub use crate::link::config::{EUROC_T_FLU_IMU, FollowConfig, MavlinkConfig};
 pub use crate::target::TargetConfig;
-pub use service::{ImuSourceKind, OdometryKind, ServiceConfig, SourceConfig, SourceKind};
+pub use service::{
+    HealthTimeouts, ImuSourceKind, OdometryKind, ServiceConfig, SourceConfig, SourceKind,
+};
 
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
@@ -227,7 +229,7 @@ mod tests {
         let p = Path::new("my.toml");
         let e = |t: &str| Config::parse(p, t).unwrap_err().to_string();
         assert!(e("[mavlink]\nurl = \"tcp:x\"\n").contains("mavlink.url"));
-        assert!(e("[mavlink]\nodometry_max_hz = 10.0\n").contains("mavlink.odometry_max_hz"));
+        assert!(e("[mavlink]\nodometry_max_hz = 100.0\n").contains("mavlink.odometry_max_hz"));
         assert!(
             e("[mavlink]\nt_flu_imu = [2.0,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]\n")
                 .contains("mavlink.t_flu_imu")
@@ -254,6 +256,12 @@ mod tests {
         let d = Config::default().mounting().unwrap();
         assert!((d * nalgebra::Vector3::z() - nalgebra::Vector3::x()).norm() < 1e-12);
         assert!(e("[service]\nwatchdog = 1\n").contains("watchdog"));
+        let lost_first = "[service]\nhealth_timeout_s = { degraded = 1.0, lost = 0.5 }\n";
+        assert!(e(lost_first).contains("service.health_timeout_s"));
+        assert!(e("[service]\nhealth_timeout_s = { stale = 1.0 }\n").contains("stale"));
+        let c = Config::parse(p, "[service]\nhealth_timeout_s = { lost = 2.0 }\n").unwrap();
+        let h = c.service.health_timeout_s;
+        assert_eq!((h.degraded, h.lost, h.autopilot), (0.3, 2.0, 3.0));
         let c = Config::parse(p, "[mavlink]\nurl = \"udpin:0.0.0.0:14540\"\n").unwrap();
         assert_eq!(c.mavlink.url, "udpin:0.0.0.0:14540");
     }

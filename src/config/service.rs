@@ -94,13 +94,37 @@ impl SourceConfig {
 pub struct ServiceConfig {
     /// A `status` log line every this many seconds, s.
     pub status_interval_s: f64,
-    /// The pipeline is healthy (systemd WATCHDOG=1 pings) while an estimate came within this, s.
-    pub health_timeout_s: f64,
+    /// The health limits, s: vision degraded / lost after the last camera-frame estimate, and
+    /// the autopilot's silence (the watchdog follows the threads, not these).
+    pub health_timeout_s: HealthTimeouts,
     /// Stop after this long, s (0 = run until SIGTERM/SIGINT or the source ends).
     pub duration_s: f64,
     /// The estimator: `vio` (the sliding-window VIO) or `ground-truth` (replays the sequence's
     /// ground truth, as a motion-capture feed would; for link tests, not odometry).
     pub odometry: OdometryKind,
+}
+
+/// `[service] health_timeout_s`: `{ degraded = 0.3, lost = 1.0, autopilot = 3.0 }`, s.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HealthTimeouts {
+    /// Degraded (IMU only: the ODOMETRY covariance grows, its quality drops) this long after
+    /// the last camera-frame estimate.
+    pub degraded: f64,
+    /// Lost (ODOMETRY stops, so EKF2's and PX4's own failsafes act) this long after it.
+    pub lost: f64,
+    /// No autopilot HEARTBEAT for this long is reported as unhealthy (with a link).
+    pub autopilot: f64,
+}
+
+impl Default for HealthTimeouts {
+    fn default() -> Self {
+        HealthTimeouts {
+            degraded: 0.3,
+            lost: 1.0,
+            autopilot: 3.0,
+        }
+    }
 }
 
 /// `[service] odometry`.
@@ -115,7 +139,7 @@ impl Default for ServiceConfig {
     fn default() -> Self {
         ServiceConfig {
             status_interval_s: 5.0,
-            health_timeout_s: 2.0,
+            health_timeout_s: HealthTimeouts::default(),
             duration_s: 0.0,
             odometry: OdometryKind::Vio,
         }
@@ -133,10 +157,17 @@ impl ServiceConfig {
                 "must be a positive number of seconds",
             );
         }
-        if !pos(self.health_timeout_s) {
+        let h = &self.health_timeout_s;
+        if !(pos(h.degraded) && pos(h.lost) && pos(h.autopilot)) {
             return bad(
                 "service.health_timeout_s",
-                "must be a positive number of seconds",
+                "degraded, lost and autopilot must be positive numbers of seconds",
+            );
+        }
+        if h.lost <= h.degraded {
+            return bad(
+                "service.health_timeout_s",
+                "lost must be longer than degraded",
             );
         }
         if !(self.duration_s.is_finite() && self.duration_s >= 0.0) {

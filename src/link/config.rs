@@ -19,7 +19,8 @@ pub struct MavlinkConfig {
     pub autopilot_component_id: u8,
     /// HEARTBEAT rate, Hz.
     pub heartbeat_hz: f64,
-    /// IMU-rate ODOMETRY is thinned to this rate, Hz; every frame estimate is sent as well.
+    /// While vision is degraded ODOMETRY carries IMU-propagated states thinned to this rate,
+    /// Hz (otherwise camera-frame states only: `service::ev_stream`).
     pub odometry_max_hz: f64,
     /// Our TIMESYNC requests per second, Hz (0 = never ask, only answer).
     pub timesync_hz: f64,
@@ -79,10 +80,10 @@ impl MavlinkConfig {
             return bad("mavlink.heartbeat_hz", "must be in (0, 10] Hz");
         }
         let odometry = self.odometry_max_hz;
-        if !(odometry.is_finite() && (30.0..=1000.0).contains(&odometry)) {
+        if !(odometry.is_finite() && (5.0..=50.0).contains(&odometry)) {
             return bad(
                 "mavlink.odometry_max_hz",
-                "must be in [30, 1000] Hz (EKF2 wants >= 30 Hz)",
+                "must be in [5, 50] Hz (EKF2 stops fusing below 5 Hz; 50 Hz keeps its minimum EV interval)",
             );
         }
         if !(self.timesync_hz.is_finite() && (0.0..=10.0).contains(&self.timesync_hz)) {

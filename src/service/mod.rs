@@ -8,7 +8,10 @@
 //! - `stages`: one module per thread (ingest, front end, estimator, detector, MAVLink rx/tx);
 //! - `shared`: what the threads share (counters, the newest estimate, pose history, target);
 //! - `supervisor`: READY, health, watchdog, status line, the stop and the join;
-//! - [`health`]: [`health::VisionState`] (initialising, tracking, degraded, lost), shared;
+//! - [`health`]: [`health::VisionState`] (initialising, tracking, degraded, lost) and the state
+//!   machine driving it from camera-frame estimates;
+//! - [`ev_stream`]: which estimates become ODOMETRY and how (stamps, spacing, covariance,
+//!   quality), as PX4's EKF2 accepts them;
 //! - [`report`]: the status line and the [`RunReport`];
 //! - [`control`]: [`Control`], the stop/reset handle (SIGTERM/SIGINT/SIGHUP stop, SIGUSR1 reset);
 //! - [`notify`]: sd_notify (READY, STATUS, WATCHDOG, STOPPING) over `$NOTIFY_SOCKET`;
@@ -22,6 +25,7 @@
 
 pub mod control;
 pub mod error;
+pub mod ev_stream;
 pub mod health;
 pub mod notify;
 pub mod odometry;

@@ -44,8 +44,12 @@ pub fn ground_truth_odometry(seq: &EurocSequence) -> Result<Box<dyn Odometry>, S
 ///
 /// This is NOT visual-inertial odometry: it is what a motion-capture system feeding PX4 would
 /// do, and what lets the link, the follow mode and PX4's side be tested end to end before the
-/// sliding-window estimator exists. Variances are NaN (unknown: PX4 then uses its
-/// EKF2_EV*_NOISE parameters); quality 100.
+/// sliding-window estimator exists. Variances are a motion-capture system's ([`MOCAP_VAR`]:
+/// ODOMETRY is sent only with a known covariance); quality 100.
+/// The variances [`GroundTruthOdometry`] reports: position (m^2), rotation (rad^2) and
+/// velocity (m^2/s^2), a motion-capture system's 1 mm, 0.06 degree and 1 cm/s.
+pub const MOCAP_VAR: [f64; 3] = [1e-6, 1e-6, 1e-4];
+
 pub struct GroundTruthOdometry {
     gt: Vec<GroundTruthState>,
     last_gyro: Option<Vector3<f64>>,
@@ -102,15 +106,15 @@ impl GroundTruthOdometry {
 
     fn output(&self, t: TimestampNs, optimised: bool) -> Option<EstimatorOutput> {
         let (pose, v, bias) = self.state_at(t)?;
-        let nan = Vector3::repeat(f64::NAN);
+        let [p_var, r_var, v_var] = MOCAP_VAR.map(Vector3::repeat);
         Some(EstimatorOutput {
             t_ns: t,
             state: NavState::from_pose(&pose, v),
             bias,
             angular_velocity: self.last_gyro.map_or(Vector3::zeros(), |g| g - bias.gyro),
-            position_var: nan,
-            rotation_var: nan,
-            velocity_var: nan,
+            position_var: p_var,
+            rotation_var: r_var,
+            velocity_var: v_var,
             resets: self.resets,
             quality: 100,
             optimised,
@@ -167,7 +171,7 @@ mod tests {
         assert!((e.state.position - Vector3::new(1.5, 0.0, 1.0)).norm() < 1e-12);
         assert!((e.state.rotation.angle() - 0.3).abs() < 1e-12);
         assert!((e.angular_velocity.z - 0.2).abs() < 1e-12);
-        assert!(!e.optimised && e.position_var.x.is_nan() && e.quality == 100);
+        assert!(!e.optimised && e.position_var.x == MOCAP_VAR[0] && e.quality == 100);
         let f = FrameFeatures {
             t_ns: 2_000_000_000,
             ..Default::default()

@@ -35,6 +35,7 @@ use mavlink::dialects::common::{MavCmd, MavResult};
 
 use super::control::Control;
 use super::error::ServiceError;
+use super::ev_stream::EvStreamParams;
 use super::odometry::{Odometry, ground_truth_odometry};
 use super::queue::drop_oldest;
 use super::report::RunReport;
@@ -82,6 +83,7 @@ pub fn run_with(
     let (ack_tx, ack_rx) = bounded::<(MavCmd, MavResult)>(16);
     let mut threads = Vec::new();
 
+    let ev = EvStreamParams::from_config(cfg, live_imu, crate::vio::imu_params(&o.seq).noise);
     let (source, depth_shift) = ingest::source(cfg, o.seq, stereo, live_imu);
     let live_imu_tx = live_imu.then(|| imu_tx.clone());
     threads.push(ingest::start(
@@ -140,6 +142,7 @@ pub fn run_with(
             est_rx,
             ack_rx,
             live_imu,
+            ev,
         )?);
     }
 
@@ -151,6 +154,7 @@ pub fn run_with(
         &frames_dropped,
         &o.root,
         start,
+        o.link.is_some(),
     );
     let report = RunReport::collect(
         &shared,

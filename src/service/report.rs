@@ -4,6 +4,7 @@
 
 use std::time::Instant;
 
+use super::health::HealthSummary;
 use super::shared::{Shared, lock};
 use super::stats::{Counters, Percentiles};
 use crate::link::highres_imu::MavlinkImuStats;
@@ -27,7 +28,16 @@ pub struct RunReport {
     pub estimates: u64,
     pub estimates_dropped: u64,
     pub odometry_sent: u64,
+    /// Of those, IMU-propagated states sent while vision was degraded.
+    pub odometry_degraded: u64,
+    /// Estimates not sent (no covariance yet, propagated while tracking, lost, too close).
+    pub odometry_withheld: u64,
     pub odometry_hz: f64,
+    /// ODOMETRY's stamp minus the estimate's own time, ns (a replay's anchor on our clock; 0
+    /// when estimates are on our clock; None before the first ODOMETRY or at speed != 1).
+    pub odometry_stamp_shift_ns: Option<i64>,
+    /// The state's measurement time (ODOMETRY's stamp) -> sent, ms: the delay EKF2 sees.
+    pub latency_stamp_to_odometry: Percentiles,
     pub latency_frame_to_odometry: Percentiles,
     pub latency_imu_to_odometry: Percentiles,
     /// Per stage of a frame: waiting for the front end, the front end, the estimator (ms).
@@ -46,6 +56,12 @@ pub struct RunReport {
     /// With `[source] imu = "mavlink"`: HIGHRES_IMU received, used, skipped by reason, and the
     /// TIMESYNC offset applied.
     pub imu_mavlink: Option<MavlinkImuStats>,
+    /// Vision health: the final state, seconds per state, the transitions.
+    pub vision: HealthSummary,
+    /// Seconds since the autopilot's last HEARTBEAT at the end (None: never heard).
+    pub autopilot_silent_s: Option<f64>,
+    /// WATCHDOG=1 sent to systemd (0 without a watchdog).
+    pub watchdog_pings: u64,
 }
 
 /// How a run ended.
@@ -56,6 +72,8 @@ pub(super) struct Outcome {
     pub running: Instant,
     /// From the stop request to every thread joined, s.
     pub stop_s: f64,
+    pub vision: HealthSummary,
+    pub watchdog_pings: u64,
 }
 
 impl RunReport {
@@ -85,7 +103,11 @@ impl RunReport {
             estimates: Counters::get(&c.estimates),
             estimates_dropped: Counters::get(&c.estimates_dropped),
             odometry_sent: sent,
+            odometry_degraded: Counters::get(&c.odometry_degraded),
+            odometry_withheld: Counters::get(&c.odometry_withheld),
             odometry_hz: sent as f64 / elapsed.max(1e-9),
+            odometry_stamp_shift_ns: *lock(&shared.odometry_shift_ns),
+            latency_stamp_to_odometry: shared.stamp_age.total(),
             latency_frame_to_odometry: shared.frame_latency.total(),
             latency_imu_to_odometry: shared.imu_latency.total(),
             frontend_wait_ms: shared.frontend_wait.total(),
@@ -101,16 +123,20 @@ impl RunReport {
             link_received: Counters::get(&c.link_received),
             link_errors: Counters::get(&c.link_errors),
             imu_mavlink: *lock(&shared.imu_mavlink),
+            vision: run.vision.clone(),
+            autopilot_silent_s: shared.autopilot_silent_s(),
+            watchdog_pings: run.watchdog_pings,
         }
     }
 }
 
-/// One status line: rates since the last line, drops, latencies, target and link state.
+/// One status line: `health` (the supervisor's words: vision, autopilot, threads), then rates
+/// since the last line, drops, latencies, target and link state.
 pub(super) fn status_line(
     shared: &Shared,
     dropped: u64,
     last: &mut (Instant, u64),
-    healthy: bool,
+    health: &str,
 ) -> String {
     let c = &shared.counters;
     let now = Instant::now();
@@ -144,13 +170,14 @@ pub(super) fn status_line(
         ),
     };
     format!(
-        "{} frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}); latency frame->odometry median {:.1} ms p99 {:.1} ms (queue {:.1}, front end {:.1}, estimator {:.2} ms), imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link rx {} bad {}{}",
-        if healthy { "healthy" } else { "UNHEALTHY" },
+        "{}; frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}, degraded {}); latency frame->odometry median {:.1} ms p99 {:.1} ms (queue {:.1}, front end {:.1}, estimator {:.2} ms), imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link rx {} bad {}{}",
+        health,
         Counters::get(&c.frames_in),
         dropped,
         Counters::get(&c.frames_tracked),
         hz,
         sent,
+        Counters::get(&c.odometry_degraded),
         fl.median_ms,
         fl.p99_ms,
         qw.median_ms,

@@ -5,13 +5,14 @@
 
 use std::collections::VecDeque;
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::Sender;
 use nalgebra::Isometry3;
 
-use super::health::SharedVisionState;
+use super::ev_stream::usable;
+use super::health::{SharedVisionState, VisionHealth};
 use super::stats::{Counters, Latencies};
 use crate::config::Config;
 use crate::estimator::EstimatorOutput;
@@ -28,13 +29,13 @@ const POSE_MATCH_NS: i64 = 30_000_000;
 /// Every blocking wait in the pipeline is at most this, so the stop flag is seen.
 pub(super) const POLL: Duration = Duration::from_millis(100);
 
-/// One estimate on its way to the link, with when its input arrived.
+/// One estimate on its way to the link, with when its input arrived (a camera frame's
+/// estimate is `out.optimised`; it may come out with the IMU sample that closes the frame).
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Estimate {
     pub out: EstimatorOutput,
     pub arrival: Instant,
     pub arrival_mono_ns: i64,
-    pub from_frame: bool,
 }
 
 /// A sample with the moment ingest delivered it (latencies are measured from there).
@@ -67,9 +68,16 @@ pub(super) struct Shared {
     pub frontend_work: Latencies,
     pub estimator_work: Latencies,
     pub latest: Mutex<Option<Estimate>>,
-    /// The vision health (set by the supervisor's health check; read by the link and reports).
-    #[allow(dead_code)] // the health check that sets it lands next
+    /// The vision health: [`Shared::frame_estimate`] and the supervisor's clock drive it, and
+    /// every change is mirrored in `vision` (read by the link and the reports).
+    pub health: Mutex<VisionHealth>,
     pub vision: SharedVisionState,
+    /// When the autopilot's last HEARTBEAT came, CLOCK_MONOTONIC ns (0 = never).
+    pub autopilot_heard_ns: AtomicI64,
+    /// ODOMETRY's stamps minus the estimates' times, ns, once known (a replay's anchor).
+    pub odometry_shift_ns: Mutex<Option<i64>>,
+    /// ODOMETRY stamp (the state's measurement time) -> sent, ms: what EKF2 sees as delay.
+    pub stamp_age: Latencies,
     /// Recent body poses `T_w_b` by sensor time, for localising detections.
     pub poses: Mutex<VecDeque<(TimestampNs, Isometry3<f64>)>>,
     /// The front end's stereo-triangulated features of recent frames (the target's range when
@@ -105,7 +113,14 @@ impl Shared {
             frontend_work: Latencies::default(),
             estimator_work: Latencies::default(),
             latest: Mutex::new(None),
+            health: Mutex::new(VisionHealth::new(
+                &cfg.service.health_timeout_s,
+                monotonic_ns(),
+            )),
             vision: SharedVisionState::default(),
+            autopilot_heard_ns: AtomicI64::new(0),
+            odometry_shift_ns: Mutex::new(None),
+            stamp_age: Latencies::default(),
             poses: Mutex::new(VecDeque::new()),
             stereo_points: Mutex::new(VecDeque::new()),
             target: Mutex::new(TargetTrack::new(TrackParams::from_config(&cfg.target))),
@@ -117,8 +132,40 @@ impl Shared {
         }
     }
 
+    /// Whether the pipeline stops; polled by every thread, so it is also their heartbeat.
     pub fn stopped(&self) -> bool {
+        super::stages::beat();
         self.stop.load(Ordering::Relaxed)
+    }
+
+    /// A camera-frame estimate was just published: with a usable covariance it makes vision
+    /// tracking at once (the link may send it before the supervisor's next tick).
+    pub fn frame_estimate(&self, out: &EstimatorOutput) {
+        if usable(out) {
+            let s = lock(&self.health).frame_estimate(monotonic_ns());
+            self.vision.set(s);
+        }
+    }
+
+    /// Ages the vision health to now; returns the state.
+    pub fn age_health(&self) -> super::health::VisionState {
+        let s = lock(&self.health).update(monotonic_ns());
+        self.vision.set(s);
+        s
+    }
+
+    /// The autopilot's HEARTBEAT was just heard.
+    pub fn heard_autopilot(&self) {
+        self.autopilot_heard_ns
+            .store(monotonic_ns(), Ordering::Relaxed);
+    }
+
+    /// Seconds since the autopilot's last HEARTBEAT, None before the first.
+    pub fn autopilot_silent_s(&self) -> Option<f64> {
+        match self.autopilot_heard_ns.load(Ordering::Relaxed) {
+            0 => None,
+            t => Some((monotonic_ns() - t) as f64 * 1e-9),
+        }
     }
 
     /// The body pose nearest in time to `t` (within `POSE_MATCH_NS`).

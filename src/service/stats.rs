@@ -14,6 +14,10 @@ pub struct Counters {
     /// Estimates the link thread could not take (its queue full): never blocks the estimator.
     pub estimates_dropped: AtomicU64,
     pub odometry_sent: AtomicU64,
+    /// Of those, IMU-propagated states sent while vision was degraded.
+    pub odometry_degraded: AtomicU64,
+    /// Estimates not sent as ODOMETRY (the stream's rules: `ev_stream::Withheld`).
+    pub odometry_withheld: AtomicU64,
     pub heartbeats_sent: AtomicU64,
     pub setpoints_sent: AtomicU64,
     pub timesync_answered: AtomicU64,

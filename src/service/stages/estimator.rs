@@ -26,7 +26,6 @@ fn publish(
     e: Option<EstimatorOutput>,
     arrival: Instant,
     mono: i64,
-    from_frame: bool,
 ) {
     let Some(out) = e else { return };
     Counters::add(&shared.counters.estimates, 1);
@@ -34,9 +33,12 @@ fn publish(
         out,
         arrival,
         arrival_mono_ns: mono,
-        from_frame,
     };
     *lock(&shared.latest) = Some(est);
+    // A frame's estimate may come out with the IMU sample that closes it: `optimised` tells.
+    if out.optimised {
+        shared.frame_estimate(&out);
+    }
     {
         let mut poses = lock(&shared.poses);
         poses.push_back((out.t_ns, out.state.pose()));
@@ -83,7 +85,7 @@ pub(in crate::service) fn start(
                     Ok(m) => {
                         for s in stash.take().into_iter().chain(std::iter::once(m)) {
                             let e = odometry.imu(&s.v);
-                            publish(&shared, est_tx, e, s.arrival, s.mono_ns, false);
+                            publish(&shared, est_tx, e, s.arrival, s.mono_ns);
                         }
                     }
                     Err(_) => imu_open = false,
@@ -104,12 +106,12 @@ pub(in crate::service) fn start(
                                 break;
                             }
                             let e = odometry.imu(&s.v);
-                            publish(&shared, est_tx, e, s.arrival, s.mono_ns, false);
+                            publish(&shared, est_tx, e, s.arrival, s.mono_ns);
                         }
                         let t0 = Instant::now();
                         let e = odometry.frame(&f.v);
                         shared.estimator_work.push(t0.elapsed().as_secs_f64() * 1e3);
-                        publish(&shared, est_tx, e, f.arrival, f.mono_ns, true);
+                        publish(&shared, est_tx, e, f.arrival, f.mono_ns);
                     }
                     Err(_) => feat_open = false,
                 },

@@ -65,6 +65,7 @@ fn receive(
                 }
             },
             MavMessage::HEARTBEAT(hb) if hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
+                shared.heard_autopilot();
                 let mut a = lock(&shared.autopilot);
                 if a.is_none() {
                     tracing::info!("autopilot heard: system {} component {}", from.0, from.1);

@@ -1,6 +1,7 @@
-//! The MAVLink send thread: ODOMETRY for each estimate (IMU-rate ones thinned to
-//! `odometry_max_hz`), HEARTBEAT, our TIMESYNC requests, SET_MESSAGE_INTERVAL for PX4's IMU,
-//! and in follow mode the setpoint stream and the OFFBOARD/ARM requests.
+//! The MAVLink send thread: ODOMETRY as [`EvStream`] decides (camera-frame states; while
+//! vision is degraded IMU-propagated ones thinned to `odometry_max_hz`), HEARTBEAT, our
+//! TIMESYNC requests, SET_MESSAGE_INTERVAL for PX4's IMU, and in follow mode the setpoint
+//! stream and the OFFBOARD/ARM requests.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -17,12 +18,13 @@ use crate::link::highres_imu::HIGHRES_IMU_ID;
 use crate::link::message_interval::IntervalRequester;
 use crate::link::{Link, messages};
 use crate::service::error::ServiceError;
+use crate::service::ev_stream::{EvStream, EvStreamParams};
 use crate::service::shared::{Estimate, Shared, lock};
 use crate::service::stats::Counters;
-use crate::types::TimestampNs;
 
 /// Starts the send thread on `link` with `[mavlink]` and `[follow]`: estimates from `est_rx`,
 /// the autopilot's acknowledgements from `ack_rx` (the receive thread's).
+#[allow(clippy::too_many_arguments)]
 pub(in crate::service) fn start(
     shared: Arc<Shared>,
     link: Arc<Link>,
@@ -31,20 +33,24 @@ pub(in crate::service) fn start(
     est_rx: Receiver<Estimate>,
     ack_rx: Receiver<(MavCmd, MavResult)>,
     live_imu: bool,
+    ev: EvStreamParams,
 ) -> Result<Stage, ServiceError> {
     let cfg = cfg.clone();
     spawn("mavlink-tx", move || {
-        transmit(&link, &shared, &cfg, &t_flu_imu, est_rx, ack_rx, live_imu);
+        let ev = EvStream::new(ev);
+        transmit(
+            &link, &shared, &cfg, &t_flu_imu, est_rx, ack_rx, live_imu, ev,
+        );
     })
 }
 
-/// Sending: ODOMETRY for each estimate (IMU-rate ones thinned to `odometry_max_hz`), HEARTBEAT,
-/// our TIMESYNC requests, and in follow mode the setpoint stream and OFFBOARD requests.
+/// Sending: ODOMETRY as `ev` decides (its `time_usec` the state's measurement time on our
+/// clock), HEARTBEAT, our TIMESYNC requests, and in follow mode the setpoint stream and
+/// OFFBOARD requests.
 ///
-/// `live_imu` (`[source] imu = "mavlink"`): estimates are on our clock, so ODOMETRY's
-/// `time_usec` is the estimate's own sensor time (not its input's arrival); HIGHRES_IMU is asked
-/// for with SET_MESSAGE_INTERVAL until acknowledged; and until the first TIMESYNC answer (no
-/// IMU is usable before it) our requests go out at 5 Hz.
+/// `live_imu` (`[source] imu = "mavlink"`): HIGHRES_IMU is asked for with SET_MESSAGE_INTERVAL
+/// until acknowledged, and until the first TIMESYNC answer (no IMU is usable before it) our
+/// requests go out at 5 Hz.
 #[allow(clippy::too_many_arguments)]
 fn transmit(
     link: &Link,
@@ -54,6 +60,7 @@ fn transmit(
     est_rx: Receiver<Estimate>,
     ack_rx: Receiver<(MavCmd, MavResult)>,
     live_imu: bool,
+    mut ev: EvStream,
 ) {
     let m = &cfg.mavlink;
     let c = &shared.counters;
@@ -63,8 +70,6 @@ fn transmit(
     let mut next_hb = start;
     let mut next_ts = start + Duration::from_millis(200);
     let mut next_sp = start;
-    let min_gap_ns = (0.95e9 / m.odometry_max_hz) as i64;
-    let mut last_sent_t: Option<TimestampNs> = None;
     let mut follow = cfg
         .follow
         .enabled
@@ -91,26 +96,30 @@ fn transmit(
         let er = est_rx.as_ref().unwrap_or(&none_est);
         select! {
             recv(er) -> e => match e {
-                Ok(e) => {
-                    let due = e.from_frame
-                        || last_sent_t.is_none_or(|t| e.out.t_ns - t >= min_gap_ns || e.out.t_ns < t);
-                    if due {
-                        let stamp_ns = if live_imu { e.out.t_ns } else { e.arrival_mono_ns };
-                        let msg = messages::odometry(&e.out, t_flu_imu, (stamp_ns.max(0) / 1000) as u64);
+                Ok(e) => match ev.offer(&e.out, e.out.optimised, e.arrival_mono_ns, shared.vision.get()) {
+                    Ok(s) => {
+                        let msg = messages::odometry(&s.out, t_flu_imu, (s.stamp_ns.max(0) / 1000) as u64);
                         if send(&msg) {
                             Counters::add(&c.odometry_sent, 1);
+                            if !s.from_frame {
+                                Counters::add(&c.odometry_degraded, 1);
+                            }
+                            shared.stamp_age.push((monotonic_ns() - s.stamp_ns) as f64 * 1e-6);
+                            // A frame's estimate may come out with the IMU sample closing it.
                             let ms = e.arrival.elapsed().as_secs_f64() * 1e3;
-                            if e.from_frame {
+                            if s.from_frame {
                                 shared.frame_latency.push(ms);
                             } else {
                                 shared.imu_latency.push(ms);
                             }
-                        }
-                        if !e.from_frame {
-                            last_sent_t = Some(e.out.t_ns);
+                            let mut shift = lock(&shared.odometry_shift_ns);
+                            if shift.is_none() {
+                                *shift = ev.shift_ns();
+                            }
                         }
                     }
-                }
+                    Err(_) => Counters::add(&c.odometry_withheld, 1),
+                },
                 Err(_) => est_rx = None,
             },
             recv(ack_rx) -> a => {
