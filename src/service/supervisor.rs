@@ -154,7 +154,8 @@ pub(super) fn supervise(
             }
         }
         if now >= next_status {
-            let health = health_words(vision, has_link.then_some((silent, ok)), stalled);
+            let heard = shared.autopilot_silent_s().is_some();
+            let health = health_words(vision, has_link.then_some((silent, ok, heard)), stalled);
             let line = status_line(
                 shared,
                 frames_dropped.load(Ordering::Relaxed),
@@ -197,16 +198,18 @@ fn log_vision_change(from: VisionState, to: VisionState) {
 }
 
 /// The status line's first words: the vision state, the autopilot's silence (with a link:
-/// seconds since its last HEARTBEAT and whether within the limit), a stalled thread.
+/// seconds since its last HEARTBEAT or since the start, whether within the limit, whether it
+/// was ever heard), a stalled thread.
 pub(super) fn health_words(
     vision: VisionState,
-    autopilot: Option<(f64, bool)>,
+    autopilot: Option<(f64, bool, bool)>,
     stalled: Option<&str>,
 ) -> String {
     let mut s = format!("vision {}", vision.as_str());
     match autopilot {
-        Some((_, true)) => s.push_str(", autopilot heard"),
-        Some((silent, false)) => s.push_str(&format!(", NO AUTOPILOT for {silent:.1} s")),
+        Some((_, true, true)) => s.push_str(", autopilot heard"),
+        Some((_, true, false)) => s.push_str(", autopilot not heard yet"),
+        Some((silent, false, _)) => s.push_str(&format!(", NO AUTOPILOT for {silent:.1} s")),
         None => {}
     }
     if let Some(name) = stalled {
@@ -226,12 +229,20 @@ mod tests {
             "vision tracking"
         );
         assert_eq!(
-            health_words(VisionState::Lost, Some((4.31, false)), Some("detector")),
+            health_words(
+                VisionState::Lost,
+                Some((4.31, false, true)),
+                Some("detector")
+            ),
             "vision lost, NO AUTOPILOT for 4.3 s, detector thread STALLED"
         );
         assert_eq!(
-            health_words(VisionState::Degraded, Some((0.5, true)), None),
+            health_words(VisionState::Degraded, Some((0.5, true, true)), None),
             "vision degraded, autopilot heard"
+        );
+        assert_eq!(
+            health_words(VisionState::Initialising, Some((0.5, true, false)), None),
+            "vision initialising, autopilot not heard yet"
         );
     }
 }
