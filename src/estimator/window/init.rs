@@ -167,11 +167,24 @@ impl SlidingWindow {
             (0.05, 1.0, 0.02)
         };
         let info = start_information(&rotation, sigma_rp, sigma_v, sigma_bg);
+        self.start_frame(ff.t_ns, state, bias, info);
+        self.initialised_at_ns.get_or_insert(ff.t_ns);
+        tracing::info!(
+            "estimator: initialised at {} ns ({})",
+            ff.t_ns,
+            if at_rest { "at rest" } else { "moving" }
+        );
+        Init::Single
+    }
+
+    /// The window's first frame, alone, with the prior `info` centred on its state; the
+    /// alignment's buffer is done with.
+    fn start_frame(&mut self, t_ns: TimestampNs, state: NavState, bias: ImuBias, info: Matrix15) {
         let seq = self.next_seq;
         self.next_seq += 1;
         let frame = Frame {
             seq,
-            t_ns: ff.t_ns,
+            t_ns,
             state,
             bias,
             preint: None,
@@ -181,15 +194,8 @@ impl SlidingWindow {
         };
         self.prior = Some(Prior::on_frame(seq, frame.lin_point(), info));
         self.frames.push(frame);
-        self.initialised_at_ns.get_or_insert(ff.t_ns);
         self.align_buffer.clear();
         self.align_since_ns = None;
-        tracing::info!(
-            "estimator: initialised at {} ns ({})",
-            ff.t_ns,
-            if at_rest { "at rest" } else { "moving" }
-        );
-        Init::Single
     }
 
     /// A reset's restart from the last state that passed the checks (`health`), propagated by
@@ -216,23 +222,8 @@ impl SlidingWindow {
             sigma_v,
             RESUME_SIGMA_BG,
         );
-        let seq = self.next_seq;
-        self.next_seq += 1;
-        let frame = Frame {
-            seq,
-            t_ns: ff.t_ns,
-            state: g.state,
-            bias: g.bias,
-            preint: None,
-            info: Matrix15::zeros(),
-            td_ns: self.shift_ns,
-            fej: None,
-        };
-        self.prior = Some(Prior::on_frame(seq, frame.lin_point(), info));
-        self.frames.push(frame);
+        self.start_frame(ff.t_ns, g.state, g.bias, info);
         self.resume = None;
-        self.align_buffer.clear();
-        self.align_since_ns = None;
         tracing::info!(
             "estimator: resumed at {} ns from the last good state {age:.2} s before ({:.2} m/s, \
              velocity sigma {sigma_v:.2} m/s)",
