@@ -7,6 +7,8 @@
 
 mod common;
 
+use common::python_with_pymavlink;
+
 use std::io::Read as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -28,27 +30,6 @@ fn skip_or_panic(msg: &str) {
         panic!("{msg}, and {} forbids skipping", common::REQUIRE_SHARED_ENV);
     }
     eprintln!("SKIPPED: {msg}");
-}
-
-/// A python with pymavlink: `RPEOD_PYTHON`, CI's venv, or the system's python3.
-fn python_with_pymavlink() -> Option<PathBuf> {
-    let candidates: Vec<PathBuf> = std::env::var_os("RPEOD_PYTHON")
-        .map(PathBuf::from)
-        .into_iter()
-        .chain([
-            Path::new(REPO).join("target/ci-venv/bin/python"),
-            Path::new(REPO).join("target/bench-venv/bin/python"),
-            PathBuf::from("python3"),
-        ])
-        .collect();
-    candidates.into_iter().find(|py| {
-        Command::new(py)
-            .args(["-c", "import pymavlink"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status()
-            .is_ok_and(|s| s.success())
-    })
 }
 
 fn free_udp_port() -> u16 {

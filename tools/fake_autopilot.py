@@ -20,6 +20,13 @@ HIGHRES_IMU with NaN fields (rpeod must skip and count them). rpeod then stamps 
 estimate's time on its clock, so positions are also compared with the ground truth AT THAT TIME
 (`pos_err_time_*`), which the space-nearest comparison below cannot see.
 
+Soak options (tools/soak.py): `--loops N --loop-span-ns S` streams the IMU recording N times,
+loop k shifted by k*S (as rpeod's `[source] loops`); `--silent-at T --silent-for D` is a link
+loss (nothing sent, everything received dropped, from T s after start for D s);
+`--reboot-at T` is an autopilot reboot: silent for `--reboot-for` s, then its clock restarts
+from zero (a TIMESYNC jump), its HIGHRES_IMU stream is forgotten until asked for again;
+`--odometry-log FILE` writes every ODOMETRY as a JSON line (receipt time on CLOCK_MONOTONIC).
+
 ODOMETRY positions are compared with the sequence's ground truth converted to NED/FRD by the
 nearest ground-truth sample (rpeod stamps ODOMETRY with its own clock, not the dataset's), after
 the initial alignment PX4's EKF2 would also make: the first ODOMETRY (the simulated vehicle hovers
@@ -109,7 +116,15 @@ def main():
                     help="stream HIGHRES_IMU: CLOCK_MONOTONIC time of the first cam0 frame")
     ap.add_argument("--ignore-interval-requests", type=int, default=0)
     ap.add_argument("--nan-imu", type=int, default=0)
+    ap.add_argument("--loops", type=int, default=1)
+    ap.add_argument("--loop-span-ns", type=int, default=0)
+    ap.add_argument("--silent-at", type=float, default=None)
+    ap.add_argument("--silent-for", type=float, default=5.0)
+    ap.add_argument("--reboot-at", type=float, default=None)
+    ap.add_argument("--reboot-for", type=float, default=2.0)
+    ap.add_argument("--odometry-log", default=None)
     a = ap.parse_args()
+    odo_log = open(a.odometry_log, "w") if a.odometry_log else None
 
     gt = read_csv(os.path.join(a.sequence, "mav0/state_groundtruth_estimate0/data.csv"))
     gt_ned = [(r[2], r[1], -r[3]) for r in gt]
@@ -176,8 +191,14 @@ def main():
         "odometry_after_garbage": 0,
         "imu_sent": 0, "imu_nan_sent": 0, "interval_requests": [], "imu_stride": None,
         "odometry_time_matched": 0,
+        "imu_lost_silent": 0, "dropped_silent": 0, "silences": [], "reboots": [],
     }
     imu_next = 0  # the next recorded IMU sample (samples happen whether or not they are sent)
+    imu_loop = 0
+    silent_until = None  # link loss or reboot in progress: until this time.monotonic()
+    silent_at = [(a.silent_at, a.silent_for, False)] if a.silent_at is not None else []
+    if a.reboot_at is not None:
+        silent_at = sorted(silent_at + [(a.reboot_at, a.reboot_for, True)])
     imu_stride = None  # None until SET_MESSAGE_INTERVAL asked for HIGHRES_IMU
     imu_first_sent = None
     nan_left = a.nan_imu
@@ -198,13 +219,20 @@ def main():
         now = time.monotonic()
         if imu_mode:
             now_ns = time.monotonic_ns()
-            while imu_next < len(imu_rows) and a.imu_epoch_mono_ns + (imu_t[imu_next] - t_cam0) <= now_ns:
+            while True:
+                if imu_next >= len(imu_rows) and imu_loop + 1 < a.loops and a.loop_span_ns > 0:
+                    imu_next, imu_loop = 0, imu_loop + 1
+                if not (imu_next < len(imu_rows) and a.imu_epoch_mono_ns + (imu_t[imu_next] - t_cam0) + imu_loop * a.loop_span_ns <= now_ns):
+                    break
                 k = imu_next
                 imu_next += 1
                 if imu_stride is None or k % imu_stride:
                     continue
+                if silent_until is not None:
+                    res["imu_lost_silent"] += 1
+                    continue
                 r = imu_rows[k]
-                due = a.imu_epoch_mono_ns + (imu_t[k] - t_cam0)
+                due = a.imu_epoch_mono_ns + (imu_t[k] - t_cam0) + imu_loop * a.loop_span_ns
                 t_us = (due + off_ns) // 1000
                 # The recording's IMU (x up, y right, z forward) in PX4's FRD body: (z, y, -x).
                 gx, gy, gz, ax, ay, az = r[1], r[2], r[3], r[4], r[5], r[6]
@@ -219,6 +247,22 @@ def main():
                                               0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 20.0, 0x3F)
                     res["imu_nan_sent"] += 1
                     nan_left -= 1
+        if silent_at and now - start >= silent_at[0][0]:
+            t_s, d_s, reboot = silent_at.pop(0)
+            silent_until = now + d_s
+            res["reboots" if reboot else "silences"].append({"t": now - start, "for": d_s})
+            if reboot:
+                # The boot clock restarts at zero when the silence ends; streams are forgotten.
+                off_ns = -int((now + d_s) * 1e9)
+                imu_stride = None
+                pending_ts.clear()
+        if silent_until is not None:
+            if now < silent_until:
+                if conn.recv_match(blocking=True, timeout=0.001) is not None:
+                    res["dropped_silent"] += 1
+                continue
+            silent_until = None
+            next_hb = next_ts = now
         if now >= next_hb:
             conn.mav.heartbeat_send(
                 mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
@@ -254,7 +298,8 @@ def main():
         if src != (1, 197):
             res["header_ok"] = False
         if typ == "HEARTBEAT":
-            res["heartbeats"].append({"t": t_rx, "type": m.type, "autopilot": m.autopilot})
+            res["heartbeats"].append({"t": t_rx, "type": m.type, "autopilot": m.autopilot,
+                                      "status": m.system_status})
         elif typ == "ODOMETRY":
             res["odometry"] += 1
             if time.monotonic() > last_garbage:
@@ -267,11 +312,15 @@ def main():
             if m.estimator_type != mav.MAV_ESTIMATOR_TYPE_VIO:
                 res["bad_estimator_type"] += 1
             res["reset_counters"].append(m.reset_counter)
+
             res["quality"].append(m.quality)
             q_odo = tuple(m.q)
             if imu_mode:
                 # rpeod stamps ODOMETRY with the estimate's time on its clock (CLOCK_MONOTONIC).
-                g = gt_at(m.time_usec * 1000 - a.imu_epoch_mono_ns + t_cam0)
+                t_rec = m.time_usec * 1000 - a.imu_epoch_mono_ns
+                if a.loop_span_ns > 0:
+                    t_rec %= a.loop_span_ns  # a periodic flight: the same ground truth each loop
+                g = gt_at(t_rec + t_cam0)
                 if g is not None:
                     gp, gq = g
                     if align_t is None:
@@ -284,6 +333,10 @@ def main():
                     q_al = qmul((math.cos(dyaw / 2), 0.0, 0.0, math.sin(dyaw / 2)), q_odo)
                     time_att_errs.append(math.degrees(q_angle(q_al, gq)))
                     res["odometry_time_matched"] += 1
+            if odo_log:  # with the position error at its own time when matched, else None
+                err = time_errs[-1] if imu_mode and g is not None else None
+                odo_log.write(json.dumps([time.monotonic_ns(), m.time_usec, m.quality, m.reset_counter,
+                                          m.x, m.y, m.z, err]) + "\n")
             if align is None:
                 align = (yaw_of(gt_q[0]) - yaw_of(q_odo), (m.x, m.y, m.z), gt_ned[0])
                 res["align_yaw_deg"] = math.degrees(align[0])

@@ -46,6 +46,9 @@ pub struct SourceConfig {
     pub frame_queue: usize,
     /// IMU samples waiting for the estimator (never dropped; 4000 = 20 s at 200 Hz).
     pub imu_queue: usize,
+    /// Replay the folder this many times back to back on continuous time (each loop shifted
+    /// by the recording's span; 0 or 1 = once), for soak tests on a short periodic flight.
+    pub loops: u32,
 }
 
 impl Default for SourceConfig {
@@ -58,6 +61,7 @@ impl Default for SourceConfig {
             speed: 1.0,
             frame_queue: 4,
             imu_queue: 4000,
+            loops: 1,
         }
     }
 }

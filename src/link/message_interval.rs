@@ -7,11 +7,19 @@
 //! retransmissions, as MAVLink's command protocol wants) until acknowledged, at most
 //! [`MAX_TRIES`] times. Any final ACK ends it; only ACCEPTED means the rate is set, every other
 //! result is logged as a warning (the IMU then keeps whatever rate the autopilot chose).
+//!
+//! An autopilot that reboots forgets the rates it was asked for (PX4 starts its MAVLink streams
+//! from the mode's defaults), and a link that drops for a while loses the stream too; so once
+//! accepted, the stream is watched ([`IntervalRequester::stream`]): no new message for
+//! [`STALE_S`] restarts the request, as many rounds of [`MAX_TRIES`] as it takes.
 
 use mavlink::dialects::common::{MavCmd, MavResult};
 
 /// Sends before giving up.
 pub const MAX_TRIES: u8 = 10;
+
+/// An accepted stream silent this long, s, is asked for again.
+pub const STALE_S: f64 = 1.0;
 
 /// Where the request stands.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -34,6 +42,10 @@ pub struct IntervalRequester {
     timeout_s: f64,
     state: IntervalState,
     sent_at: Option<f64>,
+    /// Once accepted: the stream's message count and when it last grew.
+    watched: Option<(u64, f64)>,
+    /// Times the request was restarted for a silent stream.
+    restarts: u32,
 }
 
 impl IntervalRequester {
@@ -45,6 +57,43 @@ impl IntervalRequester {
             timeout_s,
             state: IntervalState::Pending { tries: 0 },
             sent_at: None,
+            watched: None,
+            restarts: 0,
+        }
+    }
+
+    /// Times the request was restarted because an accepted stream fell silent.
+    pub fn restarts(&self) -> u32 {
+        self.restarts
+    }
+
+    /// The stream's message count so far (`count`, any counter that grows with each message)
+    /// at `now`. Once the request was accepted and the stream has started (an autopilot may
+    /// accept before its data flows), a count that stays put for [`STALE_S`] while no request
+    /// is pending restarts the request.
+    pub fn stream(&mut self, count: u64, now: f64) {
+        let Some((seen, at)) = self.watched else {
+            if self.state == IntervalState::Acked(MavResult::MAV_RESULT_ACCEPTED) && count > 0 {
+                self.watched = Some((count, now));
+            }
+            return;
+        };
+        if count != seen {
+            self.watched = Some((count, now));
+            return;
+        }
+        let idle = matches!(self.state, IntervalState::Acked(_) | IntervalState::GaveUp);
+        if idle && now - at >= STALE_S {
+            self.restarts += 1;
+            tracing::warn!(
+                "message {} stopped for {:.1} s after the autopilot accepted its interval (a \
+                 reboot or a lost link): asking again",
+                self.message_id,
+                now - at
+            );
+            self.state = IntervalState::Pending { tries: 0 };
+            self.sent_at = None;
+            self.watched = Some((count, now));
         }
     }
 
@@ -155,6 +204,48 @@ mod tests {
             IntervalState::Acked(MavResult::MAV_RESULT_ACCEPTED)
         );
         assert_eq!(r.poll(10.0), None);
+    }
+
+    #[test]
+    fn a_silent_accepted_stream_is_asked_for_again() {
+        let mut r = IntervalRequester::new(105, 200.0, 1.0);
+        r.stream(0, 0.0);
+        assert_eq!(r.poll(0.0), Some(0));
+        r.sent(0.0);
+        r.stream(0, 0.5);
+        assert_eq!(r.poll(1.1), Some(1), "pending: plain retries, no restart");
+        r.sent(1.1);
+        r.ack(CMD, MavResult::MAV_RESULT_ACCEPTED, 1.2);
+        // Accepted before the data flows: not yet watched.
+        r.stream(0, 1.2);
+        r.stream(0, 3.0);
+        assert_eq!(r.poll(3.0), None);
+        assert_eq!(r.restarts(), 0);
+        // Streaming: the count grows, nothing is sent.
+        for k in 1..20u64 {
+            let t = 1.6 + 0.1 * k as f64;
+            r.stream(k * 20, t);
+            assert_eq!(r.poll(t), None);
+        }
+        // The autopilot reboots: the count stops at 380.
+        r.stream(380, 3.5);
+        assert_eq!(r.poll(3.5), None);
+        r.stream(380, 4.6);
+        assert_eq!(r.restarts(), 1);
+        assert_eq!(r.poll(4.6), Some(0), "asked again from try 1");
+        r.sent(4.6);
+        r.stream(380, 5.7);
+        assert_eq!(r.restarts(), 1, "no restart while pending");
+        r.ack(CMD, MavResult::MAV_RESULT_ACCEPTED, 5.8);
+        r.stream(400, 5.9);
+        r.stream(420, 6.0);
+        assert_eq!(r.poll(6.0), None);
+        assert_eq!(r.restarts(), 1);
+        // A stream that never started is not watched (nothing was accepted).
+        let mut q = IntervalRequester::new(105, 200.0, 1.0);
+        q.stream(0, 0.0);
+        q.stream(0, 50.0);
+        assert_eq!(q.restarts(), 0);
     }
 
     #[test]

@@ -8,6 +8,14 @@
 //! The estimate is a running average of the samples with the shortest round trips, so one slow
 //! packet does not move it: a sample whose round trip exceeds 2x the best recent one (and
 //! 10 ms) is ignored.
+//!
+//! A clock jump on the autopilot (a reboot restarts PX4's boot clock) would take the average
+//! dozens of samples to follow, stamping IMU samples seconds off meanwhile. So, as PX4's own
+//! synchroniser does (src/lib/timesync/Timesync.cpp: samples more than 100 ms off the estimate
+//! are not averaged; a run of them resets the filter), a fast-round-trip sample more than
+//! [`JUMP_NS`] off the estimate withdraws the offset ([`TimeSync::offset_ns`] is `None`, so
+//! HIGHRES_IMU samples are dropped and counted rather than misplaced, and requests go at the
+//! fast rate again), and [`JUMP_SAMPLES`] such samples in a row restart the estimate from them.
 
 /// What one TIMESYNC message is, from our side.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -36,10 +44,20 @@ pub struct TimeSync {
     best_rtt_ns: Option<i64>,
     samples: u64,
     rejected: u64,
+    /// Consecutive samples off the estimate by more than [`JUMP_NS`], and their mean.
+    suspect: u32,
+    suspect_mean: f64,
+    jumps: u64,
 }
 
 /// Samples averaged (exponential weight 1/N) once there are that many.
 const WINDOW: f64 = 10.0;
+
+/// A sample this far from the estimate, ns, is a suspected clock jump (PX4's threshold).
+pub const JUMP_NS: f64 = 100e6;
+
+/// Consecutive suspect samples that restart the estimate.
+pub const JUMP_SAMPLES: u32 = 3;
 
 impl TimeSync {
     pub fn new() -> Self {
@@ -71,6 +89,23 @@ impl TimeSync {
             return Some(rtt);
         }
         let sample = tc1 as f64 - (ts1 as f64 + now_ns as f64) * 0.5;
+        if self.offset_ns.is_some_and(|o| (sample - o).abs() > JUMP_NS) {
+            self.suspect += 1;
+            self.suspect_mean += (sample - self.suspect_mean) / self.suspect as f64;
+            if self.suspect < JUMP_SAMPLES {
+                return Some(rtt);
+            }
+            tracing::warn!(
+                "the autopilot's clock jumped by {:.3} s (a reboot?): TIMESYNC restarts its estimate",
+                (self.suspect_mean - self.offset_ns.unwrap_or(0.0)) * 1e-9
+            );
+            self.jumps += 1;
+            self.offset_ns = None;
+            self.samples = 0;
+            self.best_rtt_ns = Some(rtt);
+        }
+        self.suspect = 0;
+        self.suspect_mean = 0.0;
         self.samples += 1;
         let w = 1.0 / (self.samples as f64).min(WINDOW);
         self.offset_ns = Some(match self.offset_ns {
@@ -80,9 +115,18 @@ impl TimeSync {
         Some(rtt)
     }
 
-    /// Their clock minus ours, ns, once an answer came.
+    /// Their clock minus ours, ns, once an answer came; `None` too while the last answer
+    /// suggests the clock jumped.
     pub fn offset_ns(&self) -> Option<i64> {
+        if self.suspect > 0 {
+            return None;
+        }
         self.offset_ns.map(|o| o.round() as i64)
+    }
+
+    /// Clock jumps seen (the estimate restarted).
+    pub fn jumps(&self) -> u64 {
+        self.jumps
     }
 
     /// Answers used and answers rejected for their round trip.
@@ -123,5 +167,32 @@ mod tests {
         }
         assert_eq!(ts.offset_ns(), Some(offset));
         assert_eq!(ts.counts(), (19, 1));
+    }
+
+    #[test]
+    fn a_clock_jump_withdraws_then_restarts_the_estimate() {
+        let mut ts = TimeSync::new();
+        let answer = |ts: &mut TimeSync, k: i64, offset: i64| {
+            let sent = 1_000_000_000 * k;
+            ts.sent(sent);
+            ts.response(sent + 1_000_000 + offset, sent, sent + 2_000_000);
+        };
+        for k in 0..15 {
+            answer(&mut ts, k, 50_000_000_000);
+        }
+        assert_eq!(ts.offset_ns(), Some(50_000_000_000));
+        // Reboot: the autopilot's clock restarts near zero.
+        let after = -14_000_000_000;
+        answer(&mut ts, 15, after);
+        assert_eq!(ts.offset_ns(), None, "suspected jump: no offset to misplace samples with");
+        answer(&mut ts, 16, after);
+        assert_eq!(ts.offset_ns(), None);
+        answer(&mut ts, 17, after);
+        assert_eq!(ts.offset_ns(), Some(after));
+        assert_eq!(ts.jumps(), 1);
+        // A lone sample off by less than the threshold is averaged in as before.
+        answer(&mut ts, 18, after + 50_000_000);
+        assert_eq!(ts.offset_ns(), Some(after + 50_000_000 / 2));
+        assert_eq!(ts.jumps(), 1);
     }
 }

@@ -17,12 +17,14 @@
 //! - [`vio_odometry`]: [`VioOdometry`], the sliding-window VIO in that seam (the default);
 //! - [`source`]: the sensor source seam ([`source::Source`]), the EuRoC replay and the
 //!   camera-only live replay used with the MAVLink IMU (`[source] imu = "mavlink"`);
+//! - [`looped`]: a replay repeated on continuous time (`[source] loops`), for soak tests;
 //! - [`queue`]: the drop-oldest frame queue;
 //! - [`stats`]: counters and latency percentiles for the status line.
 
 pub mod control;
 pub mod error;
 pub mod health;
+pub mod looped;
 pub mod notify;
 pub mod odometry;
 pub mod pipeline;

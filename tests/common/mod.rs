@@ -1,8 +1,8 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
 
 /// Set in CI: a test that would skip for missing shared data fails instead.
 pub const REQUIRE_SHARED_ENV: &str = "RPEOD_REQUIRE_SHARED";
@@ -60,6 +60,27 @@ pub fn assert_clean_failure(o: &Output, needles: &[&str]) {
     for n in needles {
         assert!(err.contains(n), "stderr lacks `{n}`:\n{err}");
     }
+}
+
+/// A python with pymavlink: `RPEOD_PYTHON`, CI's venv, or the system's python3.
+pub fn python_with_pymavlink() -> Option<PathBuf> {
+    let candidates: Vec<PathBuf> = std::env::var_os("RPEOD_PYTHON")
+        .map(PathBuf::from)
+        .into_iter()
+        .chain([
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("target/ci-venv/bin/python"),
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("target/bench-venv/bin/python"),
+            PathBuf::from("python3"),
+        ])
+        .collect();
+    candidates.into_iter().find(|py| {
+        Command::new(py)
+            .args(["-c", "import pymavlink"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    })
 }
 
 /// Relative difference.

@@ -13,6 +13,7 @@ use crate::dataset::player::Frame;
 use crate::dataset::{EurocSequence, Event};
 use crate::link::clock::monotonic_ns;
 use crate::service::error::ServiceError;
+use crate::service::looped::{LoopPacing, LoopedReplay};
 use crate::service::queue::DropOldestSender;
 use crate::service::shared::{Shared, Stamped, lock};
 use crate::service::source::{EurocReplay, ReplayCamera, Source};
@@ -28,11 +29,23 @@ pub(in crate::service) fn source(
     stereo: bool,
     live_imu: bool,
 ) -> (Box<dyn Source>, TimestampNs) {
-    let (source, depth_shift): (Box<dyn Source>, TimestampNs) = if live_imu {
-        let start = match cfg.source.replay_start_mono_ns {
-            0 => monotonic_ns(),
-            t => t,
+    let start = || match cfg.source.replay_start_mono_ns {
+        0 => monotonic_ns(),
+        t => t,
+    };
+    let (source, depth_shift): (Box<dyn Source>, TimestampNs) = if cfg.source.loops > 1 {
+        let pacing = if live_imu {
+            LoopPacing::Live { start_ns: start() }
+        } else {
+            LoopPacing::Recording {
+                speed: cfg.source.speed,
+            }
         };
+        let looped = LoopedReplay::new(seq, stereo, cfg.source.loops, pacing);
+        let shift = looped.shift_ns();
+        (Box::new(looped), shift)
+    } else if live_imu {
+        let start = start();
         let cam = ReplayCamera::new(seq, stereo, start);
         let shift = cam.shift_ns();
         (Box::new(cam), shift)

@@ -149,6 +149,7 @@ fn transmit(
         }
         if let Some(i) = interval.as_mut() {
             let t_s = start.elapsed().as_secs_f64();
+            i.stream(lock(&shared.imu_mavlink).map_or(0, |s| s.received), t_s);
             if let Some(confirmation) = i.poll(t_s) {
                 let msg = messages::set_message_interval(
                     i.message_id,

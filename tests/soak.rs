@@ -1,0 +1,95 @@
+//! The soak and fault test, short (CI) version: `tools/soak.py` flies a closed 12 s lap in
+//! loops for 50 s of `rpeod run` against `tools/fake_autopilot.py` (PX4's IMU over MAVLink),
+//! with a camera blackout, frozen frames, an IMU gap and IMU spikes in every lap, a 5 s link
+//! loss and an autopilot reboot (TIMESYNC jump, HIGHRES_IMU forgotten). The 20-minute
+//! benchmark is the same tool with `--minutes 20` (BENCHMARKS.md).
+//!
+//! Needs python3 with pymavlink (CI's `target/ci-venv`, or `RPEOD_PYTHON`); skips otherwise
+//! unless `RPEOD_REQUIRE_SHARED` is set.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+fn f(j: &serde_json::Value, k: &str) -> f64 {
+    j[k].as_f64()
+        .unwrap_or_else(|| panic!("`{k}` missing in {j}"))
+}
+
+#[test]
+fn soak_with_faults_recovers_from_each() {
+    let Some(python) = common::python_with_pymavlink() else {
+        if std::env::var_os(common::REQUIRE_SHARED_ENV).is_some_and(|v| !v.is_empty() && v != "0")
+        {
+            panic!("no python with pymavlink, and {} forbids skipping", common::REQUIRE_SHARED_ENV);
+        }
+        eprintln!("SKIPPED: no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(&python)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/soak.py"))
+        .args(["--seconds", "50", "--period", "12", "--rss-from", "20"])
+        .args(["--out", dir.path().to_str().unwrap()])
+        .args(["--rpeod", env!("CARGO_BIN_EXE_rpeod")])
+        .args(["--python", python.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let log = std::fs::read_to_string(dir.path().join("rpeod.log")).unwrap_or_default();
+    assert!(
+        out.status.success(),
+        "soak.py failed:\n{}\n{}\nrpeod log:\n{log}",
+        common::stdout(&out),
+        common::stderr(&out)
+    );
+    let j: serde_json::Value = serde_json::from_str(common::stdout(&out).trim()).unwrap();
+    println!("{j:#}");
+    assert_eq!(j["rpeod_exit"], 0, "{log}");
+    assert_eq!(j["rpeod_log"]["panicked"], false, "{log}");
+    assert_eq!(j["report"]["stop_reason"], "duration", "{}", j["report"]);
+
+    // Continuous time: every lap replayed, no reset at the wraps or the faults.
+    assert!(f(&j, "loops") >= 5.0);
+    // (10 Hz, less the 2 s blackout of each 12 s lap.)
+    assert!(f(&j["report"], "frames_in") >= 0.8 * 10.0 * 44.0 * 10.0 / 12.0, "{}", j["report"]);
+    let wraps = &j["wraps"];
+    assert!(f(wraps, "count") >= 3.0, "{wraps}");
+    assert_eq!(f(wraps, "with_reset"), 0.0, "a reset at a wrap: {wraps}");
+
+    // Memory: flat once warm (a leak of one frame a second would be ~5 MB here).
+    let rss = &j["rss_kb"];
+    assert!(f(rss, "growth_mb") < 5.0, "RSS {rss}");
+
+    // No IMU sample lost inside rpeod: every HIGHRES_IMU sent is used or counted with a reason.
+    let imu = &j["imu"];
+    assert!(f(imu, "unexplained_drops").abs() <= 20.0, "{imu}");
+    assert!(f(&imu["rpeod_imu_mavlink"], "used") > 0.8 * 200.0 * 40.0, "{imu}");
+
+    // Each fault recovered: ODOMETRY flowing again within 2 s after the window.
+    let faults = &j["faults"];
+    for name in ["camera_blackout", "frozen_frames", "imu_gap", "imu_spikes"] {
+        let v = &faults[name];
+        assert!(f(v, "occurrences") >= 3.0, "{name}: {v}");
+        assert_eq!(
+            f(v, "recovered"),
+            f(v, "occurrences"),
+            "{name} not recovered every time: {v}"
+        );
+    }
+    for name in ["link_loss", "reboot"] {
+        let v = &faults[name];
+        let back = f(v, "first_after_end_s");
+        assert!(back < 3.0, "{name}: ODOMETRY back after {back} s: {v}");
+    }
+    // The reboot: the clock jump detected, HIGHRES_IMU asked for again.
+    let reboot = &faults["reboot"];
+    assert!(
+        !reboot["interval_requests_after"]
+            .as_array()
+            .unwrap()
+            .is_empty(),
+        "HIGHRES_IMU interval not re-requested after the reboot: {reboot}\n{log}"
+    );
+    assert!(f(&j["rpeod_log"], "clock_jumps") >= 1.0, "{log}");
+}
