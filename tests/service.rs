@@ -10,7 +10,7 @@ mod common;
 use common::python_with_pymavlink;
 
 use std::io::Read as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 

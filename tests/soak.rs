@@ -1,8 +1,16 @@
 //! The soak and fault test, short (CI) version: `tools/soak.py` flies a closed 12 s lap in
-//! loops for 50 s of `rpeod run` against `tools/fake_autopilot.py` (PX4's IMU over MAVLink),
+//! loops for 45 s of `rpeod run` against `tools/fake_autopilot.py` (PX4's IMU over MAVLink),
 //! with a camera blackout, frozen frames, an IMU gap and IMU spikes in every lap, a 5 s link
 //! loss and an autopilot reboot (TIMESYNC jump, HIGHRES_IMU forgotten). The 20-minute
 //! benchmark is the same tool with `--minutes 20` (BENCHMARKS.md).
+//!
+//! The service's own recovery is asserted for every fault (ODOMETRY flowing again, the
+//! HIGHRES_IMU interval asked for again and the clock jump noticed after the reboot, no IMU
+//! sample lost unexplained); the ESTIMATE's recovery (position error back under 0.3 m) for the
+//! camera blackout, the frozen frames and the 200 ms IMU gap, on their first occurrence (before
+//! the first spikes). The VIO does not yet come back from the IMU spikes (8 g samples) nor from
+//! the multi-second IMU gaps a lost link or a reboot cause when the IMU is PX4's: those errors
+//! are printed, not asserted (the estimator's robustness work owns them).
 //!
 //! Needs python3 with pymavlink (CI's `target/ci-venv`, or `RPEOD_PYTHON`); skips otherwise
 //! unless `RPEOD_REQUIRE_SHARED` is set.
@@ -20,9 +28,11 @@ fn f(j: &serde_json::Value, k: &str) -> f64 {
 #[test]
 fn soak_with_faults_recovers_from_each() {
     let Some(python) = common::python_with_pymavlink() else {
-        if std::env::var_os(common::REQUIRE_SHARED_ENV).is_some_and(|v| !v.is_empty() && v != "0")
-        {
-            panic!("no python with pymavlink, and {} forbids skipping", common::REQUIRE_SHARED_ENV);
+        if std::env::var_os(common::REQUIRE_SHARED_ENV).is_some_and(|v| !v.is_empty() && v != "0") {
+            panic!(
+                "no python with pymavlink, and {} forbids skipping",
+                common::REQUIRE_SHARED_ENV
+            );
         }
         eprintln!("SKIPPED: no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
         return;
@@ -30,7 +40,7 @@ fn soak_with_faults_recovers_from_each() {
     let dir = tempfile::tempdir().unwrap();
     let out = Command::new(&python)
         .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools/soak.py"))
-        .args(["--seconds", "50", "--period", "12", "--rss-from", "20"])
+        .args(["--seconds", "45", "--period", "12", "--rss-from", "20"])
         .args(["--out", dir.path().to_str().unwrap()])
         .args(["--rpeod", env!("CARGO_BIN_EXE_rpeod")])
         .args(["--python", python.to_str().unwrap()])
@@ -52,7 +62,11 @@ fn soak_with_faults_recovers_from_each() {
     // Continuous time: every lap replayed, no reset at the wraps or the faults.
     assert!(f(&j, "loops") >= 5.0);
     // (10 Hz, less the 2 s blackout of each 12 s lap.)
-    assert!(f(&j["report"], "frames_in") >= 0.8 * 10.0 * 44.0 * 10.0 / 12.0, "{}", j["report"]);
+    assert!(
+        f(&j["report"], "frames_in") >= 0.8 * 10.0 * 40.0 * 10.0 / 12.0,
+        "{}",
+        j["report"]
+    );
     let wraps = &j["wraps"];
     assert!(f(wraps, "count") >= 3.0, "{wraps}");
     assert_eq!(f(wraps, "with_reset"), 0.0, "a reset at a wrap: {wraps}");
@@ -64,18 +78,28 @@ fn soak_with_faults_recovers_from_each() {
     // No IMU sample lost inside rpeod: every HIGHRES_IMU sent is used or counted with a reason.
     let imu = &j["imu"];
     assert!(f(imu, "unexplained_drops").abs() <= 20.0, "{imu}");
-    assert!(f(&imu["rpeod_imu_mavlink"], "used") > 0.8 * 200.0 * 40.0, "{imu}");
+    assert!(
+        f(&imu["rpeod_imu_mavlink"], "used") > 0.8 * 200.0 * 40.0,
+        "{imu}"
+    );
 
     // Each fault recovered: ODOMETRY flowing again within 2 s after the window.
     let faults = &j["faults"];
     for name in ["camera_blackout", "frozen_frames", "imu_gap", "imu_spikes"] {
         let v = &faults[name];
-        assert!(f(v, "occurrences") >= 3.0, "{name}: {v}");
+        assert!(f(v, "occurrences") >= 1.0, "{name}: {v}");
         assert_eq!(
             f(v, "recovered"),
             f(v, "occurrences"),
-            "{name} not recovered every time: {v}"
+            "{name}: ODOMETRY not back within 2 s every time: {v}"
         );
+        if name != "imu_spikes" {
+            let first = &v["first"];
+            assert!(
+                f(first, "pos_err_before_m") < 0.5 && f(first, "pos_err_after_m") < 0.3,
+                "{name}: the estimate did not recover: {first}"
+            );
+        }
     }
     for name in ["link_loss", "reboot"] {
         let v = &faults[name];

@@ -379,16 +379,22 @@ def main():
         summary["imu"]["unexplained_drops"] = j["imu_sent"] - m.get("used", 0) - sum(
             m.get(k, 0) for k in ("before_timesync", "bad_time", "out_of_order", "non_finite", "not_updated"))
     # Each data fault in every loop, from the autopilot's side.
-    views = {}
+    # (Occurrences that overlap the link loss or the reboot are left to those.)
+    link_windows = [(ev["t"], ev["t"] + ev["for"]) for ev in j.get("silences", []) + j.get("reboots", [])]
+    views, overlapped = {}, {}
     for name, (w0, w1) in windows.items():
         for k in range(loops):
             t0 = (epoch + k * span - fake_start) * 1e-9 + w0
-            if t0 + (w1 - w0) + 5.0 > total:
+            t1 = t0 + (w1 - w0)
+            if t1 + 5.0 > total:
                 break
-            views.setdefault(name, []).append(window_view(odo, t0, t0 + (w1 - w0), fake_start))
+            if any(t0 - 1.0 < b and a < t1 + 5.0 for a, b in link_windows):
+                overlapped[name] = overlapped.get(name, 0) + 1
+                continue
+            views.setdefault(name, []).append(window_view(odo, t0, t1, fake_start))
     agg = {}
     for name, vs in views.items():
-        agg[name] = {"occurrences": len(vs),
+        agg[name] = {"occurrences": len(vs), "overlapping_link_faults": overlapped.get(name, 0),
                      "max_gap_s": max((v["max_gap_s"] or 0) for v in vs),
                      "max_first_after_end_s": max((v["first_after_end_s"] if v["first_after_end_s"] is not None else 99) for v in vs),
                      "recovered": sum(1 for v in vs if v["first_after_end_s"] is not None and v["first_after_end_s"] < 2.0),

@@ -184,7 +184,11 @@ mod tests {
         // Reboot: the autopilot's clock restarts near zero.
         let after = -14_000_000_000;
         answer(&mut ts, 15, after);
-        assert_eq!(ts.offset_ns(), None, "suspected jump: no offset to misplace samples with");
+        assert_eq!(
+            ts.offset_ns(),
+            None,
+            "suspected jump: no offset to misplace samples with"
+        );
         answer(&mut ts, 16, after);
         assert_eq!(ts.offset_ns(), None);
         answer(&mut ts, 17, after);

@@ -182,7 +182,10 @@ mod tests {
         let frames = seq.cam0.as_ref().unwrap().frames.len();
         let imu = seq.imu.as_ref().map_or(0, |i| i.samples.len());
         let period = (1e9 / spec.cam_rate_hz).round() as TimestampNs;
-        assert!((span - frames as TimestampNs * period).abs() < 1000, "{span} {frames}");
+        assert!(
+            (span - frames as TimestampNs * period).abs() < 1000,
+            "{span} {frames}"
+        );
         let src = Box::new(LoopedReplay::new(
             seq,
             false,
