@@ -75,9 +75,11 @@ fn soak_with_faults_recovers_from_each() {
     let rss = &j["rss_kb"];
     assert!(f(rss, "growth_mb") < 5.0, "RSS {rss}");
 
-    // No IMU sample lost inside rpeod: every HIGHRES_IMU sent is used or counted with a reason.
+    // No IMU sample lost inside rpeod: every HIGHRES_IMU received is used or counted with a
+    // reason (and loopback UDP loses next to none).
     let imu = &j["imu"];
-    assert!(f(imu, "unexplained_drops").abs() <= 20.0, "{imu}");
+    assert_eq!(f(imu, "unexplained_drops"), 0.0, "{imu}");
+    assert!(f(imu, "lost_in_transit") <= 20.0, "{imu}");
     assert!(
         f(&imu["rpeod_imu_mavlink"], "used") > 0.8 * 200.0 * 40.0,
         "{imu}"

@@ -376,7 +376,8 @@ def main():
                       "rpeod_imu_in": r and r.get("imu_in"), "rpeod_imu_mavlink": r and r.get("imu_mavlink")}
     if r:
         m = r.get("imu_mavlink") or {}
-        summary["imu"]["unexplained_drops"] = j["imu_sent"] - m.get("used", 0) - sum(
+        summary["imu"]["lost_in_transit"] = j["imu_sent"] - m.get("received", 0)  # UDP
+        summary["imu"]["unexplained_drops"] = m.get("received", 0) - m.get("used", 0) - sum(
             m.get(k, 0) for k in ("before_timesync", "bad_time", "out_of_order", "non_finite", "not_updated"))
     # Each data fault in every loop, from the autopilot's side.
     # (Occurrences that overlap the link loss or the reboot are left to those.)

@@ -13,9 +13,11 @@
 //! dozens of samples to follow, stamping IMU samples seconds off meanwhile. So, as PX4's own
 //! synchroniser does (src/lib/timesync/Timesync.cpp: samples more than 100 ms off the estimate
 //! are not averaged; a run of them resets the filter), a fast-round-trip sample more than
-//! [`JUMP_NS`] off the estimate withdraws the offset ([`TimeSync::offset_ns`] is `None`, so
-//! HIGHRES_IMU samples are dropped and counted rather than misplaced, and requests go at the
-//! fast rate again), and [`JUMP_SAMPLES`] such samples in a row restart the estimate from them.
+//! [`JUMP_NS`] off the estimate is set aside, and [`JUMP_SAMPLES`] such samples in a row that
+//! agree with each other (within [`JUMP_AGREE_NS`]) restart the estimate from them. A loaded
+//! machine delays single answers by 100 ms and more, in both directions: those neither move the
+//! estimate nor, not agreeing, restart it; the offset stays in use meanwhile (a reboot's jump
+//! maps HIGHRES_IMU samples far from now, and those are skipped as `bad_time` until the restart).
 
 /// What one TIMESYNC message is, from our side.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -59,6 +61,9 @@ pub const JUMP_NS: f64 = 100e6;
 /// Consecutive suspect samples that restart the estimate.
 pub const JUMP_SAMPLES: u32 = 3;
 
+/// How close suspect samples must be to their run's mean to count as one jump, ns.
+pub const JUMP_AGREE_NS: f64 = 20e6;
+
 impl TimeSync {
     pub fn new() -> Self {
         Self::default()
@@ -90,6 +95,10 @@ impl TimeSync {
         }
         let sample = tc1 as f64 - (ts1 as f64 + now_ns as f64) * 0.5;
         if self.offset_ns.is_some_and(|o| (sample - o).abs() > JUMP_NS) {
+            if self.suspect > 0 && (sample - self.suspect_mean).abs() > JUMP_AGREE_NS {
+                self.suspect = 0;
+                self.suspect_mean = 0.0;
+            }
             self.suspect += 1;
             self.suspect_mean += (sample - self.suspect_mean) / self.suspect as f64;
             if self.suspect < JUMP_SAMPLES {
@@ -115,12 +124,8 @@ impl TimeSync {
         Some(rtt)
     }
 
-    /// Their clock minus ours, ns, once an answer came; `None` too while the last answer
-    /// suggests the clock jumped.
+    /// Their clock minus ours, ns, once an answer came.
     pub fn offset_ns(&self) -> Option<i64> {
-        if self.suspect > 0 {
-            return None;
-        }
         self.offset_ns.map(|o| o.round() as i64)
     }
 
@@ -170,7 +175,7 @@ mod tests {
     }
 
     #[test]
-    fn a_clock_jump_withdraws_then_restarts_the_estimate() {
+    fn a_clock_jump_restarts_the_estimate_and_load_does_not() {
         let mut ts = TimeSync::new();
         let answer = |ts: &mut TimeSync, k: i64, offset: i64| {
             let sent = 1_000_000_000 * k;
@@ -186,11 +191,11 @@ mod tests {
         answer(&mut ts, 15, after);
         assert_eq!(
             ts.offset_ns(),
-            None,
-            "suspected jump: no offset to misplace samples with"
+            Some(50_000_000_000),
+            "one sample: set aside"
         );
-        answer(&mut ts, 16, after);
-        assert_eq!(ts.offset_ns(), None);
+        answer(&mut ts, 16, after + 5_000_000);
+        assert_eq!(ts.offset_ns(), Some(50_000_000_000));
         answer(&mut ts, 17, after);
         assert_eq!(ts.offset_ns(), Some(after));
         assert_eq!(ts.jumps(), 1);
@@ -198,5 +203,12 @@ mod tests {
         answer(&mut ts, 18, after + 50_000_000);
         assert_eq!(ts.offset_ns(), Some(after + 50_000_000 / 2));
         assert_eq!(ts.jumps(), 1);
+        // Delayed answers far off in both directions (a loaded machine) do not agree: no jump.
+        let settled = ts.offset_ns().unwrap();
+        for (k, d) in [(19, 150), (20, -200), (21, 400), (22, -150), (23, 250)] {
+            answer(&mut ts, k, settled + d * 1_000_000);
+        }
+        assert_eq!(ts.jumps(), 1);
+        assert_eq!(ts.offset_ns(), Some(settled));
     }
 }
