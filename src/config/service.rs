@@ -57,6 +57,9 @@ pub struct SourceConfig {
     pub stall_timeout_s: f64,
     /// Reopening a lost camera backs off, doubling from 0.25 s up to this, s.
     pub reopen_max_s: f64,
+    /// Replay the folder this many times back to back on continuous time (each loop shifted
+    /// by the recording's span; 0 or 1 = once), for soak tests on a short periodic flight.
+    pub loops: u32,
 }
 
 impl Default for SourceConfig {
@@ -73,6 +76,7 @@ impl Default for SourceConfig {
             stereo_tolerance_ns: 1_000_000,
             stall_timeout_s: 2.0,
             reopen_max_s: 5.0,
+            loops: 1,
         }
     }
 }

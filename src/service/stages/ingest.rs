@@ -14,6 +14,7 @@ use crate::dataset::player::Frame;
 use crate::dataset::{EurocSequence, Event};
 use crate::link::clock::monotonic_ns;
 use crate::service::error::ServiceError;
+use crate::service::looped::{LoopPacing, LoopedReplay};
 use crate::service::queue::DropOldestSender;
 use crate::service::shared::{Shared, Stamped, lock};
 use crate::service::source::{EurocReplay, LiveCameras, ReplayCamera, Source};
@@ -30,13 +31,25 @@ pub(in crate::service) fn source(
     stereo: bool,
     live_imu: bool,
 ) -> (Box<dyn Source>, TimestampNs) {
+    let start = || match cfg.source.replay_start_mono_ns {
+        0 => monotonic_ns(),
+        t => t,
+    };
     let (source, depth_shift): (Box<dyn Source>, TimestampNs) = if let Some(rig) = rig {
         (Box::new(LiveCameras { rig, stereo }), 0)
-    } else if live_imu {
-        let start = match cfg.source.replay_start_mono_ns {
-            0 => monotonic_ns(),
-            t => t,
+    } else if cfg.source.loops > 1 {
+        let pacing = if live_imu {
+            LoopPacing::Live { start_ns: start() }
+        } else {
+            LoopPacing::Recording {
+                speed: cfg.source.speed,
+            }
         };
+        let looped = LoopedReplay::new(seq, stereo, cfg.source.loops, pacing);
+        let shift = looped.shift_ns();
+        (Box::new(looped), shift)
+    } else if live_imu {
+        let start = start();
         let cam = ReplayCamera::new(seq, stereo, start);
         let shift = cam.shift_ns();
         (Box::new(cam), shift)
