@@ -64,18 +64,40 @@ fn f(j: &serde_json::Value, k: &str) -> f64 {
         .unwrap_or_else(|| panic!("`{k}` missing in {j}"))
 }
 
-/// The whole service, once: odometry, heartbeat, timesync, follow setpoints, OFFBOARD/arm
-/// requests, a forced reset, malformed input, and SIGTERM.
-#[test]
-fn service_against_a_fake_autopilot() {
-    let _serial = serial();
+/// One `rpeod run --follow` against the fake autopilot.
+struct FollowRun<'a> {
+    /// The simulated flight has a walking target.
+    target: bool,
+    /// Extra `[follow]` keys.
+    follow: &'a str,
+    fake_args: &'a [&'a str],
+    /// How long the fake autopilot runs, s.
+    fake_s: f64,
+    /// SIGUSR1 (an estimator reset) this long after the start, s.
+    reset_at_s: Option<f64>,
+    /// SIGTERM this long after the start, s (the fake still running); None: after the fake ends.
+    sigterm_at_s: Option<f64>,
+}
+
+/// What a [`FollowRun`] gave: the fake's measurements, rpeod's report and log, and how long
+/// rpeod took to stop after SIGTERM (s).
+struct FollowOutcome {
+    fake: serde_json::Value,
+    report: serde_json::Value,
+    log: String,
+    stop_s: f64,
+}
+
+const STANDOFF_M: f64 = 2.5;
+const HEIGHT_M: f64 = 1.0;
+
+/// Runs `run`; None (after saying why) when python with pymavlink or the model is missing.
+fn run_follow(run: &FollowRun) -> Option<FollowOutcome> {
     let Some(python) = python_with_pymavlink() else {
         skip_or_panic("no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
-        return;
+        return None;
     };
-    let Some(model) = common::shared("models/yolov5n/yolov5n.onnx") else {
-        return;
-    };
+    let model = common::shared("models/yolov5n/yolov5n.onnx")?;
     let dir = tempfile::tempdir().unwrap();
     let seq = dir.path().join("seq");
     let t = Instant::now();
@@ -83,7 +105,7 @@ fn service_against_a_fake_autopilot() {
         &seq,
         &SimOptions {
             seconds: 14.0,
-            target: true,
+            target: run.target,
             depth: true,
             rate_cam_hz: 10.0,
             photos: common::shared("data/images"),
@@ -93,19 +115,37 @@ fn service_against_a_fake_autopilot() {
     )
     .unwrap();
     eprintln!("simulated in {:.1} s", t.elapsed().as_secs_f64());
-
-    let (standoff, height) = (2.5, 1.0);
     let cfg = dir.path().join("config.toml");
     std::fs::write(
         &cfg,
         format!(
-            "[follow]\nstandoff_m = {standoff}\nheight_m = {height}\nrequest_offboard = true\nrequest_arm = true\n\
-             [service]\nstatus_interval_s = 2.0\n"
+            "[follow]\nstandoff_m = {STANDOFF_M}\nheight_m = {HEIGHT_M}\nrequest_offboard = true\nrequest_arm = true\n{}\n\
+             [service]\nstatus_interval_s = 2.0\n",
+            run.follow
         ),
     )
     .unwrap();
     let port = free_udp_port();
-    let log = std::fs::File::create(dir.path().join("rpeod.log")).unwrap();
+    let ready = dir.path().join("fake.ready");
+    let mut fake = Command::new(&python)
+        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
+        .args(["--port", &port.to_string()])
+        .args(["--duration", &run.fake_s.to_string()])
+        .args(["--sequence", seq.to_str().unwrap()])
+        .args([
+            "--standoff",
+            &STANDOFF_M.to_string(),
+            "--height",
+            &HEIGHT_M.to_string(),
+        ])
+        .args(run.fake_args)
+        .args(["--ready-file", ready.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log_path = dir.path().join("rpeod.log");
+    let t = Instant::now();
     let mut rpeod = Command::new(env!("CARGO_BIN_EXE_rpeod"))
         .args(["--config", cfg.to_str().unwrap(), "run"])
         .args(["--source", &format!("euroc:{}", seq.display())])
@@ -119,41 +159,56 @@ fn service_against_a_fake_autopilot() {
         .env_remove("RUST_LOG")
         .env_remove("NOTIFY_SOCKET")
         .stdout(Stdio::piped())
-        .stderr(log)
+        .stderr(std::fs::File::create(&log_path).unwrap())
         .spawn()
         .unwrap();
     let pid = nix::unistd::Pid::from_raw(rpeod.id() as i32);
-    let fake = Command::new(&python)
-        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
-        .args(["--port", &port.to_string(), "--duration", "10"])
-        .args(["--sequence", seq.to_str().unwrap()])
-        .args([
-            "--standoff",
-            &standoff.to_string(),
-            "--height",
-            &height.to_string(),
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    // A forced estimator reset half way through.
-    std::thread::sleep(Duration::from_secs(5));
-    nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGUSR1).unwrap();
-    let fake = fake.wait_with_output().unwrap();
-    let stderr_log = || std::fs::read_to_string(dir.path().join("rpeod.log")).unwrap_or_default();
-    assert!(
-        fake.status.success(),
-        "fake autopilot failed:\n{}\nrpeod log:\n{}",
-        common::stderr(&fake),
-        stderr_log()
-    );
+    let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
+    // The schedule below counts from the fake's first message from rpeod, whatever rpeod's
+    // and python's start-up took on a loaded machine.
+    while !ready.exists() {
+        if let Some(s) = fake.try_wait().unwrap() {
+            panic!("the fake autopilot ended at start ({s:?})");
+        }
+        assert!(
+            rpeod.try_wait().unwrap().is_none() && t.elapsed() < Duration::from_secs(120),
+            "rpeod did not start talking:\n{}",
+            log()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let start = Instant::now();
+    let sleep_until = |s: f64| {
+        let left = s - start.elapsed().as_secs_f64();
+        if left > 0.0 {
+            std::thread::sleep(Duration::from_secs_f64(left));
+        }
+    };
+    if let Some(at) = run.reset_at_s {
+        sleep_until(at);
+        nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGUSR1).unwrap();
+    }
+    let fake_done = |fake: std::process::Child, log: &str| {
+        let o = fake.wait_with_output().unwrap();
+        assert!(
+            o.status.success(),
+            "fake autopilot failed:\n{}\nrpeod log:\n{log}",
+            common::stderr(&o)
+        );
+        o
+    };
+    let mut fake = Some(fake);
+    let mut fake_out = None;
+    match run.sigterm_at_s {
+        Some(at) => sleep_until(at),
+        None => fake_out = Some(fake_done(fake.take().unwrap(), &log())),
+    }
     assert!(
         rpeod.try_wait().unwrap().is_none(),
         "rpeod exited early:\n{}",
-        stderr_log()
+        log()
     );
-    // SIGTERM: exit 0 within 1 s.
+    // SIGTERM: a clean exit, quickly.
     let t = Instant::now();
     nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).unwrap();
     let status = loop {
@@ -161,7 +216,7 @@ fn service_against_a_fake_autopilot() {
             break s;
         }
         assert!(
-            t.elapsed() < Duration::from_secs(3),
+            t.elapsed() < Duration::from_secs(5),
             "rpeod ignores SIGTERM"
         );
         std::thread::sleep(Duration::from_millis(10));
@@ -174,23 +229,59 @@ fn service_against_a_fake_autopilot() {
         .unwrap()
         .read_to_string(&mut out)
         .unwrap();
-    let log = stderr_log();
+    let log = log();
+    let fake_out = fake_out.unwrap_or_else(|| fake_done(fake.take().unwrap(), &log));
     assert!(status.success(), "rpeod exit {status:?}:\n{log}");
     assert!(!log.contains("panicked"), "{log}");
-    assert!(stop_s < 1.0, "stopped in {stop_s:.2} s");
-
-    let j: serde_json::Value = serde_json::from_str(common::stdout(&fake).trim()).unwrap();
-    let r: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| {
+    let fake: serde_json::Value = serde_json::from_str(common::stdout(&fake_out).trim()).unwrap();
+    let report: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| {
         panic!("rpeod's report is not JSON ({e}): {out}\n{log}");
     });
-    println!("fake autopilot: {j}");
-    println!("rpeod report: {r}");
-    for l in log
-        .lines()
-        .filter(|l| l.contains("status:") || l.contains("WARN"))
-    {
+    println!("fake autopilot: {fake}");
+    println!("rpeod report: {report}");
+    for l in log.lines().filter(|l| {
+        l.contains("status:") || l.contains("WARN") || l.contains("follow") || l.contains("PX4")
+    }) {
         println!("{l}");
     }
+    Some(FollowOutcome {
+        fake,
+        report,
+        log,
+        stop_s,
+    })
+}
+
+/// The commands the fake autopilot received with `command` (and, when given, `param2`).
+fn commands(j: &serde_json::Value, command: u32, param2: Option<f64>) -> Vec<serde_json::Value> {
+    j["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["command"] == command && param2.is_none_or(|p| c["param2"] == p))
+        .cloned()
+        .collect()
+}
+
+/// The whole service, once: odometry, heartbeat, timesync, follow setpoints, OFFBOARD/arm
+/// requests once the target is tracked, a forced reset, malformed input, and SIGTERM while PX4
+/// flies OFFBOARD: the failsafe (AUTO.LOITER; `hold` on a lost target) acknowledged and seen.
+#[test]
+fn service_against_a_fake_autopilot() {
+    let _serial = serial();
+    let Some(o) = run_follow(&FollowRun {
+        target: true,
+        follow: "failsafe = \"hold\"\ntrack_before_request_s = 1.0",
+        fake_args: &[],
+        fake_s: 12.0,
+        reset_at_s: Some(5.0),
+        sigterm_at_s: Some(10.5),
+    }) else {
+        return;
+    };
+    let (j, r, log) = (&o.fake, &o.report, &o.log);
+    // Within a second, plus the failsafe's round trip to the autopilot.
+    assert!(o.stop_s < 1.5, "stopped in {:.2} s", o.stop_s);
     // Identity and HEARTBEAT.
     assert_eq!(
         j["header_ok"], true,
@@ -203,22 +294,22 @@ fn service_against_a_fake_autopilot() {
         "{} heartbeats in 10 s",
         hb.len()
     );
-    assert!((f(&j, "heartbeat_hz") - 1.0).abs() < 0.1);
+    assert!((f(j, "heartbeat_hz") - 1.0).abs() < 0.1);
     assert!(hb.iter().all(|h| h["type"] == 18 && h["autopilot"] == 8));
     // ODOMETRY: rate, quaternions, frames, estimator, ground truth in NED/FRD.
     assert!(
-        f(&j, "odometry_hz") >= 30.0,
+        f(j, "odometry_hz") >= 30.0,
         "ODOMETRY at {} Hz",
         j["odometry_hz"]
     );
-    assert!(f(&j, "quat_norm_err_max") < 1e-6);
+    assert!(f(j, "quat_norm_err_max") < 1e-6);
     assert_eq!(j["bad_frames"], 0);
     assert_eq!(j["bad_estimator_type"], 0);
-    assert!(f(&j, "pos_err_samples") > 250.0);
+    assert!(f(j, "pos_err_samples") > 250.0);
     // The sliding-window VIO against the simulator's ground truth (after PX4's initial
     // alignment, in the fake), through a forced reset half way.
     assert!(
-        f(&j, "pos_err_median") < 0.05 && f(&j, "pos_err_max") < 0.15,
+        f(j, "pos_err_median") < 0.05 && f(j, "pos_err_max") < 0.15,
         "position error median {} m, max {} m",
         j["pos_err_median"],
         j["pos_err_max"]
@@ -226,74 +317,250 @@ fn service_against_a_fake_autopilot() {
     // Attitudes are compared with the ground-truth sample nearest in *space* (the fake cannot
     // match times), which on a hovering start or a crossing picks a differently tilted sample.
     assert!(
-        f(&j, "att_err_median_deg") < 2.0 && f(&j, "att_err_max_deg") < 10.0,
+        f(j, "att_err_median_deg") < 2.0 && f(j, "att_err_max_deg") < 10.0,
         "attitude error median {} deg, max {} deg",
         j["att_err_median_deg"],
         j["att_err_max_deg"]
     );
     assert!(
-        f(&j, "gt_progress") > 200.0,
+        f(j, "gt_progress") > 200.0,
         "ODOMETRY must move along the trajectory"
     );
-    assert!(f(&j, "quality_min") >= 1.0, "quality {}", j["quality_min"]);
+    assert!(f(j, "quality_min") >= 1.0, "quality {}", j["quality_min"]);
     // The SIGUSR1 reset: reset_counter went 0 -> 1.
     assert_eq!(j["reset_counter_values"], serde_json::json!([0, 1]));
     // TIMESYNC both ways: our requests answered on CLOCK_MONOTONIC; rpeod measured our 5 s offset.
-    assert!(f(&j, "timesync_replies") >= 0.8 * f(&j, "timesync_requests_sent"));
+    assert!(f(j, "timesync_replies") >= 0.8 * f(j, "timesync_requests_sent"));
     assert_eq!(j["timesync_bad_replies"], 0);
-    assert!(f(&j, "timesync_requests_from_rpeod") >= 5.0);
-    let offset = f(&r, "timesync_offset_ns");
+    assert!(f(j, "timesync_requests_from_rpeod") >= 5.0);
+    let offset = f(r, "timesync_offset_ns");
     // README: within 1 ms of the truth on loopback (0.3 ms measured with the machine loaded).
     assert!((offset - 5e9).abs() < 1e6, "offset {offset} ns");
     // Malformed bytes (garbage, a truncated frame, a bad checksum) were sent three times and
     // rpeod kept answering and streaming after the last of them.
     assert_eq!(j["garbage_sent"], 3);
-    assert!(f(&j, "replies_after_garbage") >= 1.0);
-    assert!(f(&j, "odometry_after_garbage") >= 30.0);
+    assert!(f(j, "replies_after_garbage") >= 1.0);
+    assert!(f(j, "odometry_after_garbage") >= 30.0);
     // Follow: position + yaw setpoints at >= 10 Hz in LOCAL_NED, at the standoff from the
     // target's ground truth while it is tracked.
     assert!(
-        f(&j, "setpoint_hz") >= 10.0,
+        f(j, "setpoint_hz") >= 10.0,
         "setpoints at {} Hz",
         j["setpoint_hz"]
     );
     assert_eq!(j["setpoint_bad"], 0);
+    // Following begins once PX4 is armed (before, on the ground, the setpoint is the vehicle's
+    // own position), and the target leaves the view a few seconds in.
     assert!(
-        f(&j, "setpoint_following") >= 20.0,
+        f(j, "setpoint_following") >= 10.0,
         "only {} setpoints at the standoff (detections {}, target updates {})",
         j["setpoint_following"],
         r["detections"],
         r["target_updates"]
     );
-    assert!(f(&j, "setpoint_yaw_err_max_deg") < 15.0);
+    assert!(f(j, "setpoint_yaw_err_max_deg") < 15.0);
     // The target walks out of view in this flight: the setpoint then holds still.
     assert!(
-        f(&j, "holds_after_following") >= 10.0,
+        f(j, "holds_after_following") >= 10.0,
         "a lost target should produce a hold"
     );
-    // OFFBOARD then ARM, after >= 1 s of setpoints, each acknowledged.
-    let cmds = j["commands"].as_array().unwrap();
-    let first_sp = f(&j, "first_setpoint_t");
-    let mode = cmds
-        .iter()
-        .find(|c| c["command"] == 176)
-        .expect("DO_SET_MODE");
+    // OFFBOARD then ARM, after >= 1 s of setpoints and with the target tracked, each
+    // acknowledged once; then, on SIGTERM, the failsafe AUTO.LOITER (main 4, sub 3).
+    let first_sp = f(j, "first_setpoint_t");
+    let offboard = commands(j, 176, Some(6.0));
     assert_eq!(
-        (mode["param1"].as_f64(), mode["param2"].as_f64()),
-        (Some(1.0), Some(6.0))
+        offboard.len(),
+        1,
+        "OFFBOARD once (acknowledged): {}",
+        j["commands"]
     );
+    let mode = &offboard[0];
+    assert_eq!(mode["param1"].as_f64(), Some(1.0));
     assert!(
         f(mode, "t") - first_sp >= 0.9,
         "OFFBOARD asked {} s after the stream began",
         f(mode, "t") - first_sp
     );
-    let arm = cmds.iter().find(|c| c["command"] == 400).expect("ARM");
-    assert_eq!(arm["param1"].as_f64(), Some(1.0));
-    assert!(f(arm, "t") >= f(mode, "t"));
-    assert_eq!(cmds.len(), 2, "each command once (acknowledged): {cmds:?}");
+    let arm = commands(j, 400, None);
+    assert_eq!(arm.len(), 1, "ARM once: {}", j["commands"]);
+    assert_eq!(arm[0]["param1"].as_f64(), Some(1.0));
+    assert!(f(&arm[0], "t") >= f(mode, "t"));
+    let failsafe = commands(j, 176, Some(4.0));
+    assert_eq!(failsafe.len(), 1, "one failsafe request: {}", j["commands"]);
+    assert_eq!(failsafe[0]["param3"].as_f64(), Some(3.0), "AUTO.LOITER");
+    assert!(f(&failsafe[0], "t") > f(&arm[0], "t"));
+    assert_eq!(j["commands"].as_array().unwrap().len(), 3);
+    assert_eq!(
+        j["final_mode"],
+        serde_json::json!({"main": 4, "sub": 3, "armed": true})
+    );
+    assert!(
+        log.contains("PX4 is in the failsafe mode AUTO.LOITER"),
+        "{log}"
+    );
+    // rpeod's count of the same.
+    let fr = &r["follow"];
+    assert_eq!(
+        (
+            f(fr, "offboard_accepted"),
+            f(fr, "arm_accepted"),
+            f(fr, "failsafe_acked"),
+            f(fr, "failsafe_mode_seen"),
+            f(fr, "left_offboard"),
+        ),
+        (1.0, 1.0, 1.0, 1.0, 0.0),
+        "{fr}"
+    );
+    assert_eq!(fr["failsafe"], "confirmed");
+    // The PX4 parameters were read, all safe.
+    assert_eq!(fr["px4_params"]["EKF2_EV_CTRL"], 15.0, "{fr}");
+    assert_eq!(fr["px4_params"]["COM_OF_LOSS_T"], 1.0, "{fr}");
+    assert_eq!(fr["px4_param_warnings"], serde_json::json!([]));
     // rpeod's own view.
-    assert!(f(&r, "frames_in") >= 80.0);
+    assert!(f(r, "frames_in") >= 80.0);
     assert_eq!(r["estimator"], "sliding-window VIO");
+}
+
+/// No target, a vehicle on the ground, arming allowed: nothing is requested, no setpoint is
+/// above the vehicle; an unsafe PX4 setting (EKF2_EV_QMIN 0) is read and warned about.
+#[test]
+fn follow_without_a_target_never_arms_or_climbs() {
+    let _serial = serial();
+    let Some(o) = run_follow(&FollowRun {
+        target: false,
+        follow: "",
+        fake_args: &["--landed", "--param", "EKF2_EV_QMIN=0"],
+        fake_s: 9.0,
+        reset_at_s: None,
+        sigterm_at_s: None,
+    }) else {
+        return;
+    };
+    let (j, r, log) = (&o.fake, &o.report, &o.log);
+    assert_eq!(j["commands"], serde_json::json!([]), "no OFFBOARD, no ARM");
+    assert!(
+        f(j, "setpoints") >= 50.0,
+        "setpoints stream: {}",
+        j["setpoints"]
+    );
+    assert_eq!(j["setpoints_above_vehicle"], 0);
+    assert!(
+        f(j, "setpoint_max_climb_m") <= 0.1,
+        "a setpoint {} m above the vehicle",
+        j["setpoint_max_climb_m"]
+    );
+    let fr = &r["follow"];
+    assert_eq!(fr["state"], "waiting", "{fr}");
+    assert_eq!(
+        (
+            f(fr, "offboard_requests"),
+            f(fr, "arm_requests"),
+            f(fr, "failsafe_requests")
+        ),
+        (0.0, 0.0, 0.0),
+        "{fr}"
+    );
+    // Each parameter asked for and answered (once each: no retry after the answer).
+    let asked = j["param_requests"].as_array().unwrap();
+    for p in [
+        "EKF2_EV_CTRL",
+        "EKF2_HGT_REF",
+        "EKF2_EV_QMIN",
+        "COM_OF_LOSS_T",
+    ] {
+        assert_eq!(
+            asked.iter().filter(|a| *a == p).count(),
+            1,
+            "{p}: {asked:?}"
+        );
+        assert!(fr["px4_params"][p].is_number(), "{p} not read: {fr}");
+    }
+    assert_eq!(fr["px4_params"]["EKF2_EV_QMIN"], 0.0);
+    let warnings = fr["px4_param_warnings"].as_array().unwrap();
+    assert_eq!(warnings.len(), 1, "{warnings:?}");
+    assert!(
+        warnings[0]
+            .as_str()
+            .unwrap()
+            .starts_with("EKF2_EV_QMIN = 0")
+    );
+    assert!(
+        log.lines()
+            .any(|l| l.contains("WARN") && l.contains("EKF2_EV_QMIN")),
+        "{log}"
+    );
+}
+
+/// OFFBOARD accepted, then the pilot switches to POSCTL: rpeod never asks for OFFBOARD again
+/// (the target still tracked and followed), and its SIGTERM failsafe leaves the pilot's mode
+/// alone.
+#[test]
+fn a_pilot_switch_out_of_offboard_is_respected() {
+    let _serial = serial();
+    let Some(o) = run_follow(&FollowRun {
+        target: true,
+        follow: "",
+        fake_args: &["--pilot-switch-after-offboard", "1.0"],
+        fake_s: 11.0,
+        reset_at_s: None,
+        sigterm_at_s: Some(10.5),
+    }) else {
+        return;
+    };
+    let (j, r) = (&o.fake, &o.report);
+    let switch_t = f(j, "pilot_switch_t");
+    let offboard = commands(j, 176, Some(6.0));
+    assert_eq!(offboard.len(), 1, "{}", j["commands"]);
+    assert!(f(&offboard[0], "t") < switch_t);
+    let after: Vec<_> = j["commands"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| f(c, "t") > switch_t)
+        .collect();
+    assert!(
+        after.is_empty(),
+        "commands after the pilot's switch: {after:?}"
+    );
+    assert!(
+        f(j, "following_after_pilot_switch") >= 5.0,
+        "the target was still followed after the switch: {j}"
+    );
+    assert!(switch_t < 10.0, "the switch came late: {switch_t} s");
+    assert_eq!(j["final_mode"]["main"], 3, "POSCTL: {}", j["final_mode"]);
+    let fr = &r["follow"];
+    assert_eq!(fr["state"], "released", "{fr}");
+    assert_eq!(
+        (f(fr, "left_offboard"), f(fr, "failsafe_requests")),
+        (1.0, 0.0),
+        "{fr}"
+    );
+}
+
+/// A tracked target, but PX4's LOCAL_POSITION_NED 2 m from ours (EKF2 not on our frame):
+/// OFFBOARD is never requested, and the reason is counted and logged.
+#[test]
+fn offboard_is_refused_while_px4_disagrees_on_the_position() {
+    let _serial = serial();
+    let Some(o) = run_follow(&FollowRun {
+        target: true,
+        follow: "",
+        fake_args: &["--local-position-offset", "2.0"],
+        fake_s: 9.0,
+        reset_at_s: None,
+        sigterm_at_s: None,
+    }) else {
+        return;
+    };
+    let (j, r, log) = (&o.fake, &o.report, &o.log);
+    assert_eq!(j["commands"], serde_json::json!([]), "no OFFBOARD, no ARM");
+    let fr = &r["follow"];
+    assert!(f(fr, "blocked_by_position") >= 1.0, "{fr}");
+    assert_eq!(f(fr, "offboard_requests"), 0.0, "{fr}");
+    assert!(
+        log.contains("no OFFBOARD/ARM request while PX4's LOCAL_POSITION_NED disagrees"),
+        "{log}"
+    );
 }
 
 /// `--follow` without a model fails at start, naming the fix.

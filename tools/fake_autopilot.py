@@ -5,6 +5,18 @@ component 1):
 - sends HEARTBEATs (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4) at 1 Hz and TIMESYNC requests at 2 Hz
   on a clock `--clock-offset-s` ahead of CLOCK_MONOTONIC (so rpeod's offset estimate is checkable);
 - answers rpeod's TIMESYNC requests and acknowledges its COMMAND_LONGs (ACCEPTED);
+- keeps a flight mode and armed state as PX4 does: HEARTBEAT `custom_mode` is PX4's
+  `px4_custom_mode` (main mode in byte 2, AUTO sub mode in byte 3), `base_mode` has
+  SAFETY_ARMED while armed; it starts disarmed in POSCTL; MAV_CMD_DO_SET_MODE (param2 main,
+  param3 sub) and MAV_CMD_COMPONENT_ARM_DISARM change them (a HEARTBEAT goes out at once on a
+  change, where PX4 waits for its next 1 Hz one: rpeod's `failsafe_wait_s` covers that);
+  `--pilot-switch-after-offboard S` plays a pilot switching to POSCTL S seconds after OFFBOARD
+  was entered;
+- EXTENDED_SYS_STATE at 5 Hz (landed state IN_AIR, or ON_GROUND with `--landed`);
+- LOCAL_POSITION_NED at 30 Hz once ODOMETRY arrives: the last ODOMETRY position (EKF2 on our
+  frame), moved `--local-position-offset` m north;
+- PARAM_VALUE answers to PARAM_REQUEST_READ (EKF2_EV_CTRL 15, EKF2_HGT_REF 3, EKF2_EV_QMIN 1,
+  COM_OF_LOSS_T 1.0 unless `--param NAME=VALUE`; integers encoded bytewise as PX4 does);
 - sends malformed bytes a few times (garbage, a truncated frame, a frame with a bad checksum);
 - records everything rpeod sends for `--duration` seconds and prints one JSON object of
   measurements; the Rust test (tests/service.rs) holds the pass/fail thresholds.
@@ -31,6 +43,7 @@ import bisect
 import json
 import math
 import os
+import struct
 import sys
 import time
 
@@ -109,7 +122,20 @@ def main():
                     help="stream HIGHRES_IMU: CLOCK_MONOTONIC time of the first cam0 frame")
     ap.add_argument("--ignore-interval-requests", type=int, default=0)
     ap.add_argument("--nan-imu", type=int, default=0)
+    ap.add_argument("--landed", action="store_true", help="EXTENDED_SYS_STATE says ON_GROUND")
+    ap.add_argument("--local-position-offset", type=float, default=0.0)
+    ap.add_argument("--pilot-switch-after-offboard", type=float, default=None)
+    ap.add_argument("--param", action="append", default=[], help="NAME=VALUE answered")
+    ap.add_argument("--ready-file", default=None,
+                    help="first wait for rpeod's first message (sending only HEARTBEATs), then "
+                         "create this file and run --duration from there")
     a = ap.parse_args()
+    params = {"EKF2_EV_CTRL": (15, "i"), "EKF2_HGT_REF": (3, "i"), "EKF2_EV_QMIN": (1, "i"),
+              "COM_OF_LOSS_T": (1.0, "f")}
+    for kv in a.param:
+        k, v = kv.split("=")
+        kind = params.get(k, (0, "f"))[1]
+        params[k] = (int(v) if kind == "i" else float(v), kind)
 
     gt = read_csv(os.path.join(a.sequence, "mav0/state_groundtruth_estimate0/data.csv"))
     gt_ned = [(r[2], r[1], -r[3]) for r in gt]
@@ -176,7 +202,30 @@ def main():
         "odometry_after_garbage": 0,
         "imu_sent": 0, "imu_nan_sent": 0, "interval_requests": [], "imu_stride": None,
         "odometry_time_matched": 0,
+        "mode_changes": [], "param_requests": [], "setpoints_above_vehicle": 0,
+        "setpoint_max_climb_m": None, "following_after_pilot_switch": 0,
+        "offboard_requests": 0, "arm_requests": 0, "failsafe_requests": 0, "acks_sent": 0,
     }
+    # PX4's state: POSCTL, disarmed.
+    mode = [3, 0]
+    armed = [False]
+    entered_offboard = [None]
+    pilot_switched = [False]
+    last_odo = [None]
+    next_ess = [0.0]
+    next_lpos = [0.0]
+
+    def send_heartbeat():
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if armed[0] else 0)
+        conn.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base,
+                                (mode[0] << 16) | (mode[1] << 24), mav.MAV_STATE_STANDBY)
+
+    def set_mode(main, sub, t, by):
+        if [main, sub] != mode:
+            mode[0], mode[1] = main, sub
+            res["mode_changes"].append({"t": t, "main": main, "sub": sub, "by": by})
+            entered_offboard[0] = t if main == 6 else None
+            send_heartbeat()
     imu_next = 0  # the next recorded IMU sample (samples happen whether or not they are sent)
     imu_stride = None  # None until SET_MESSAGE_INTERVAL asked for HIGHRES_IMU
     imu_first_sent = None
@@ -185,6 +234,17 @@ def main():
     align_t = None  # time-matched alignment: (dyaw, odometry origin, ground-truth origin)
     time_errs, time_att_errs = [], []
     pending_ts = {}
+    if a.ready_file:
+        # rpeod may still be starting (its udpin learns our address from our first datagram).
+        next_wait_hb = 0.0
+        while True:
+            if time.monotonic() >= next_wait_hb:
+                send_heartbeat()
+                next_wait_hb = time.monotonic() + 0.5
+            m = conn.recv_match(blocking=True, timeout=0.05)
+            if m is not None and m.get_type() != "BAD_DATA":
+                break
+        open(a.ready_file, "w").close()
     start = time.monotonic()
     next_hb = start
     next_ts = start + 0.25
@@ -220,11 +280,24 @@ def main():
                     res["imu_nan_sent"] += 1
                     nan_left -= 1
         if now >= next_hb:
-            conn.mav.heartbeat_send(
-                mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4,
-                mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0, mav.MAV_STATE_STANDBY,
-            )
+            send_heartbeat()
             next_hb += 1.0
+        t_now = now - start
+        if t_now >= next_ess[0]:
+            landed = mav.MAV_LANDED_STATE_ON_GROUND if a.landed else mav.MAV_LANDED_STATE_IN_AIR
+            conn.mav.extended_sys_state_send(mav.MAV_VTOL_STATE_UNDEFINED, landed)
+            next_ess[0] += 0.2
+        if last_odo[0] is not None and t_now >= next_lpos[0]:
+            ox, oy, oz = last_odo[0]
+            conn.mav.local_position_ned_send(int(t_now * 1000), ox + a.local_position_offset,
+                                             oy, oz, 0.0, 0.0, 0.0)
+            next_lpos[0] = t_now + 1.0 / 30.0
+        if (a.pilot_switch_after_offboard is not None and not pilot_switched[0]
+                and entered_offboard[0] is not None
+                and t_now - entered_offboard[0] >= a.pilot_switch_after_offboard):
+            pilot_switched[0] = True
+            res["pilot_switch_t"] = t_now
+            set_mode(3, 0, t_now, "pilot")
         if now >= next_ts:
             ts1 = our_clock()
             pending_ts[ts1] = time.monotonic_ns()
@@ -257,6 +330,7 @@ def main():
             res["heartbeats"].append({"t": t_rx, "type": m.type, "autopilot": m.autopilot})
         elif typ == "ODOMETRY":
             res["odometry"] += 1
+            last_odo[0] = (m.x, m.y, m.z)
             if time.monotonic() > last_garbage:
                 res["odometry_after_garbage"] += 1
             res["odometry_times"].append(t_rx)
@@ -325,6 +399,13 @@ def main():
                     or (m.target_system, m.target_component) != (1, 1)):
                 res["setpoint_bad"] += 1
             sp = (m.x, m.y, m.z)
+            if last_odo[0] is not None:
+                # NED: up is -z. How far above the vehicle's last ODOMETRY is the setpoint?
+                climb = last_odo[0][2] - m.z
+                prev_climb = res["setpoint_max_climb_m"]
+                res["setpoint_max_climb_m"] = climb if prev_climb is None else max(prev_climb, climb)
+                if climb > 0.1:
+                    res["setpoints_above_vehicle"] += 1
             # Setpoints are in rpeod's frame: move them with the same alignment as ODOMETRY.
             sx, sy, sz, syaw = m.x, m.y, m.z, m.yaw
             if align is not None:
@@ -348,6 +429,8 @@ def main():
                 res["setpoint_dist_err"].append(round(err, 3))
                 if abs(horiz - a.standoff) < 0.5 and abs(dz - a.height) < 0.4:
                     res["setpoint_following"] += 1
+                    if pilot_switched[0]:
+                        res["following_after_pilot_switch"] += 1
                     want = math.atan2(te - sy, tn - sx)
                     e = abs((syaw - want + math.pi) % (2 * math.pi) - math.pi)
                     res["setpoint_yaw_err_max_deg"] = max(res["setpoint_yaw_err_max_deg"], math.degrees(e))
@@ -366,14 +449,42 @@ def main():
                 conn.mav.command_ack_send(m.command, mav.MAV_RESULT_ACCEPTED, 0, 0, src[0], src[1])
                 continue
             res["commands"].append({"t": t_rx, "command": m.command, "param1": m.param1,
-                                    "param2": m.param2, "target": [m.target_system, m.target_component]})
+                                    "param2": m.param2, "param3": m.param3,
+                                    "confirmation": m.confirmation,
+                                    "target": [m.target_system, m.target_component]})
             conn.mav.command_ack_send(m.command, mav.MAV_RESULT_ACCEPTED, 0, 0, src[0], src[1])
+            res["acks_sent"] += 1
+            if m.command == mav.MAV_CMD_DO_SET_MODE:
+                main, sub = int(m.param2), int(m.param3)
+                if main == 6:
+                    res["offboard_requests"] += 1
+                else:
+                    res["failsafe_requests"] += 1
+                set_mode(main, sub if main == 4 else 0, t_rx, "rpeod")
+            elif m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+                res["arm_requests"] += 1
+                if armed[0] != (m.param1 == 1.0):
+                    armed[0] = m.param1 == 1.0
+                    send_heartbeat()
+        elif typ == "PARAM_REQUEST_READ":
+            name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+            name = name.rstrip("\x00")
+            res["param_requests"].append(name)
+            if name in params:
+                v, kind = params[name]
+                if kind == "i":
+                    raw, ptype = struct.unpack("<f", struct.pack("<i", v))[0], mav.MAV_PARAM_TYPE_INT32
+                else:
+                    raw, ptype = float(v), mav.MAV_PARAM_TYPE_REAL32
+                conn.mav.param_value_send(name.encode(), raw, ptype, len(params),
+                                          sorted(params).index(name))
     res["odometry_hz"] = len(res["odometry_times"]) / max(1e-9, res["odometry_times"][-1] - res["odometry_times"][0]) if len(res["odometry_times"]) > 1 else 0.0
     st = res["setpoint_times"]
     res["setpoint_hz"] = (len(st) - 1) / max(1e-9, st[-1] - st[0]) if len(st) > 1 else 0.0
     hb = res["heartbeats"]
     res["heartbeat_hz"] = (len(hb) - 1) / max(1e-9, hb[-1]["t"] - hb[0]["t"]) if len(hb) > 1 else 0.0
     res["first_setpoint_t"] = st[0] if st else None
+    res["final_mode"] = {"main": mode[0], "sub": mode[1], "armed": armed[0]}
     del res["odometry_times"]
     del res["setpoint_times"]
     pe = sorted(res.pop("pos_errs", [])) or [float("nan")]

@@ -130,6 +130,38 @@ pub struct FollowConfig {
     pub stream_before_request_s: f64,
     /// A command without COMMAND_ACK after this long is sent again, s.
     pub ack_timeout_s: f64,
+    /// The target must have been tracked without a break this long before OFFBOARD (or ARM)
+    /// is requested, s.
+    pub track_before_request_s: f64,
+    /// On the ground (PX4's land detector), the setpoint holds the vehicle where it is unless
+    /// this is > 0: then, with a tracked target, it is this far above the take-off point, m.
+    /// 0: the vehicle is never commanded up from the ground.
+    pub takeoff_height_m: f64,
+    /// What is asked of PX4 when the target stays lost `target_lost_failsafe_s` and when the
+    /// service stops while it flies OFFBOARD: "loiter" (AUTO.LOITER), "land" (AUTO.LAND) or
+    /// "hold" (our setpoint holds where the target was lost; on a stop, when nothing can be
+    /// streamed any more, AUTO.LOITER).
+    pub failsafe: FailsafeAction,
+    /// The target lost this long (after the track's own `target.lost_after_s`) triggers the
+    /// failsafe, s.
+    pub target_lost_failsafe_s: f64,
+    /// On a stop, how long to wait for the failsafe's COMMAND_ACK and PX4's mode change, s.
+    pub failsafe_wait_s: f64,
+    /// OFFBOARD is refused while PX4's LOCAL_POSITION_NED is farther than this from the
+    /// position we send (EKF2 not on our frame yet), m.
+    pub max_position_disagreement_m: f64,
+}
+
+/// `[follow] failsafe`: what PX4 is asked to do when following must end.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FailsafeAction {
+    /// PX4's AUTO.LOITER ("Hold": PX4 holds position on its own estimate).
+    Loiter,
+    /// PX4's AUTO.LAND.
+    Land,
+    /// Keep streaming a setpoint at the current position (AUTO.LOITER on a stop).
+    Hold,
 }
 
 impl Default for FollowConfig {
@@ -146,6 +178,12 @@ impl Default for FollowConfig {
             request_arm: false,
             stream_before_request_s: 1.0,
             ack_timeout_s: 1.0,
+            track_before_request_s: 2.0,
+            takeoff_height_m: 0.0,
+            failsafe: FailsafeAction::Loiter,
+            target_lost_failsafe_s: 2.0,
+            failsafe_wait_s: 2.0,
+            max_position_disagreement_m: 0.5,
         }
     }
 }
@@ -182,6 +220,28 @@ impl FollowConfig {
             return bad(
                 "follow.ack_timeout_s",
                 "must be a positive number of seconds",
+            );
+        }
+        let nonneg = |x: f64| x.is_finite() && x >= 0.0;
+        if !nonneg(self.track_before_request_s) {
+            return bad("follow.track_before_request_s", "must be >= 0 s");
+        }
+        if !(nonneg(self.takeoff_height_m) && self.takeoff_height_m <= self.geofence_max[2]) {
+            return bad(
+                "follow.takeoff_height_m",
+                "must be >= 0 m (0 = never climb from the ground) and within follow.geofence_max",
+            );
+        }
+        if !nonneg(self.target_lost_failsafe_s) {
+            return bad("follow.target_lost_failsafe_s", "must be >= 0 s");
+        }
+        if !pos(self.failsafe_wait_s) || self.failsafe_wait_s > 10.0 {
+            return bad("follow.failsafe_wait_s", "must be in (0, 10] s");
+        }
+        if !pos(self.max_position_disagreement_m) {
+            return bad(
+                "follow.max_position_disagreement_m",
+                "must be a positive distance in m",
             );
         }
         if self.request_arm && !self.request_offboard {

@@ -8,14 +8,14 @@
 //! 2. without a tracked target (never seen, or lost) the goal is to hold: the position where
 //!    the target was lost (or the vehicle's position when it never was seen);
 //! 3. the setpoint moves toward the goal by at most `max_speed_mps * dt` and is clamped into
-//!    the geofence box.
+//!    the geofence box;
+//! 4. on the ground (PX4's land detector, or not known to be flying) the vehicle is never
+//!    commanded up: the setpoint is the vehicle's own position, not clamped into the fence
+//!    (which would lift a vehicle standing below its floor), unless `takeoff_height_m` > 0 and
+//!    the target is tracked: then the point that far above where the take-off began.
 //!
-//! [`OffboardRequester`] is the request state machine: nothing unless the config allows it;
-//! OFFBOARD (DO_SET_MODE) only after the setpoint stream has run `stream_before_request_s`
-//! without a gap; then ARM when allowed, each resent until PX4 acknowledges it (COMMAND_ACK),
-//! a refusal ends the sequence (logged; PX4 said no for a reason).
+//! When to ask PX4 to fly these setpoints is [`super::offboard`]'s job.
 
-use mavlink::dialects::common::{MavCmd, MavResult};
 use nalgebra::Vector3;
 
 use super::config::FollowConfig;
@@ -55,6 +55,8 @@ pub struct FollowController {
     cfg: FollowConfig,
     setpoint: Option<Setpoint>,
     hold: Option<Vector3<f64>>,
+    /// Where the take-off began (on the ground, `takeoff_height_m` > 0, target tracked).
+    takeoff: Option<Vector3<f64>>,
 }
 
 impl FollowController {
@@ -63,6 +65,7 @@ impl FollowController {
             cfg,
             setpoint: None,
             hold: None,
+            takeoff: None,
         }
     }
 
@@ -72,14 +75,20 @@ impl FollowController {
     }
 
     /// One step of `dt_s` seconds. `vehicle` is the body position and heading (yaw of FLU x,
-    /// world frame); `target` the tracked target's position when the track is alive.
+    /// world frame); `target` the tracked target's position when the track is alive;
+    /// `on_ground` whether the vehicle stands on the ground (or is not known to fly).
     pub fn step(
         &mut self,
         dt_s: f64,
         vehicle: (Vector3<f64>, f64),
         target: Option<Vector3<f64>>,
+        on_ground: bool,
     ) -> Setpoint {
         let (pv, vehicle_yaw) = vehicle;
+        if on_ground {
+            return self.ground_step(dt_s, vehicle, target.is_some());
+        }
+        self.takeoff = None;
         let prev = self.setpoint.unwrap_or(Setpoint {
             position: self.clamp_fence(pv),
             yaw: vehicle_yaw,
@@ -127,149 +136,40 @@ impl FollowController {
         self.setpoint = Some(s);
         s
     }
-}
 
-/// Where the request sequence stands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum OffboardState {
-    /// Config does not allow requests, or follow is off.
-    Disabled,
-    /// Streaming setpoints, not yet long enough.
-    Streaming,
-    /// DO_SET_MODE sent, waiting for COMMAND_ACK.
-    AwaitingMode,
-    /// ARM sent, waiting for COMMAND_ACK.
-    AwaitingArm,
-    /// Everything asked for was accepted.
-    Done,
-    /// PX4 refused a command (or never answered after retries): no more requests.
-    Refused,
-}
-
-/// What the requester wants sent now.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Request {
-    SetModeOffboard { confirmation: u8 },
-    Arm { confirmation: u8 },
-}
-
-/// The OFFBOARD / arm request state machine. Times are seconds on any monotonic clock.
-#[derive(Debug, Clone)]
-pub struct OffboardRequester {
-    allow_arm: bool,
-    stream_s: f64,
-    ack_timeout_s: f64,
-    state: OffboardState,
-    stream_start: Option<f64>,
-    last_setpoint: Option<f64>,
-    sent_at: f64,
-    tries: u8,
-}
-
-/// Sends of one command before giving up.
-const MAX_TRIES: u8 = 5;
-
-impl OffboardRequester {
-    pub fn new(cfg: &FollowConfig) -> Self {
-        let allow = cfg.enabled && cfg.request_offboard;
-        OffboardRequester {
-            allow_arm: allow && cfg.request_arm,
-            stream_s: cfg.stream_before_request_s.max(1.0),
-            ack_timeout_s: cfg.ack_timeout_s,
-            state: if allow {
-                OffboardState::Streaming
+    /// On the ground: where the vehicle is, or (take-off configured, target tracked) toward
+    /// the take-off height above where the take-off began, no higher than the fence's top.
+    fn ground_step(&mut self, dt_s: f64, vehicle: (Vector3<f64>, f64), tracked: bool) -> Setpoint {
+        let (pv, yaw) = vehicle;
+        self.hold = None;
+        let h = self.cfg.takeoff_height_m;
+        let s = if h > 0.0 && tracked {
+            let origin = *self.takeoff.get_or_insert(pv);
+            let mut goal = origin + Vector3::z() * h;
+            goal.z = goal.z.min(self.cfg.geofence_max[2]).max(pv.z);
+            let prev = self.setpoint.map_or(pv, |s| s.position);
+            let step = goal - prev;
+            let max = self.cfg.max_speed_mps * dt_s.max(0.0);
+            let position = if step.norm() > max {
+                prev + step * (max / step.norm())
             } else {
-                OffboardState::Disabled
-            },
-            stream_start: None,
-            last_setpoint: None,
-            sent_at: 0.0,
-            tries: 0,
-        }
-    }
-
-    pub fn state(&self) -> OffboardState {
-        self.state
-    }
-
-    /// A setpoint was sent at `now`. A gap longer than 0.5 s restarts the stream's clock (PX4
-    /// would drop out of OFFBOARD on such a gap anyway).
-    pub fn setpoint_sent(&mut self, now: f64) {
-        if self.last_setpoint.is_none_or(|t| now - t > 0.5) {
-            self.stream_start = Some(now);
-        }
-        self.last_setpoint = Some(now);
-    }
-
-    /// What to send now, if anything.
-    pub fn poll(&mut self, now: f64) -> Option<Request> {
-        match self.state {
-            OffboardState::Streaming => {
-                let streamed = match (self.stream_start, self.last_setpoint) {
-                    (Some(s), Some(l)) if now - l <= 0.5 => now - s,
-                    _ => 0.0,
-                };
-                (streamed >= self.stream_s).then(|| {
-                    self.state = OffboardState::AwaitingMode;
-                    self.first(now, |c| Request::SetModeOffboard { confirmation: c })
-                })
+                goal
+            };
+            Setpoint {
+                position,
+                yaw,
+                holding: false,
             }
-            OffboardState::AwaitingMode => {
-                self.retry(now, |c| Request::SetModeOffboard { confirmation: c })
+        } else {
+            self.takeoff = None;
+            Setpoint {
+                position: pv,
+                yaw,
+                holding: true,
             }
-            OffboardState::AwaitingArm => self.retry(now, |c| Request::Arm { confirmation: c }),
-            _ => None,
-        }
-    }
-
-    fn first(&mut self, now: f64, r: fn(u8) -> Request) -> Request {
-        self.sent_at = now;
-        self.tries = 1;
-        r(0)
-    }
-
-    fn retry(&mut self, now: f64, r: fn(u8) -> Request) -> Option<Request> {
-        if now - self.sent_at < self.ack_timeout_s {
-            return None;
-        }
-        if self.tries >= MAX_TRIES {
-            tracing::warn!(
-                "no COMMAND_ACK after {MAX_TRIES} tries: giving up the OFFBOARD requests"
-            );
-            self.state = OffboardState::Refused;
-            return None;
-        }
-        self.sent_at = now;
-        self.tries += 1;
-        Some(r(self.tries - 1))
-    }
-
-    /// A COMMAND_ACK arrived.
-    pub fn ack(&mut self, command: MavCmd, result: MavResult, now: f64) {
-        let accepted = matches!(result, MavResult::MAV_RESULT_ACCEPTED);
-        let in_progress = matches!(result, MavResult::MAV_RESULT_IN_PROGRESS);
-        match (self.state, command) {
-            (OffboardState::AwaitingMode, MavCmd::MAV_CMD_DO_SET_MODE)
-            | (OffboardState::AwaitingArm, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM) => {
-                if in_progress {
-                    self.sent_at = now;
-                } else if accepted {
-                    tracing::info!("PX4 accepted {command:?}");
-                    self.state = if self.state == OffboardState::AwaitingMode && self.allow_arm {
-                        // The ARM goes out on the next poll.
-                        self.sent_at = now - self.ack_timeout_s;
-                        self.tries = 0;
-                        OffboardState::AwaitingArm
-                    } else {
-                        OffboardState::Done
-                    };
-                } else {
-                    tracing::warn!("PX4 refused {command:?}: {result:?}");
-                    self.state = OffboardState::Refused;
-                }
-            }
-            _ => {}
-        }
+        };
+        self.setpoint = Some(s);
+        s
     }
 }
 
@@ -294,12 +194,12 @@ mod tests {
         let mut c = FollowController::new(cfg());
         let target = Vector3::new(1.0, 1.0, 0.6);
         let vehicle = Vector3::new(4.0, 1.0, 1.5);
-        let mut s = c.step(0.05, (vehicle, 0.0), Some(target));
+        let mut s = c.step(0.05, (vehicle, 0.0), Some(target), false);
         assert!(!s.holding);
         // The first step moves at most max_speed * dt from the vehicle.
         assert!((s.position - vehicle).norm() <= 0.05 + 1e-9);
         for _ in 0..200 {
-            s = c.step(0.05, (vehicle, 0.0), Some(target));
+            s = c.step(0.05, (vehicle, 0.0), Some(target), false);
         }
         assert!(
             (s.position - Vector3::new(3.0, 1.0, 1.6)).norm() < 1e-9,
@@ -321,94 +221,66 @@ mod tests {
         let far = Vector3::new(20.0, 0.0, 0.0);
         let mut last = vehicle;
         for _ in 0..400 {
-            let s = c.step(0.1, (vehicle, 0.0), Some(far));
+            let s = c.step(0.1, (vehicle, 0.0), Some(far), false);
             assert!((s.position - last).norm() <= 0.1 + 1e-9);
             last = s.position;
         }
         assert!((last - Vector3::new(5.0, 0.0, 1.0)).norm() < 1e-9, "{last}");
         // Lost: holds where it was, whatever the vehicle does.
         for _ in 0..10 {
-            let s = c.step(0.1, (Vector3::new(-3.0, 2.0, 1.0), 1.0), None);
+            let s = c.step(0.1, (Vector3::new(-3.0, 2.0, 1.0), 1.0), None, false);
             assert!(s.holding);
             assert!((s.position - last).norm() < 1e-12);
         }
         // Never seen: holds at the vehicle (inside the fence).
         let mut c = FollowController::new(cfg());
-        let s = c.step(0.1, (Vector3::new(9.0, 0.0, 0.0), 0.3), None);
+        let s = c.step(0.1, (Vector3::new(9.0, 0.0, 0.0), 0.3), None, false);
         assert!(s.holding && (s.position - Vector3::new(5.0, 0.0, 0.5)).norm() < 1e-12);
         assert_eq!(s.yaw, 0.3);
     }
 
     #[test]
-    fn requests_only_when_allowed_after_one_second_with_acks() {
-        // Not allowed: never.
-        let mut r = OffboardRequester::new(&cfg());
+    fn on_the_ground_never_up_unless_a_takeoff_height_is_set() {
+        // Standing below the fence's floor (z 0.5), outside it in x: the setpoint stays on the
+        // vehicle, target or not.
+        let ground = Vector3::new(7.0, 1.0, 0.02);
+        let target = Some(Vector3::new(1.0, 1.0, 0.6));
+        let mut c = FollowController::new(cfg());
         for k in 0..100 {
-            r.setpoint_sent(k as f64 * 0.05);
-            assert_eq!(r.poll(k as f64 * 0.05), None);
+            let s = c.step(
+                0.05,
+                (ground, 0.2),
+                if k % 2 == 0 { target } else { None },
+                true,
+            );
+            assert_eq!(s.position, ground);
+            assert!(s.holding);
         }
-        assert_eq!(r.state(), OffboardState::Disabled);
-
-        let mut c = cfg();
-        c.request_offboard = true;
-        c.request_arm = true;
-        let mut r = OffboardRequester::new(&c);
-        assert_eq!(r.poll(5.0), None, "nothing streamed yet");
-        let mut t = 10.0;
-        let mut first = None;
-        while t < 12.0 {
-            r.setpoint_sent(t);
-            if let Some(q) = r.poll(t) {
-                first = Some((t, q));
-                break;
-            }
-            t += 0.05;
+        // In the air, the same vehicle is brought into the fence.
+        let s = c.step(0.05, (ground, 0.2), None, false);
+        assert!(s.position.z > ground.z);
+        // Take-off configured: with a target, up to that height at the speed limit, straight
+        // above the start; without one, nothing.
+        let mut tc = cfg();
+        tc.takeoff_height_m = 1.5;
+        let mut c = FollowController::new(tc);
+        assert_eq!(c.step(0.05, (ground, 0.2), None, true).position, ground);
+        let mut last = ground;
+        for _ in 0..100 {
+            let s = c.step(0.1, (ground, 0.2), target, true);
+            assert!((s.position - last).norm() <= 0.1 + 1e-9);
+            assert_eq!((s.position.x, s.position.y), (ground.x, ground.y));
+            last = s.position;
         }
-        let (at, q) = first.unwrap();
-        assert!(at - 10.0 >= 1.0 - 1e-9, "requested after {} s", at - 10.0);
-        assert_eq!(q, Request::SetModeOffboard { confirmation: 0 });
-        // No ACK: resent after the timeout with the confirmation counted up.
-        assert_eq!(r.poll(at + 0.5), None);
-        assert_eq!(
-            r.poll(at + 1.01),
-            Some(Request::SetModeOffboard { confirmation: 1 })
-        );
-        r.ack(
-            MavCmd::MAV_CMD_DO_SET_MODE,
-            MavResult::MAV_RESULT_ACCEPTED,
-            at + 1.1,
-        );
-        assert_eq!(r.state(), OffboardState::AwaitingArm);
-        assert_eq!(r.poll(at + 1.1), Some(Request::Arm { confirmation: 0 }));
-        // An ACK for another command changes nothing; a refusal ends it.
-        r.ack(
-            MavCmd::MAV_CMD_DO_SET_MODE,
-            MavResult::MAV_RESULT_ACCEPTED,
-            at + 1.2,
-        );
-        assert_eq!(r.state(), OffboardState::AwaitingArm);
-        r.ack(
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            MavResult::MAV_RESULT_DENIED,
-            at + 1.3,
-        );
-        assert_eq!(r.state(), OffboardState::Refused);
-        assert_eq!(r.poll(at + 5.0), None);
-    }
-
-    #[test]
-    fn a_gap_in_the_stream_restarts_the_wait() {
-        let mut c = cfg();
-        c.request_offboard = true;
-        let mut r = OffboardRequester::new(&c);
-        for k in 0..15 {
-            r.setpoint_sent(k as f64 * 0.05);
+        assert!((last.z - (ground.z + 1.5)).abs() < 1e-9, "{last}");
+        // Capped at the fence's top.
+        let mut tc = cfg();
+        tc.takeoff_height_m = 3.0;
+        let mut c = FollowController::new(tc);
+        let mut s = c.step(0.1, (ground, 0.0), target, true);
+        for _ in 0..100 {
+            s = c.step(0.1, (ground, 0.0), target, true);
         }
-        // 0.7 s streamed, then a 1 s gap, then 0.5 s more: still not 1 s of stream.
-        for k in 0..10 {
-            let t = 1.7 + k as f64 * 0.05;
-            r.setpoint_sent(t);
-            assert_eq!(r.poll(t), None);
-        }
+        assert!((s.position.z - 3.0).abs() < 1e-9);
     }
 }

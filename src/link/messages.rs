@@ -6,20 +6,18 @@
 
 use mavlink::dialects::common::{
     COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavEstimatorType, MavFrame,
-    MavMessage, MavModeFlag, MavState, MavType, ODOMETRY_DATA, PositionTargetTypemask,
-    SET_POSITION_TARGET_LOCAL_NED_DATA, TIMESYNC_DATA,
+    MavMessage, MavModeFlag, MavState, MavType, ODOMETRY_DATA, PARAM_REQUEST_READ_DATA,
+    PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA, TIMESYNC_DATA,
 };
 use nalgebra::{Isometry3, Matrix3, Vector3};
 
+use super::autopilot::Px4Mode;
 use super::frames::{imu_state_to_ned, r_flu_frd};
 use crate::estimator::EstimatorOutput;
 
 /// `POSITION_TARGET_TYPEMASK` for position + yaw: velocity, acceleration and yaw rate ignored
 /// (8+16+32 + 64+128+256 + 2048 = 2552).
 pub const TYPE_MASK_POSITION_YAW: u16 = 2552;
-
-/// PX4's custom main mode OFFBOARD (`PX4_CUSTOM_MAIN_MODE_OFFBOARD`).
-pub const PX4_CUSTOM_MAIN_MODE_OFFBOARD: f32 = 6.0;
 
 /// Indices of the diagonal in a row-major upper triangle of a 6x6 matrix (21 entries).
 pub const UPPER_TRIANGLE_DIAGONAL: [usize; 6] = [0, 6, 11, 15, 18, 20];
@@ -152,16 +150,27 @@ fn command_long(cmd: MavCmd, params: [f32; 7], target: (u8, u8), confirmation: u
     })
 }
 
-/// `MAV_CMD_DO_SET_MODE` (176) to PX4 OFFBOARD: base mode "custom mode enabled", custom main
-/// mode 6. `confirmation` counts retransmissions (0 first).
-pub fn set_mode_offboard(target: (u8, u8), confirmation: u8) -> MavMessage {
+/// `MAV_CMD_DO_SET_MODE` (176) to a PX4 mode: param1 base mode "custom mode enabled", param2
+/// the custom main mode, param3 the sub mode (see [`super::autopilot`]). `confirmation` counts
+/// retransmissions (0 first).
+pub fn set_mode(mode: Px4Mode, target: (u8, u8), confirmation: u8) -> MavMessage {
     let base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits() as f32;
     command_long(
         MavCmd::MAV_CMD_DO_SET_MODE,
-        [base, PX4_CUSTOM_MAIN_MODE_OFFBOARD, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [base, mode.main as f32, mode.sub as f32, 0.0, 0.0, 0.0, 0.0],
         target,
         confirmation,
     )
+}
+
+/// PARAM_REQUEST_READ of parameter `name` (by name: `param_index` -1).
+pub fn param_request_read(name: &str, target: (u8, u8)) -> MavMessage {
+    MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+        param_index: -1,
+        target_system: target.0,
+        target_component: target.1,
+        param_id: name.into(),
+    })
 }
 
 /// `MAV_CMD_COMPONENT_ARM_DISARM` (400): param1 1 = arm, 0 = disarm (never forced).
@@ -348,12 +357,24 @@ mod tests {
 
     #[test]
     fn commands_and_setpoints() {
-        let MavMessage::COMMAND_LONG(c) = set_mode_offboard((1, 1), 0) else {
+        let MavMessage::COMMAND_LONG(c) = set_mode(Px4Mode::OFFBOARD, (1, 1), 0) else {
             panic!()
         };
         assert_eq!(c.command as u32, 176);
-        assert_eq!((c.param1, c.param2), (1.0, 6.0));
+        assert_eq!((c.param1, c.param2, c.param3), (1.0, 6.0, 0.0));
         assert_eq!((c.target_system, c.target_component), (1, 1));
+        let MavMessage::COMMAND_LONG(c) = set_mode(Px4Mode::AUTO_LAND, (1, 1), 1) else {
+            panic!()
+        };
+        assert_eq!((c.param2, c.param3, c.confirmation), (4.0, 6.0, 1));
+        let MavMessage::PARAM_REQUEST_READ(p) = param_request_read("COM_OF_LOSS_T", (1, 1)) else {
+            panic!()
+        };
+        assert_eq!(p.param_index, -1);
+        assert_eq!(
+            crate::link::autopilot::param_name(&p.param_id[..]),
+            "COM_OF_LOSS_T"
+        );
         let MavMessage::COMMAND_LONG(c) = arm(true, (1, 1), 2) else {
             panic!()
         };

@@ -6,7 +6,9 @@
 //!   joined and the report printed (SIGHUP, sent when the terminal or ssh session goes, would
 //!   otherwise end the process with no report);
 //! - SIGUSR1: an estimator reset (an operator's or a test's hook; ODOMETRY's `reset_counter`
-//!   then counts it).
+//!   then counts it);
+//! - SIGUSR2: re-enable follow's OFFBOARD requests after PX4 left OFFBOARD (a pilot's or a
+//!   ground station's switch, a failsafe) or refused them; until then none is sent.
 //!
 //! The handlers (signal-hook's) only store to atomics, the one thing that is
 //! async-signal-safe; the threads notice within their poll interval (100 ms) and are joined.
@@ -15,12 +17,14 @@ use std::io;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
-use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM, SIGUSR1};
+use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM, SIGUSR1, SIGUSR2};
 
 /// The signals that stop the service cleanly.
 pub const STOP_SIGNALS: [i32; 3] = [SIGTERM, SIGINT, SIGHUP];
 /// The signal that resets the estimator.
 pub const RESET_SIGNAL: i32 = SIGUSR1;
+/// The signal that re-enables follow's OFFBOARD requests.
+pub const FOLLOW_REENABLE_SIGNAL: i32 = SIGUSR2;
 
 /// `stop`'s value after [`Control::stop`] (a signal stores its number, never this).
 const STOP_BY_CALL: usize = usize::MAX;
@@ -31,6 +35,7 @@ pub struct Control {
     /// 0 while running, else what asked for the stop: a signal's number or `STOP_BY_CALL`.
     stop: Arc<AtomicUsize>,
     reset: Arc<AtomicBool>,
+    follow_reenable: Arc<AtomicBool>,
 }
 
 impl Control {
@@ -47,6 +52,7 @@ impl Control {
             signal_hook::flag::register_usize(sig, c.stop.clone(), sig as usize)?;
         }
         signal_hook::flag::register(RESET_SIGNAL, c.reset.clone())?;
+        signal_hook::flag::register(FOLLOW_REENABLE_SIGNAL, c.follow_reenable.clone())?;
         Ok(c)
     }
 
@@ -86,6 +92,16 @@ impl Control {
     pub fn take_reset(&self) -> bool {
         self.reset.swap(false, Ordering::SeqCst)
     }
+
+    /// Asks follow to allow OFFBOARD requests again.
+    pub fn request_follow_reenable(&self) {
+        self.follow_reenable.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether a follow re-enable was asked for since the last call (clears it).
+    pub fn take_follow_reenable(&self) -> bool {
+        self.follow_reenable.swap(false, Ordering::SeqCst)
+    }
 }
 
 #[cfg(test)]
@@ -101,6 +117,8 @@ mod tests {
         c.request_reset();
         assert!(seen.take_reset());
         assert!(!seen.take_reset(), "a reset request is taken once");
+        c.request_follow_reenable();
+        assert!(seen.take_follow_reenable() && !seen.take_follow_reenable());
         c.stop();
         assert!(seen.stop_requested());
         assert_eq!(seen.stop_cause(), Some("a stop request"));
@@ -108,11 +126,13 @@ mod tests {
 
     #[test]
     fn signals_set_the_flags() {
-        // SIGUSR1 and SIGHUP only: SIGINT/SIGTERM would stop the test harness if a handler were
+        // SIGUSR1, SIGUSR2 and SIGHUP only: SIGINT/SIGTERM would stop the test harness if a handler were
         // missing. Raising them is harmless once handled (the handlers stay for the process).
         let c = Control::with_signals().unwrap();
         signal_hook::low_level::raise(RESET_SIGNAL).unwrap();
         assert!(c.take_reset());
+        signal_hook::low_level::raise(FOLLOW_REENABLE_SIGNAL).unwrap();
+        assert!(c.take_follow_reenable());
         signal_hook::low_level::raise(SIGHUP).unwrap();
         assert!(c.stop_requested());
         assert_eq!(c.stop_cause(), Some("SIGHUP"));

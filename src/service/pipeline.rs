@@ -4,7 +4,7 @@
 //!  ingest ──frames (drop-oldest, frame_queue)──► front end ──features (8)──► estimator ──► link tx
 //!    │   └─newest frame (drop-oldest, 1)──► detector ──► target track ─────────────────────┘ (follow)
 //!    └────────IMU (bounded imu_queue, never dropped)──────────────────────► estimator
-//!  link rx ──► TIMESYNC answers, autopilot HEARTBEAT, COMMAND_ACK ──► link tx
+//!  link rx ──► TIMESYNC answers; HEARTBEAT, COMMAND_ACK, PARAM_VALUE, position ──► link tx
 //!     └──HIGHRES_IMU ([source] imu = "mavlink"; FRD -> FLU, onto our clock)──► the IMU queue
 //! ```
 //!
@@ -31,7 +31,6 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crossbeam_channel::bounded;
-use mavlink::dialects::common::{MavCmd, MavResult};
 
 use super::control::Control;
 use super::error::ServiceError;
@@ -47,6 +46,7 @@ use crate::config::{Config, OdometryKind};
 use crate::dataset::EurocSequence;
 use crate::dataset::player::Frame;
 use crate::frontend::FrameFeatures;
+use crate::link::autopilot::AutopilotReport;
 use crate::types::ImuSample;
 
 /// Runs the service with `cfg` and the estimator `[service] odometry` names until `control`
@@ -79,7 +79,7 @@ pub fn run_with(
     let (imu_tx, imu_rx) = bounded::<Stamped<ImuSample>>(cfg.source.imu_queue);
     let (feat_tx, feat_rx) = bounded::<Stamped<FrameFeatures>>(8);
     let (est_tx, est_rx) = bounded::<Estimate>(256);
-    let (ack_tx, ack_rx) = bounded::<(MavCmd, MavResult)>(16);
+    let (report_tx, report_rx) = bounded::<AutopilotReport>(64);
     let mut threads = Vec::new();
 
     let (source, depth_shift) = ingest::source(cfg, o.seq, stereo, live_imu);
@@ -129,16 +129,17 @@ pub fn run_with(
         threads.push(link_rx::start(
             shared.clone(),
             link.clone(),
-            ack_tx,
+            report_tx,
             live_imu_tx,
         )?);
         threads.push(link_tx::start(
             shared.clone(),
             link.clone(),
             cfg,
+            control.clone(),
             o.t_flu_imu,
             est_rx,
-            ack_rx,
+            report_rx,
             live_imu,
         )?);
     }

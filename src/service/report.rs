@@ -7,6 +7,7 @@ use std::time::Instant;
 use super::shared::{Shared, lock};
 use super::stats::{Counters, Percentiles};
 use crate::link::highres_imu::MavlinkImuStats;
+use crate::link::offboard::FollowReport;
 
 /// What a run did (printed as JSON by `rpeod run`).
 #[derive(Debug, Clone, serde::Serialize)]
@@ -46,6 +47,9 @@ pub struct RunReport {
     /// With `[source] imu = "mavlink"`: HIGHRES_IMU received, used, skipped by reason, and the
     /// TIMESYNC offset applied.
     pub imu_mavlink: Option<MavlinkImuStats>,
+    /// With `[follow] enabled`: the OFFBOARD / ARM / failsafe outcomes and the PX4 parameters
+    /// read.
+    pub follow: Option<FollowReport>,
 }
 
 /// How a run ended.
@@ -101,6 +105,7 @@ impl RunReport {
             link_received: Counters::get(&c.link_received),
             link_errors: Counters::get(&c.link_errors),
             imu_mavlink: *lock(&shared.imu_mavlink),
+            follow: lock(&shared.follow).clone(),
         }
     }
 }

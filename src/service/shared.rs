@@ -17,6 +17,7 @@ use crate::config::Config;
 use crate::estimator::EstimatorOutput;
 use crate::link::clock::monotonic_ns;
 use crate::link::highres_imu::MavlinkImuStats;
+use crate::link::offboard::FollowReport;
 use crate::link::timesync::TimeSync;
 use crate::target::{StereoPoint, TargetTrack, TrackParams};
 use crate::types::{ImuSample, TimestampNs};
@@ -68,7 +69,6 @@ pub(super) struct Shared {
     pub estimator_work: Latencies,
     pub latest: Mutex<Option<Estimate>>,
     /// The vision health (set by the supervisor's health check; read by the link and reports).
-    #[allow(dead_code)] // the health check that sets it lands next
     pub vision: SharedVisionState,
     /// Recent body poses `T_w_b` by sensor time, for localising detections.
     pub poses: Mutex<VecDeque<(TimestampNs, Isometry3<f64>)>>,
@@ -82,6 +82,11 @@ pub(super) struct Shared {
     pub ingest_s: Mutex<Option<f64>>,
     /// The MAVLink IMU ingest's counters (`[source] imu = "mavlink"`), else None.
     pub imu_mavlink: Mutex<Option<MavlinkImuStats>>,
+    /// What follow did (set by the send thread when it ends).
+    pub follow: Mutex<Option<FollowReport>>,
+    /// Set when the send thread has ended (its stop path may still talk to the autopilot after
+    /// the stop flag, so the receive thread runs until then).
+    pub link_tx_done: AtomicBool,
     /// Whether the IMU queue was full at the last forward (the error is logged once per episode).
     imu_queue_full: AtomicBool,
 }
@@ -113,6 +118,8 @@ impl Shared {
             autopilot: Mutex::new(None),
             ingest_s: Mutex::new(None),
             imu_mavlink: Mutex::new(live_imu.then(MavlinkImuStats::default)),
+            follow: Mutex::new(None),
+            link_tx_done: AtomicBool::new(false),
             imu_queue_full: AtomicBool::new(false),
         }
     }

@@ -1,6 +1,7 @@
 //! The MAVLink receive thread: answers TIMESYNC requests at once (the answer's `tc1` should be
-//! as fresh as possible), takes answers to ours, notes the autopilot and forwards COMMAND_ACKs
-//! to the send thread; with the MAVLink IMU source (`[source] imu = "mavlink"`) turns
+//! as fresh as possible), takes answers to ours, notes the autopilot and forwards what it
+//! reports (COMMAND_ACK, its HEARTBEAT's mode, EXTENDED_SYS_STATE, PARAM_VALUE,
+//! LOCAL_POSITION_NED) to the send thread, running until the send thread has ended; with the MAVLink IMU source (`[source] imu = "mavlink"`) turns
 //! HIGHRES_IMU into samples on our clock with the current TIMESYNC offset and queues them like
 //! the replayed IMU (never dropped).
 
@@ -8,9 +9,10 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crossbeam_channel::Sender;
-use mavlink::dialects::common::{MavAutopilot, MavCmd, MavMessage, MavResult};
+use mavlink::dialects::common::{MavAutopilot, MavMessage};
 
 use super::{Stage, spawn};
+use crate::link::autopilot::AutopilotReport;
 use crate::link::clock::monotonic_ns;
 use crate::link::connection::LinkCounters;
 use crate::link::highres_imu::HighresImuIngest;
@@ -26,24 +28,34 @@ use crate::types::ImuSample;
 pub(in crate::service) fn start(
     shared: Arc<Shared>,
     link: Arc<Link>,
-    ack_tx: Sender<(MavCmd, MavResult)>,
+    report_tx: Sender<AutopilotReport>,
     imu: Option<Sender<Stamped<ImuSample>>>,
 ) -> Result<Stage, ServiceError> {
     spawn("mavlink-rx", move || {
-        receive(&link, &shared, &ack_tx, imu.as_ref());
+        receive(&link, &shared, &report_tx, imu.as_ref());
     })
 }
 
 fn receive(
     link: &Link,
     shared: &Shared,
-    ack_tx: &Sender<(MavCmd, MavResult)>,
+    report_tx: &Sender<AutopilotReport>,
     imu: Option<&Sender<Stamped<ImuSample>>>,
 ) {
+    let mut imu = imu;
     let mut ingest = HighresImuIngest::new();
     let mut counters = LinkCounters::default();
     let mut seen = (0u64, 0u64);
-    while !shared.stopped() {
+    let report = |m: &MavMessage| {
+        if let Some(r) = AutopilotReport::from_message(m) {
+            let _ = report_tx.try_send(r);
+        }
+    };
+    while !(shared.stopped()
+        && shared
+            .link_tx_done
+            .load(std::sync::atomic::Ordering::Acquire))
+    {
         let got = link.recv(&mut counters);
         let c = &shared.counters;
         Counters::add(&c.link_received, counters.received - seen.0);
@@ -64,16 +76,22 @@ fn receive(
                     lock(&shared.timesync).response(tc1, ts1, monotonic_ns());
                 }
             },
-            MavMessage::HEARTBEAT(hb) if hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID => {
-                let mut a = lock(&shared.autopilot);
-                if a.is_none() {
-                    tracing::info!("autopilot heard: system {} component {}", from.0, from.1);
+            MavMessage::HEARTBEAT(ref hb)
+                if hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID =>
+            {
+                {
+                    let mut a = lock(&shared.autopilot);
+                    if a.is_none() {
+                        tracing::info!("autopilot heard: system {} component {}", from.0, from.1);
+                    }
+                    *a = Some(from);
                 }
-                *a = Some(from);
+                report(&m);
             }
-            MavMessage::COMMAND_ACK(a) => {
-                let _ = ack_tx.try_send((a.command, a.result));
-            }
+            MavMessage::COMMAND_ACK(_)
+            | MavMessage::EXTENDED_SYS_STATE(_)
+            | MavMessage::PARAM_VALUE(_)
+            | MavMessage::LOCAL_POSITION_NED(_) => report(&m),
             MavMessage::HIGHRES_IMU(d) => {
                 let Some(tx) = imu else { continue };
                 let now = monotonic_ns();
@@ -87,7 +105,9 @@ fn receive(
                         mono_ns: now,
                     };
                     if !shared.forward_imu(tx, s) {
-                        break;
+                        // Stopping: the estimator takes no more IMU (the link still runs for
+                        // the send thread's stop path).
+                        imu = None;
                     }
                 }
             }

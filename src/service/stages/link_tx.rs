@@ -1,40 +1,59 @@
 //! The MAVLink send thread: ODOMETRY for each estimate (IMU-rate ones thinned to
 //! `odometry_max_hz`), HEARTBEAT, our TIMESYNC requests, SET_MESSAGE_INTERVAL for PX4's IMU,
-//! and in follow mode the setpoint stream and the OFFBOARD/ARM requests.
+//! and in follow mode (its own module, [`super::follow_tx`]) the setpoint stream, the
+//! OFFBOARD/ARM requests and the failsafe, which also runs on the stop path before the thread
+//! ends.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, never, select, tick};
-use mavlink::dialects::common::{MavCmd, MavMessage, MavResult};
-use nalgebra::{Isometry3, Vector3};
+use mavlink::dialects::common::MavMessage;
+use nalgebra::Isometry3;
 
+use super::follow_tx::{FollowLink, vision_shim};
 use super::{Stage, spawn};
 use crate::config::Config;
+use crate::link::autopilot::AutopilotReport;
 use crate::link::clock::monotonic_ns;
-use crate::link::follow::{FollowController, OffboardRequester, Request, setpoint_to_ned};
 use crate::link::highres_imu::HIGHRES_IMU_ID;
 use crate::link::message_interval::IntervalRequester;
 use crate::link::{Link, messages};
+use crate::service::control::Control;
 use crate::service::error::ServiceError;
 use crate::service::shared::{Estimate, Shared, lock};
 use crate::service::stats::Counters;
 use crate::types::TimestampNs;
 
 /// Starts the send thread on `link` with `[mavlink]` and `[follow]`: estimates from `est_rx`,
-/// the autopilot's acknowledgements from `ack_rx` (the receive thread's).
+/// the autopilot's reports from `report_rx` (the receive thread's); `control` for follow's
+/// re-enable.
+#[allow(clippy::too_many_arguments)]
 pub(in crate::service) fn start(
     shared: Arc<Shared>,
     link: Arc<Link>,
     cfg: &Config,
+    control: Control,
     t_flu_imu: Isometry3<f64>,
     est_rx: Receiver<Estimate>,
-    ack_rx: Receiver<(MavCmd, MavResult)>,
+    report_rx: Receiver<AutopilotReport>,
     live_imu: bool,
 ) -> Result<Stage, ServiceError> {
     let cfg = cfg.clone();
     spawn("mavlink-tx", move || {
-        transmit(&link, &shared, &cfg, &t_flu_imu, est_rx, ack_rx, live_imu);
+        // Set however the thread ends (a panic too): the receive thread waits for it.
+        struct Done<'a>(&'a Shared);
+        impl Drop for Done<'_> {
+            fn drop(&mut self) {
+                self.0
+                    .link_tx_done
+                    .store(true, std::sync::atomic::Ordering::Release);
+            }
+        }
+        let _done = Done(&shared);
+        transmit(
+            &link, &shared, &cfg, &control, &t_flu_imu, est_rx, report_rx, live_imu,
+        );
     })
 }
 
@@ -50,9 +69,10 @@ fn transmit(
     link: &Link,
     shared: &Shared,
     cfg: &Config,
+    control: &Control,
     t_flu_imu: &Isometry3<f64>,
     est_rx: Receiver<Estimate>,
-    ack_rx: Receiver<(MavCmd, MavResult)>,
+    report_rx: Receiver<AutopilotReport>,
     live_imu: bool,
 ) {
     let m = &cfg.mavlink;
@@ -65,14 +85,9 @@ fn transmit(
     let mut next_sp = start;
     let min_gap_ns = (0.95e9 / m.odometry_max_hz) as i64;
     let mut last_sent_t: Option<TimestampNs> = None;
-    let mut follow = cfg
-        .follow
-        .enabled
-        .then(|| FollowController::new(cfg.follow.clone()));
-    let mut requester = OffboardRequester::new(&cfg.follow);
+    let mut follow = cfg.follow.enabled.then(|| FollowLink::new(cfg));
     let mut interval =
         live_imu.then(|| IntervalRequester::new(HIGHRES_IMU_ID, m.highres_imu_hz, 1.0));
-    let mut last_sp_at: Option<Instant> = None;
     // True only when the message went out: on `udpin` nothing does before PX4 is heard, and
     // the OFFBOARD wait must count setpoints PX4 could see.
     let send = |msg: &MavMessage| -> bool {
@@ -92,6 +107,7 @@ fn transmit(
         select! {
             recv(er) -> e => match e {
                 Ok(e) => {
+                    vision_shim(shared, &e);
                     let due = e.from_frame
                         || last_sent_t.is_none_or(|t| e.out.t_ns - t >= min_gap_ns || e.out.t_ns < t);
                     if due {
@@ -113,13 +129,17 @@ fn transmit(
                 }
                 Err(_) => est_rx = None,
             },
-            recv(ack_rx) -> a => {
-                if let Ok((cmd, res)) = a {
-                    tracing::info!("COMMAND_ACK {cmd:?}: {res:?}");
+            recv(report_rx) -> a => {
+                if let Ok(a) = a {
                     let t_s = start.elapsed().as_secs_f64();
-                    requester.ack(cmd, res, t_s);
-                    if let Some(i) = interval.as_mut() {
-                        i.ack(cmd, res, t_s);
+                    if let AutopilotReport::Ack(cmd, res) = a {
+                        tracing::info!("COMMAND_ACK {cmd:?}: {res:?}");
+                        if let Some(i) = interval.as_mut() {
+                            i.ack(cmd, res, t_s);
+                        }
+                    }
+                    if let Some(f) = follow.as_mut() {
+                        f.report(&a, t_s);
                     }
                 }
             },
@@ -166,43 +186,16 @@ fn transmit(
                 }
             }
         }
-        let Some(fc) = follow.as_mut() else { continue };
+        let Some(f) = follow.as_mut() else { continue };
         if now < next_sp {
             continue;
         }
         next_sp = (next_sp + period(cfg.follow.setpoint_hz)).max(now);
-        let Some(e) = *lock(&shared.latest) else {
-            continue;
-        };
-        let t_w_flu = e.out.state.pose() * t_flu_imu.inverse();
-        let fwd = t_w_flu.rotation * Vector3::x();
-        let vehicle = (t_w_flu.translation.vector, fwd.y.atan2(fwd.x));
-        let tracked = lock(&shared.target).state_at(e.out.t_ns).map(|(p, _)| p);
-        let dt = last_sp_at.map_or(0.0, |t| now.duration_since(t).as_secs_f64());
-        last_sp_at = Some(now);
-        let sp = fc.step(dt, vehicle, tracked);
-        let (p_ned, yaw_ned) = setpoint_to_ned(&sp);
-        let boot_ms = (monotonic_ns() / 1_000_000) as u32;
-        if send(&messages::position_target(
-            boot_ms,
-            &p_ned,
-            yaw_ned,
-            target(),
-        )) {
-            Counters::add(&c.setpoints_sent, 1);
-            let t_s = start.elapsed().as_secs_f64();
-            requester.setpoint_sent(t_s);
-            match requester.poll(t_s) {
-                Some(Request::SetModeOffboard { confirmation }) => {
-                    tracing::info!("requesting OFFBOARD");
-                    send(&messages::set_mode_offboard(target(), confirmation));
-                }
-                Some(Request::Arm { confirmation }) => {
-                    tracing::info!("requesting ARM");
-                    send(&messages::arm(true, target(), confirmation));
-                }
-                None => {}
-            }
-        }
+        let t_s = start.elapsed().as_secs_f64();
+        f.tick(now, t_s, shared, control, t_flu_imu, target(), &send);
+    }
+    if let Some(f) = follow.as_mut() {
+        f.stop(start, &report_rx, target(), &send);
+        *lock(&shared.follow) = Some(f.summary());
     }
 }

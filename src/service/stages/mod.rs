@@ -1,14 +1,16 @@
 //! The pipeline's threads, one module each: [`ingest`] (the source: frames and, replayed, the
 //! IMU), [`frontend`] (KLT tracking, stereo ranges for the target), [`estimator`] (IMU and
 //! features in time order, estimates out, the reset hook), [`detector`] (newest frame ->
-//! target track), [`link_rx`] (TIMESYNC, HEARTBEAT, ACKs, PX4's IMU) and [`link_tx`]
-//! (ODOMETRY, HEARTBEAT, TIMESYNC requests, follow setpoints and OFFBOARD/ARM requests).
+//! target track), [`link_rx`] (TIMESYNC, HEARTBEAT, what the autopilot reports, PX4's IMU) and
+//! [`link_tx`] (ODOMETRY, HEARTBEAT, TIMESYNC requests, and through [`follow_tx`] follow's
+//! setpoints, OFFBOARD/ARM requests and failsafe).
 //!
 //! Each module's `spawn` takes what its thread owns (channel ends, its state) and the
 //! [`Shared`](super::shared::Shared) state, and returns the named handle the supervisor joins.
 
 pub(super) mod detector;
 pub(super) mod estimator;
+pub(super) mod follow_tx;
 pub(super) mod frontend;
 pub(super) mod ingest;
 pub(super) mod link_rx;
