@@ -499,7 +499,7 @@ fn a_pilot_switch_out_of_offboard_is_respected() {
     let _serial = serial();
     let Some(o) = run_follow(&FollowRun {
         target: true,
-        follow: "",
+        follow: "track_before_request_s = 1.0",
         fake_args: &["--pilot-switch-after-offboard", "1.0"],
         fake_s: 11.0,
         reset_at_s: None,
@@ -508,6 +508,13 @@ fn a_pilot_switch_out_of_offboard_is_respected() {
         return;
     };
     let (j, r) = (&o.fake, &o.report);
+    assert!(
+        j["pilot_switch_t"].is_number(),
+        "OFFBOARD never entered (detections {}, target updates {}): {}",
+        r["detections"],
+        r["target_updates"],
+        r["follow"]
+    );
     let switch_t = f(j, "pilot_switch_t");
     let offboard = commands(j, 176, Some(6.0));
     assert_eq!(offboard.len(), 1, "{}", j["commands"]);

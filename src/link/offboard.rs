@@ -489,6 +489,19 @@ mod tests {
         None
     }
 
+    /// Streams until OFFBOARD is requested, accepts it, and has PX4 report it; the time then.
+    fn into_offboard(r: &mut OffboardRequester) -> f64 {
+        let mut t = 0.0;
+        stream(r, &mut t, 3.0, &READY).unwrap();
+        r.ack(
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            MavResult::MAV_RESULT_ACCEPTED,
+            t,
+        );
+        r.heartbeat(Px4Mode::OFFBOARD);
+        t
+    }
+
     #[test]
     fn requests_only_when_allowed_and_every_condition_holds() {
         let mut r = OffboardRequester::new(&FollowConfig {
@@ -552,14 +565,16 @@ mod tests {
         assert!(t - 10.0 >= 1.0 - 1e-9, "requested after {} s", t - 10.0);
         // No ACK: resent after the timeout with the confirmation counted up, while the
         // conditions still hold.
-        assert_eq!(r.poll(t + 0.5, &READY), None);
+        let t0 = t;
+        t += 0.05;
+        assert_eq!(stream(&mut r, &mut t, t0 + 0.95, &READY), None);
         let no_vision = Conditions {
             vision_tracking: false,
             ..READY
         };
-        assert_eq!(r.poll(t + 1.005, &no_vision), None);
+        assert_eq!(stream(&mut r, &mut t, t0 + 1.5, &no_vision), None);
         assert_eq!(
-            r.poll(t + 1.01, &READY),
+            stream(&mut r, &mut t, t0 + 2.0, &READY),
             Some(Request::SetMode {
                 mode: Px4Mode::OFFBOARD,
                 confirmation: 1
@@ -568,7 +583,7 @@ mod tests {
         r.ack(
             MavCmd::MAV_CMD_DO_SET_MODE,
             MavResult::MAV_RESULT_ACCEPTED,
-            t + 1.1,
+            t,
         );
         assert_eq!(r.state(), OffboardState::AwaitingArm);
         assert!(r.in_control());
@@ -577,15 +592,13 @@ mod tests {
             target_tracked_s: 0.0,
             ..READY
         };
-        assert_eq!(r.poll(t + 1.1, &lost), None);
-        assert_eq!(
-            r.poll(t + 1.2, &READY),
-            Some(Request::Arm { confirmation: 0 })
-        );
+        let until = t + 1.0;
+        assert_eq!(stream(&mut r, &mut t, until, &lost), None);
+        assert_eq!(r.poll(t, &READY), Some(Request::Arm { confirmation: 0 }));
         r.ack(
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
             MavResult::MAV_RESULT_ACCEPTED,
-            t + 1.3,
+            t + 0.1,
         );
         assert_eq!(r.state(), OffboardState::Engaged);
         let c = r.counts();
@@ -611,8 +624,12 @@ mod tests {
         let mut r = OffboardRequester::new(&cfg(false));
         let mut t = 0.0;
         stream(&mut r, &mut t, 3.0, &READY).unwrap();
-        let resent = (0..200)
-            .filter(|k| r.poll(t + *k as f64 * 0.1, &READY).is_some())
+        let resent = (1..400)
+            .filter(|k| {
+                let tk = t + *k as f64 * 0.05;
+                r.setpoint_sent(tk);
+                r.poll(tk, &READY).is_some()
+            })
             .count();
         assert_eq!(resent, 4, "five sends in all");
         assert_eq!(r.state(), OffboardState::Refused);
@@ -635,14 +652,7 @@ mod tests {
     #[test]
     fn a_switch_out_of_offboard_is_final_until_reenabled() {
         let mut r = OffboardRequester::new(&cfg(false));
-        let mut t = 0.0;
-        stream(&mut r, &mut t, 3.0, &READY).unwrap();
-        r.ack(
-            MavCmd::MAV_CMD_DO_SET_MODE,
-            MavResult::MAV_RESULT_ACCEPTED,
-            t,
-        );
-        r.heartbeat(Px4Mode::OFFBOARD);
+        let mut t = into_offboard(&mut r);
         assert_eq!(r.state(), OffboardState::Engaged);
         // The pilot takes over: POSCTL.
         r.heartbeat(Px4Mode { main: 3, sub: 0 });
@@ -675,14 +685,7 @@ mod tests {
                 None,
                 "not in control yet"
             );
-            let mut t = 0.0;
-            stream(&mut r, &mut t, 3.0, &READY).unwrap();
-            r.ack(
-                MavCmd::MAV_CMD_DO_SET_MODE,
-                MavResult::MAV_RESULT_ACCEPTED,
-                t,
-            );
-            r.heartbeat(Px4Mode::OFFBOARD);
+            let t = into_offboard(&mut r);
             if action == FailsafeAction::Hold {
                 assert_eq!(r.start_failsafe(t, "target lost", false), None);
                 assert_eq!(r.failsafe(), FailsafeState::Idle);
