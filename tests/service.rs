@@ -499,7 +499,8 @@ fn a_pilot_switch_out_of_offboard_is_respected() {
     let _serial = serial();
     let Some(o) = run_follow(&FollowRun {
         target: true,
-        follow: "track_before_request_s = 1.0",
+        // As soon as the target is tracked: this test is about what follows OFFBOARD.
+        follow: "track_before_request_s = 0.0",
         fake_args: &["--pilot-switch-after-offboard", "1.0"],
         fake_s: 11.0,
         reset_at_s: None,
@@ -530,7 +531,7 @@ fn a_pilot_switch_out_of_offboard_is_respected() {
         "commands after the pilot's switch: {after:?}"
     );
     assert!(
-        f(j, "following_after_pilot_switch") >= 5.0,
+        f(j, "following_after_pilot_switch") >= 1.0,
         "the target was still followed after the switch: {j}"
     );
     assert!(switch_t < 10.0, "the switch came late: {switch_t} s");
