@@ -9,6 +9,7 @@ use super::shared::{Shared, lock};
 use super::stats::{Counters, Percentiles};
 use crate::link::connection::LinkCounters;
 use crate::link::highres_imu::MavlinkImuStats;
+use crate::link::offboard::FollowReport;
 
 /// What a run did (printed as JSON by `rpeod run`).
 #[derive(Debug, Clone, serde::Serialize)]
@@ -64,6 +65,9 @@ pub struct RunReport {
     pub autopilot_silent_s: Option<f64>,
     /// WATCHDOG=1 sent to systemd (0 without a watchdog).
     pub watchdog_pings: u64,
+    /// With `[follow] enabled`: the OFFBOARD / ARM / failsafe outcomes and the PX4 parameters
+    /// read.
+    pub follow: Option<FollowReport>,
 }
 
 /// How a run ended.
@@ -127,6 +131,7 @@ impl RunReport {
             vision: run.vision.clone(),
             autopilot_silent_s: shared.autopilot_silent_s(),
             watchdog_pings: run.watchdog_pings,
+            follow: lock(&shared.follow).clone(),
         }
     }
 }

@@ -19,6 +19,7 @@ use crate::estimator::EstimatorOutput;
 use crate::link::clock::monotonic_ns;
 use crate::link::connection::LinkCounters;
 use crate::link::highres_imu::MavlinkImuStats;
+use crate::link::offboard::FollowReport;
 use crate::link::timesync::TimeSync;
 use crate::target::{StereoPoint, TargetTrack, TrackParams};
 use crate::types::{ImuSample, TimestampNs};
@@ -93,6 +94,11 @@ pub(super) struct Shared {
     pub ingest_s: Mutex<Option<f64>>,
     /// The MAVLink IMU ingest's counters (`[source] imu = "mavlink"`), else None.
     pub imu_mavlink: Mutex<Option<MavlinkImuStats>>,
+    /// What follow did (set by the send thread when it ends).
+    pub follow: Mutex<Option<FollowReport>>,
+    /// Set when the send thread has ended (its stop path may still talk to the autopilot after
+    /// the stop flag, so the receive thread runs until then).
+    pub link_tx_done: AtomicBool,
     /// Whether the IMU queue was full at the last forward (the error is logged once per episode).
     imu_queue_full: AtomicBool,
 }
@@ -132,6 +138,8 @@ impl Shared {
             link: Mutex::new(LinkCounters::default()),
             ingest_s: Mutex::new(None),
             imu_mavlink: Mutex::new(live_imu.then(MavlinkImuStats::default)),
+            follow: Mutex::new(None),
+            link_tx_done: AtomicBool::new(false),
             imu_queue_full: AtomicBool::new(false),
         }
     }
