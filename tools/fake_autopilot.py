@@ -282,6 +282,17 @@ def main():
             res["mode_changes"].append({"t": t, "main": main, "sub": sub, "by": by})
             entered_offboard[0] = t if main == 6 else None
             send_heartbeat()
+    heard_rpeod = False  # rpeod's socket is open: what is sent from now on reaches it
+    rpeod_last_rx = None  # when rpeod was last heard (time.monotonic())
+    # (time, count) of foreign messages and garbage sent once rpeod was heard: those until 0.1 s
+    # before rpeod's last message reached a running rpeod (it may stop before the fake does).
+    foreign_heard_at, foreign_garbage_at = [], []
+    unsigned_ts = set()  # ts1 of unsigned requests: rpeod must not answer them
+    signed_raw = []  # (ts1, bytes) of signed requests, for replays
+    replayed_ts = set()  # ts1 whose original was answered and whose copy was sent
+    next_inject = time.monotonic() + 1.5
+    next_foreign = time.monotonic()
+    next_foreign_garbage = time.monotonic()
     ev_last_accepted = None  # time_usec of the newest sample EKF2 buffered
     ev_prev_t = None  # time_usec of the previous ODOMETRY
     ev_prev_rx = None
@@ -418,14 +429,14 @@ def main():
                 foreign.mav.timesync_send(0, our_clock())
                 res["foreign_sent"] += 2
                 if heard_rpeod:
-                    res["foreign_sent_heard"] += 2
+                    foreign_heard_at.append((now, 2))
             if now >= next_foreign_garbage:
                 next_foreign_garbage += 0.1
                 junk = bytes(rnd.randrange(256) for _ in range(rnd.randrange(1, 300)))
                 foreign.write(junk)
                 res["foreign_garbage_sent"] += 1
                 if heard_rpeod:
-                    res["foreign_garbage_bytes_heard"] += len(junk)
+                    foreign_garbage_at.append((now, len(junk)))
             while True:
                 fm = foreign.recv_match(blocking=False)
                 if fm is None:
@@ -447,6 +458,7 @@ def main():
             continue
         t_rx = time.monotonic() - start
         heard_rpeod = True
+        rpeod_last_rx = time.monotonic()
         typ = m.get_type()
         if typ == "BAD_DATA":
             if "signature" in str(getattr(m, "reason", "")):
@@ -670,6 +682,10 @@ def main():
     res["quality_min"] = min(q) if q else None
     e = sorted(res.pop("setpoint_dist_err"))
     res["setpoint_err_median"] = e[len(e) // 2] if e else None
+    if rpeod_last_rx is not None:
+        until = rpeod_last_rx - 0.1
+        res["foreign_sent_heard"] = sum(n for t, n in foreign_heard_at if t <= until)
+        res["foreign_garbage_bytes_heard"] = sum(n for t, n in foreign_garbage_at if t <= until)
     print(json.dumps(res))
 
 
