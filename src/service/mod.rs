@@ -8,6 +8,7 @@
 //! - `stages`: one module per thread (ingest, front end, estimator, detector, MAVLink rx/tx);
 //! - `shared`: what the threads share (counters, the newest estimate, pose history, target);
 //! - `supervisor`: READY, health, watchdog, status line, the stop and the join;
+//! - `heartbeat`: per-thread loop counters the watchdog reads;
 //! - [`health`]: [`health::VisionState`] (initialising, tracking, degraded, lost) and the state
 //!   machine driving it from camera-frame estimates;
 //! - [`ev_stream`]: which estimates become ODOMETRY and how (stamps, spacing, covariance,
@@ -28,6 +29,7 @@ pub mod control;
 pub mod error;
 pub mod ev_stream;
 pub mod health;
+mod heartbeat;
 pub mod looped;
 pub mod notify;
 pub mod odometry;

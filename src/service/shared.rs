@@ -146,7 +146,7 @@ impl Shared {
 
     /// Whether the pipeline stops; polled by every thread, so it is also their heartbeat.
     pub fn stopped(&self) -> bool {
-        super::stages::beat();
+        super::heartbeat::beat();
         self.stop.load(Ordering::Relaxed)
     }
 

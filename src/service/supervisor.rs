@@ -4,7 +4,7 @@
 //! and the status line; at the stop STOPPING=1 and every thread joined.
 //!
 //! The watchdog follows the process, not vision: WATCHDOG=1 goes out while every stage thread
-//! runs and its heartbeat ([`super::stages::beat`]) moved within [`STALL`]. A vehicle in flight
+//! runs and its heartbeat ([`super::heartbeat::beat`]) moved within [`STALL`]. A vehicle in flight
 //! is better served by a live service that stopped its ODOMETRY (vision lost) than by a
 //! restart, which would also lose the estimator's state.
 

@@ -37,7 +37,7 @@ pub(in crate::service) fn start(
     spawn("detector", move || {
         let mut warned_pose = false;
         loop {
-            super::beat();
+            crate::service::heartbeat::beat();
             let m = match det_rx.recv_timeout(POLL) {
                 Ok(m) => m,
                 Err(RecvTimeoutError::Timeout) if !shared.stopped() => continue,

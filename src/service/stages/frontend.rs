@@ -84,7 +84,7 @@ pub(in crate::service) fn start(
         }
         let mut out = FrameFeatures::default();
         loop {
-            super::beat();
+            crate::service::heartbeat::beat();
             let m = match frame_rx.recv_timeout(POLL) {
                 Ok(m) => m,
                 Err(RecvTimeoutError::Timeout) if !shared.stopped() => continue,

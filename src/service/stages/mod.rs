@@ -16,35 +16,18 @@ pub(super) mod ingest;
 pub(super) mod link_rx;
 pub(super) mod link_tx;
 
-use std::cell::RefCell;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::AtomicU64;
 use std::thread::JoinHandle;
 
 use super::error::ServiceError;
 
 /// A running stage: its thread's name (for the supervisor and the logs), handle, and
-/// heartbeat (counts the thread's loop turns: [`beat`]).
+/// heartbeat (counts the thread's loop turns: [`super::heartbeat::beat`]).
 pub(super) struct Stage {
     pub name: &'static str,
     pub handle: JoinHandle<()>,
     pub beats: Arc<AtomicU64>,
-}
-
-thread_local! {
-    /// The heartbeat of the stage running on this thread (none on other threads).
-    static BEATS: RefCell<Option<Arc<AtomicU64>>> = const { RefCell::new(None) };
-}
-
-/// One turn of this thread's loop. [`Shared::stopped`](super::shared::Shared::stopped), which
-/// every stage polls at least every 100 ms, calls it; the supervisor's watchdog pings only
-/// while every stage's count moves.
-pub(super) fn beat() {
-    BEATS.with(|b| {
-        if let Some(b) = &*b.borrow() {
-            b.fetch_add(1, Ordering::Relaxed);
-        }
-    });
 }
 
 /// Starts thread `name` running `f`.
@@ -54,7 +37,7 @@ fn spawn<F: FnOnce() + Send + 'static>(name: &'static str, f: F) -> Result<Stage
     std::thread::Builder::new()
         .name(name.into())
         .spawn(move || {
-            BEATS.with(|b| *b.borrow_mut() = Some(mine));
+            super::heartbeat::install(mine);
             f()
         })
         .map(|handle| Stage {
