@@ -107,18 +107,11 @@ fn plots_are_written_as_svg_and_png() {
     let Some((gt, est)) = case() else { return };
     let dir = tempfile::tempdir().unwrap();
     let (gt, est) = (gt.to_str().unwrap(), est.to_str().unwrap());
+    let plot_to = |p: &str| rpeod(&["eval", "--gt", gt, "--est", est, "--plot", p]);
     let svg = dir.path().join("plot.svg");
     let png = dir.path().join("plot.png");
     for p in [&svg, &png] {
-        let o = rpeod(&[
-            "eval",
-            "--gt",
-            gt,
-            "--est",
-            est,
-            "--plot",
-            p.to_str().unwrap(),
-        ]);
+        let o = plot_to(p.to_str().unwrap());
         assert!(o.status.success(), "{}", common::stderr(&o));
     }
     let text = std::fs::read_to_string(&svg).unwrap();
@@ -129,27 +122,11 @@ fn plots_are_written_as_svg_and_png() {
     let has = |c: [u8; 3]| img.pixels().any(|p| p.0 == c);
     assert!(has([0, 0, 0]) && has([255, 0, 0]));
     let bad = dir.path().join("plot.pdf");
-    let o = rpeod(&[
-        "eval",
-        "--gt",
-        gt,
-        "--est",
-        est,
-        "--plot",
-        bad.to_str().unwrap(),
-    ]);
+    let o = plot_to(bad.to_str().unwrap());
     common::assert_clean_failure(&o, &["plot.pdf", "unsupported plot format"]);
     // A missing folder is named, without plotters' nested error wording.
     let missing = dir.path().join("no/such/plot.svg");
-    let o = rpeod(&[
-        "eval",
-        "--gt",
-        gt,
-        "--est",
-        est,
-        "--plot",
-        missing.to_str().unwrap(),
-    ]);
+    let o = plot_to(missing.to_str().unwrap());
     common::assert_clean_failure(&o, &["no/such", "does not exist"]);
     assert!(!common::stderr(&o).contains("backend error"));
 }
