@@ -7,6 +7,14 @@
 //! stamp that is in the future or more than a second old is not believed either. When the
 //! exposure time is known, the stamp is moved to the middle of the exposure, the instant the
 //! image best represents.
+//!
+//! A GStreamer buffer (`gst:` URLs) carries a presentation time (PTS) in its stream's segment.
+//! rpeod makes the pipeline run on the system clock of type CLOCK_MONOTONIC, so that the
+//! pipeline's clock time of a buffer, `base_time + running_time(PTS)`, is our clock: for a live
+//! source (a camera, RTSP) the capture time the source stamped, for a file played in real time
+//! (`clocksync`) the instant the frame is due. The same plausibility rule applies (a file played
+//! faster than real time gives times in the future: arrival time instead), and a buffer without
+//! a PTS takes its arrival time.
 
 use crate::types::TimestampNs;
 
@@ -29,6 +37,16 @@ pub struct BufferStamp {
     pub flags: u32,
 }
 
+/// A buffer's time as its device states it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RawStamp {
+    /// A V4L2 buffer's timestamp and flags.
+    V4l2(BufferStamp),
+    /// A GStreamer buffer's pipeline clock time (CLOCK_MONOTONIC, ns), None without a PTS; see
+    /// [`pipeline_clock_time`].
+    Pipeline(Option<TimestampNs>),
+}
+
 /// Where a frame's time came from (logged, so a user knows what the estimator sees).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StampSource {
@@ -40,6 +58,10 @@ pub enum StampSource {
     ArrivalNotMonotonic,
     /// The arrival time: the driver's monotonic stamp was implausible.
     ArrivalImplausible,
+    /// A GStreamer buffer's PTS on the pipeline's CLOCK_MONOTONIC clock.
+    PipelineClock,
+    /// The arrival time: the GStreamer buffer had no PTS.
+    ArrivalNoPts,
 }
 
 impl StampSource {
@@ -57,8 +79,50 @@ impl StampSource {
             StampSource::ArrivalImplausible => {
                 "the arrival time (the driver's timestamp was in the future or over 1 s old)"
             }
+            StampSource::PipelineClock => {
+                "the buffers' PTS on the pipeline clock (base time + running time, CLOCK_MONOTONIC)"
+            }
+            StampSource::ArrivalNoPts => "the arrival time (the pipeline's buffers have no PTS)",
         }
     }
+}
+
+/// A GStreamer buffer's clock time, ns: the pipeline's base time plus the running time of the
+/// buffer's PTS in its segment (GStreamer's own `gst_segment_to_running_time`). Either missing
+/// (no PTS, a PTS outside the segment, a pipeline not yet playing): None. Clock times are
+/// unsigned ns; one past i64 (year 2262 of uptime) is no time either.
+pub fn pipeline_clock_time(
+    base_time_ns: Option<u64>,
+    running_ns: Option<u64>,
+) -> Option<TimestampNs> {
+    let t = base_time_ns?.checked_add(running_ns?)?;
+    TimestampNs::try_from(t).ok()
+}
+
+/// [`frame_time`] for any device's stamp.
+pub fn raw_frame_time(
+    stamp: RawStamp,
+    arrival_ns: TimestampNs,
+    exposure_ns: Option<TimestampNs>,
+) -> (TimestampNs, StampSource) {
+    match stamp {
+        RawStamp::V4l2(s) => frame_time(s, arrival_ns, exposure_ns),
+        RawStamp::Pipeline(None) => (arrival_ns, StampSource::ArrivalNoPts),
+        RawStamp::Pipeline(Some(t)) => {
+            if plausible(t, arrival_ns) {
+                (t, StampSource::PipelineClock)
+            } else {
+                (arrival_ns, StampSource::ArrivalImplausible)
+            }
+        }
+    }
+}
+
+/// A stamp `t` at most [`MAX_DRIVER_AGE_NS`] before its arrival and not after it (beyond the
+/// scheduling slack).
+fn plausible(t: TimestampNs, arrival_ns: TimestampNs) -> bool {
+    let age = arrival_ns.saturating_sub(t);
+    t > 0 && (-FUTURE_SLACK_NS..=MAX_DRIVER_AGE_NS).contains(&age)
 }
 
 /// The frame's time on our clock and where it came from. `arrival_ns` is CLOCK_MONOTONIC when
@@ -72,8 +136,7 @@ pub fn frame_time(
         return (arrival_ns, StampSource::ArrivalNotMonotonic);
     }
     let t = stamp.sec.saturating_mul(1_000_000_000) + stamp.usec.saturating_mul(1000);
-    let age = arrival_ns - t;
-    if stamp.sec <= 0 || !(-FUTURE_SLACK_NS..=MAX_DRIVER_AGE_NS).contains(&age) {
+    if stamp.sec <= 0 || !plausible(t, arrival_ns) {
         return (arrival_ns, StampSource::ArrivalImplausible);
     }
     let half = exposure_ns.unwrap_or(0).max(0) / 2;
@@ -144,5 +207,49 @@ mod tests {
         // Other flag bits (mapped, done, keyframe) do not change the reading.
         let noisy = TIMESTAMP_MONOTONIC | 0x1 | 0x4 | 0x8;
         assert_eq!(frame_time(stamp(t, noisy), NOW, None).0, t);
+    }
+
+    #[test]
+    fn pipeline_clock_time_is_base_plus_running_time() {
+        let base = 4_000_000_000_000u64;
+        assert_eq!(
+            pipeline_clock_time(Some(base), Some(150_000_000)),
+            Some(4_000_150_000_000)
+        );
+        // Not playing yet (no base time) or no PTS: no time.
+        assert_eq!(pipeline_clock_time(None, Some(1)), None);
+        assert_eq!(pipeline_clock_time(Some(base), None), None);
+        // Past i64 or overflowing u64: no time, not a wrapped one.
+        assert_eq!(pipeline_clock_time(Some(u64::MAX), Some(1)), None);
+        assert_eq!(pipeline_clock_time(Some(i64::MAX as u64), Some(1)), None);
+    }
+
+    #[test]
+    fn pipeline_stamps_are_checked_like_driver_stamps() {
+        let t = NOW - 2_000_000;
+        let p = |t| RawStamp::Pipeline(Some(t));
+        assert_eq!(
+            raw_frame_time(p(t), NOW, Some(8_000_000)),
+            (t, StampSource::PipelineClock),
+            "the pipeline's time is taken as it is (no exposure shift)"
+        );
+        // A file pipeline without `clocksync` runs ahead of its clock: arrival instead.
+        assert_eq!(
+            raw_frame_time(p(NOW + 40_000_000), NOW, None),
+            (NOW, StampSource::ArrivalImplausible)
+        );
+        assert_eq!(
+            raw_frame_time(p(NOW - 2 * MAX_DRIVER_AGE_NS), NOW, None),
+            (NOW, StampSource::ArrivalImplausible)
+        );
+        assert_eq!(
+            raw_frame_time(RawStamp::Pipeline(None), NOW, None),
+            (NOW, StampSource::ArrivalNoPts)
+        );
+        let v = stamp(t, TIMESTAMP_MONOTONIC);
+        assert_eq!(
+            raw_frame_time(RawStamp::V4l2(v), NOW, None),
+            frame_time(v, NOW, None)
+        );
     }
 }

@@ -1,7 +1,7 @@
 //! Live cameras (ingest, beside `dataset`): what turns a device's buffers into stamped grey
 //! frames for the service's source seam and for `rpeod record`.
 //!
-//! - [`url`]: the `v4l2:` URLs users write;
+//! - [`url`]: the `v4l2:` and `gst:` URLs users write;
 //! - [`pixel`]: pixel formats (GREY/Y8, Y16, Y8I, YUYV, MJPG) to 8-bit grey, side-by-side split;
 //! - [`clock`]: a buffer's timestamp onto our clock (CLOCK_MONOTONIC), or its arrival time;
 //! - [`pairing`]: stereo from two devices, paired by time within a tolerance;
@@ -10,9 +10,12 @@
 //!   seam so that everything above the ioctls is tested without hardware;
 //! - [`v4l2`]: that seam on a V4L2 node (the `v4l` crate, memory-mapped streaming; the cargo
 //!   feature `v4l2`, on by default) and the device listing of `rpeod devices`;
+//! - [`gst`]: that seam on a GStreamer pipeline ending in an appsink (the cargo feature
+//!   `gstreamer`, off by default: it needs the system's GStreamer libraries);
 //! - [`record`]: a live rig written as an EuRoC ASL folder.
 
 pub mod clock;
+pub mod gst;
 pub mod pairing;
 pub mod pixel;
 pub mod record;
@@ -20,9 +23,12 @@ pub mod rig;
 pub mod url;
 pub mod v4l2;
 
+use std::collections::HashSet;
 use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 
 use crate::calib::CameraCalibration;
+use crate::types::TimestampNs;
 
 pub use rig::{LiveFrame, Rig, RigOptions, RigStats};
 pub use url::{CameraUrl, Layout};
@@ -59,6 +65,24 @@ impl CameraError {
             msg: msg.into(),
         }
     }
+}
+
+/// Opens each URL with the backend its scheme names. `gst_base_time_ns` (a CLOCK_MONOTONIC
+/// instant, e.g. `[source] replay_start_mono_ns`) is the running-time origin of each `gst:`
+/// pipeline's first opening only: a pipeline reopened after a failure starts when it plays
+/// again, not back in the past.
+pub fn opener(gst_base_time_ns: Option<TimestampNs>) -> rig::Opener {
+    let opened: Mutex<HashSet<String>> = Mutex::new(HashSet::new());
+    Arc::new(move |url: &CameraUrl| {
+        if url.pipeline.is_none() {
+            return v4l2::open(url);
+        }
+        let first = opened
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .insert(url.text.clone());
+        gst::open(url, gst_base_time_ns.filter(|_| first))
+    })
 }
 
 /// Refuses a camera whose images are not the size its calibration was made at (the intrinsics

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{Sender, bounded};
 use image::GrayImage;
 
-use super::clock::{BufferStamp, StampSource, frame_time};
+use super::clock::{RawStamp, StampSource, raw_frame_time};
 use super::pairing::{Side, StereoPairer};
 use super::pixel::{Decoded, Geometry, PixelFormat, split_sbs};
 use super::url::{CameraUrl, Layout};
@@ -30,7 +30,7 @@ const POLL: Duration = Duration::from_millis(100);
 pub struct RawBuffer<'a> {
     /// The bytes the driver used.
     pub data: &'a [u8],
-    pub stamp: BufferStamp,
+    pub stamp: RawStamp,
     /// CLOCK_MONOTONIC when it was dequeued, ns.
     pub arrival_ns: TimestampNs,
 }
@@ -49,6 +49,23 @@ pub trait Device: Send {
     fn format(&self) -> (PixelFormat, Geometry);
     /// Exposure time when the driver reports it (moves stamps to mid-exposure).
     fn exposure_ns(&self) -> Option<TimestampNs>;
+    /// When (CLOCK_MONOTONIC) the first frame is due, if the device was told to start later
+    /// (a `gst:` pipeline given a base time): the stall timer starts then, not at opening.
+    fn first_frame_due_ns(&self) -> Option<TimestampNs> {
+        None
+    }
+}
+
+/// The instant from which a freshly opened device's stall timer runs.
+fn stall_clock_start(dev: &dyn Device) -> Instant {
+    let now = Instant::now();
+    let wait = dev
+        .first_frame_due_ns()
+        .map_or(0, |t| t - crate::link::clock::monotonic_ns());
+    match u64::try_from(wait) {
+        Ok(ns) if ns > 0 => now + Duration::from_nanos(ns),
+        _ => now,
+    }
 }
 
 /// Opens a device for a URL (and again after a failure).
@@ -415,9 +432,10 @@ impl Capture<'_> {
     }
 
     fn run(self, first: Box<dyn Device>) {
-        let mut dev = Some(first);
         let mut backoff = self.opts.reopen_min;
-        let mut last_frame = Instant::now();
+        // In the future while the device waits for its start (elapsed() is then zero).
+        let mut last_frame = stall_clock_start(first.as_ref());
+        let mut dev = Some(first);
         let mut source: Option<StampSource> = None;
         let name = self.url.device.display().to_string();
         while !self.stopped() {
@@ -430,7 +448,7 @@ impl Capture<'_> {
                         tracing::warn!("{name}: reopened");
                         add(&self.stats.reopens, 1);
                         backoff = self.opts.reopen_min;
-                        last_frame = Instant::now();
+                        last_frame = stall_clock_start(d.as_ref());
                         dev = Some(d);
                     }
                     Err(e) => {
@@ -447,7 +465,7 @@ impl Capture<'_> {
             let exposure = d.exposure_ns();
             let mut got = None;
             let r = d.next(POLL, &mut |buf| {
-                let (t, src) = frame_time(buf.stamp, buf.arrival_ns, exposure);
+                let (t, src) = raw_frame_time(buf.stamp, buf.arrival_ns, exposure);
                 got = Some((t, src, format.decode(buf.data, geom)));
             });
             match r {
@@ -540,6 +558,7 @@ pub(crate) mod tests {
     use std::sync::Mutex;
 
     use super::*;
+    use crate::camera::clock::BufferStamp;
     use crate::camera::tests::calib;
     use crate::link::clock::monotonic_ns;
 
@@ -572,11 +591,11 @@ pub(crate) mod tests {
                     let t = now - age_ns;
                     f(RawBuffer {
                         data: &data,
-                        stamp: BufferStamp {
+                        stamp: RawStamp::V4l2(BufferStamp {
                             sec: t / 1_000_000_000,
                             usec: (t % 1_000_000_000) / 1000,
                             flags: 0x2000,
-                        },
+                        }),
                         arrival_ns: now,
                     });
                     Ok(true)

@@ -2,11 +2,20 @@
 //! `v4l2:/dev/videoN?width=..&height=..&fps=..&format=GREY|Y8|Y16|Y8I|YUYV|MJPG&layout=mono|sbs`.
 //! Every query key is optional: without a size or format the device's current one is kept, and
 //! the resolution check against the calibration still applies.
+//!
+//! `gst:PIPELINE` (the cargo feature `gstreamer`) takes everything after `gst:` as a
+//! `gst-launch-1.0` description, unparsed here: a pipeline holds `?`, `&` and `=` of its own
+//! (RTSP locations, caps), so it has no query keys; rpeod appends the sink (see `camera::gst`).
 
 use std::path::PathBuf;
 
 use super::CameraError;
 use super::pixel::PixelFormat;
+
+#[cfg(feature = "gstreamer")]
+const SCHEMES: &str = "supported: v4l2, gst";
+#[cfg(not(feature = "gstreamer"))]
+const SCHEMES: &str = "supported: v4l2; gst: needs the gstreamer feature, not built";
 
 /// How one device's image maps onto the rig's cameras.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -18,12 +27,15 @@ pub enum Layout {
     Sbs,
 }
 
-/// A parsed `v4l2:` URL.
+/// A parsed camera URL.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CameraUrl {
     /// The URL as written, for messages.
     pub text: String,
+    /// The V4L2 node; for a `gst:` URL the URL itself (what messages name).
     pub device: PathBuf,
+    /// A `gst:` URL's pipeline description; None for V4L2.
+    pub pipeline: Option<String>,
     pub width: Option<u32>,
     pub height: Option<u32>,
     pub fps: Option<f64>,
@@ -40,10 +52,11 @@ impl CameraUrl {
         let (scheme, rest) = text
             .split_once(':')
             .ok_or_else(|| bad("expected v4l2:/dev/videoN[?key=value&...]".into()))?;
+        if scheme == "gst" {
+            return Self::gst(text, rest);
+        }
         if scheme != "v4l2" {
-            return Err(bad(format!(
-                "unknown scheme `{scheme}` (supported: v4l2; gst: needs the gstreamer feature, not built)"
-            )));
+            return Err(bad(format!("unknown scheme `{scheme}` ({SCHEMES})")));
         }
         let (device, query) = rest.split_once('?').unwrap_or((rest, ""));
         if device.is_empty() {
@@ -52,6 +65,7 @@ impl CameraUrl {
         let mut url = CameraUrl {
             text: text.to_string(),
             device: PathBuf::from(device),
+            pipeline: None,
             width: None,
             height: None,
             fps: None,
@@ -112,6 +126,37 @@ impl CameraUrl {
         Ok(url)
     }
 
+    /// A `gst:` URL: the pipeline as written (only its emptiness is checked here; GStreamer
+    /// parses it when the camera opens, and names what it cannot make).
+    fn gst(text: &str, pipeline: &str) -> Result<Self, CameraError> {
+        let bad = |msg: &str| CameraError::Url {
+            url: text.to_string(),
+            msg: msg.to_string(),
+        };
+        if !cfg!(feature = "gstreamer") {
+            return Err(bad(
+                "gst: needs the `gstreamer` cargo feature, not built into this rpeod \
+                 (cargo build --release --features gstreamer)",
+            ));
+        }
+        let pipeline = pipeline.trim().trim_end_matches('!').trim_end();
+        if pipeline.is_empty() {
+            return Err(bad(
+                "no pipeline (e.g. gst:videotestsrc ! video/x-raw,width=752,height=480)",
+            ));
+        }
+        Ok(CameraUrl {
+            text: text.to_string(),
+            device: PathBuf::from(text),
+            pipeline: Some(pipeline.to_string()),
+            width: None,
+            height: None,
+            fps: None,
+            format: None,
+            layout: Layout::Mono,
+        })
+    }
+
     /// Whether this one device gives both cameras of a stereo rig.
     pub fn is_stereo(&self) -> bool {
         self.layout == Layout::Sbs || self.format == Some(PixelFormat::Y8i)
@@ -166,5 +211,23 @@ mod tests {
         assert!(e("v4l2:/dev/video0?layout=tb").contains("layout=tb"));
         assert!(e("v4l2:/dev/video0?exposure=3").contains("unknown key `exposure`"));
         assert!(e("v4l2:/dev/video0?format=Y8I&layout=sbs").contains("Y8I"));
+        if cfg!(feature = "gstreamer") {
+            assert!(e("gst: ! ").contains("no pipeline"));
+        } else {
+            assert!(e("gst:videotestsrc").contains("`gstreamer` cargo feature"));
+        }
+    }
+
+    #[cfg(feature = "gstreamer")]
+    #[test]
+    fn gst_urls_keep_the_pipeline_whole() {
+        let text = "gst:rtspsrc location=rtsp://cam/stream?x=1&y=2 ! decodebin ! ";
+        let u = CameraUrl::parse(text).unwrap();
+        assert_eq!(
+            u.pipeline.as_deref(),
+            Some("rtspsrc location=rtsp://cam/stream?x=1&y=2 ! decodebin")
+        );
+        assert_eq!(u.device, PathBuf::from(text));
+        assert!(!u.is_stereo());
     }
 }

@@ -386,11 +386,11 @@ impl Device for V4l2Device {
                 let used = (meta.bytesused as usize).min(data.len());
                 f(RawBuffer {
                     data: &data[..used],
-                    stamp: super::clock::BufferStamp {
+                    stamp: super::clock::RawStamp::V4l2(super::clock::BufferStamp {
                         sec: meta.timestamp.sec,
                         usec: meta.timestamp.usec,
                         flags: meta.flags.bits(),
-                    },
+                    }),
                     arrival_ns,
                 });
                 Ok(true)

@@ -13,8 +13,8 @@ pub struct Args {
     /// Sensor source, `euroc:DIR` (replay of an ASL folder); overrides [source].
     #[arg(long, value_name = "euroc:DIR")]
     pub source: Option<String>,
-    /// Live camera URL (`v4l2:/dev/videoN?width=..&height=..&fps=..&format=..&layout=sbs`; see
-    /// `rpeod devices`); twice for a two-device stereo rig, cam0 first. Sets [source] kind =
+    /// Live camera URL (`v4l2:/dev/videoN?width=..&height=..&fps=..&format=..&layout=sbs`, see
+    /// `rpeod devices`; or `gst:PIPELINE` with the `gstreamer` feature); twice for a two-device stereo rig, cam0 first. Sets [source] kind =
     /// "camera" and cameras; the IMU then comes from PX4 (--imu mavlink is implied).
     #[arg(long = "camera", value_name = "URL")]
     pub cameras: Vec<String>,

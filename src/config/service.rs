@@ -40,7 +40,9 @@ pub struct SourceConfig {
     pub imu: ImuSourceKind,
     /// With `imu = "mavlink"`: the CLOCK_MONOTONIC time (ns) at which the replay's first cam0
     /// frame is due; 0 = when the service starts. A simulated autopilot replaying the same
-    /// sequence's IMU is given the same instant, so both sensors see one timeline.
+    /// sequence's IMU is given the same instant, so both sensors see one timeline. With
+    /// `gst:` cameras it is the pipelines' base time (running time 0) instead, for file
+    /// pipelines playing a recording.
     pub replay_start_mono_ns: i64,
     /// Replay speed relative to the recording (1.0 = real time); must be > 0 for a service.
     pub speed: f64,
@@ -48,8 +50,8 @@ pub struct SourceConfig {
     pub frame_queue: usize,
     /// IMU samples waiting for the estimator (never dropped; 4000 = 20 s at 200 Hz).
     pub imu_queue: usize,
-    /// With `kind = "camera"`: the camera URLs, cam0 first (`v4l2:/dev/videoN?...`, see
-    /// `camera::url`); one device (mono, or stereo with `layout=sbs` / `format=Y8I`) or two.
+    /// With `kind = "camera"`: the camera URLs, cam0 first (`v4l2:/dev/videoN?...` or
+    /// `gst:PIPELINE`, see `camera::url`); one device (mono, or stereo with `layout=sbs` / `format=Y8I`) or two.
     pub cameras: Vec<String>,
     /// Two devices' frames closer than this form a stereo pair, ns.
     pub stereo_tolerance_ns: i64,

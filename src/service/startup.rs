@@ -82,7 +82,8 @@ pub(super) fn open(
     let rig = if live_cameras {
         let cam1 = seq.cam1.as_ref().map(|c| &c.calib);
         let urls = cfg.source.camera_urls()?;
-        let opener: crate::camera::rig::Opener = std::sync::Arc::new(crate::camera::v4l2::open);
+        let base = Some(cfg.source.replay_start_mono_ns).filter(|&t| t > 0);
+        let opener = crate::camera::opener(base);
         Some(Rig::open(
             &urls,
             &cam0,
