@@ -336,3 +336,67 @@ fn bad_pipelines_are_refused_naming_what_is_wrong() {
     let e = run("gst:videotestsrc ! ! fakesink");
     assert!(e.contains("does not parse"), "{e}");
 }
+
+/// A pipeline that ends is a lost camera: reopened, and its frames resume; frame times are the
+/// pipeline clock's (CLOCK_MONOTONIC, within the plausibility window of their arrival), and a
+/// pipeline of another size than the calibration is refused naming both.
+#[test]
+fn an_ended_pipeline_is_reopened_and_stamps_are_on_our_clock() {
+    use rpeod::camera::record::nominal_calibration;
+    use rpeod::camera::{CameraUrl, Rig, RigOptions, RigStats};
+    if !gstreamer_or_skip() {
+        return;
+    }
+    let url = CameraUrl::parse(
+        "gst:videotestsrc num-buffers=5 pattern=ball ! \
+         video/x-raw,format=GRAY8,width=64,height=48,framerate=50/1 ! clocksync",
+    )
+    .unwrap();
+    let opts = RigOptions {
+        stall_timeout: Duration::from_millis(500),
+        reopen_min: Duration::from_millis(10),
+        reopen_max: Duration::from_millis(50),
+        ..RigOptions::default()
+    };
+    let e = Rig::open(
+        std::slice::from_ref(&url),
+        &nominal_calibration(752, 480, 50.0),
+        None,
+        rpeod::camera::opener(None),
+        opts,
+    )
+    .err()
+    .expect("a 64x48 pipeline against a 752x480 calibration");
+    let e = e.to_string();
+    assert!(e.contains("64x48") && e.contains("752x480"), "{e}");
+    let rig = Rig::open(
+        &[url],
+        &nominal_calibration(64, 48, 50.0),
+        None,
+        rpeod::camera::opener(None),
+        opts,
+    )
+    .unwrap();
+    let stats = rig.stats();
+    let t0 = Instant::now();
+    let mut frames = Vec::new();
+    rig.run(&|| t0.elapsed() > Duration::from_secs(20), &mut |f| {
+        frames.push((f.t_ns, rpeod::link::clock::monotonic_ns()));
+        frames.len() < 8
+    });
+    assert_eq!(frames.len(), 8, "frames resume after the end of stream");
+    assert!(RigStats::get(&stats.reopens) >= 1);
+    for (t, seen) in &frames {
+        let age = seen - t;
+        assert!(
+            (0..200_000_000).contains(&age),
+            "frame {t} seen {age} ns later"
+        );
+    }
+    // Within one opening, 50 Hz: 20 ms apart.
+    let d = frames[1].0 - frames[0].0;
+    assert!(
+        (19_000_000..=21_000_000).contains(&d),
+        "{d} ns between frames"
+    );
+}
