@@ -10,13 +10,17 @@
 //!   seam so that everything above the ioctls is tested without hardware;
 //! - [`v4l2`]: that seam on a V4L2 node (the `v4l` crate, memory-mapped streaming; the cargo
 //!   feature `v4l2`, on by default) and the device listing of `rpeod devices`;
-//! - [`record`]: a live rig written as an EuRoC ASL folder.
+//! - [`depth`]: the 16-bit depth stream (`Z16`) on its own thread, in millimetres;
+//! - [`record`]: a live rig written as an EuRoC ASL folder (with `imu0/`, `depth0/`);
+//! - [`session`]: one `rpeod record` run (rig, PX4's IMU, depth) into that folder.
 
 pub mod clock;
+pub mod depth;
 pub mod pairing;
 pub mod pixel;
 pub mod record;
 pub mod rig;
+pub mod session;
 pub mod url;
 pub mod v4l2;
 

@@ -6,6 +6,7 @@
 use image::GrayImage;
 
 use super::CameraError;
+use crate::target::depth::DepthImage;
 
 /// The formats rpeod reads. Colour formats give their luma only.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -21,6 +22,9 @@ pub enum PixelFormat {
     Yuyv,
     /// `MJPG`: a JPEG per frame, decoded and converted to grey.
     Mjpeg,
+    /// `Z16`: 16-bit depth, little endian, in the device's depth units (a depth stream only,
+    /// through [`PixelFormat::decode_depth`]; never a camera's grey image).
+    Z16,
 }
 
 /// One decoded device frame: one camera, or both of a Y8I stereo node.
@@ -41,7 +45,7 @@ pub struct Geometry {
 
 impl PixelFormat {
     /// The names the URL's `format=` accepts, for messages.
-    pub const NAMES: &'static str = "GREY, Y8, Y16, Y8I, YUYV, MJPG";
+    pub const NAMES: &'static str = "GREY, Y8, Y16, Y8I, YUYV, MJPG, Z16 (depth)";
 
     /// In the order rpeod prefers them when a URL names none: no conversion first, JPEG last.
     pub const PREFERRED: [PixelFormat; 5] = [
@@ -59,6 +63,7 @@ impl PixelFormat {
             "Y8I" | "Y8I " => Some(PixelFormat::Y8i),
             "YUYV" | "YUY2" => Some(PixelFormat::Yuyv),
             "MJPG" | "MJPEG" => Some(PixelFormat::Mjpeg),
+            "Z16" | "Z16 " => Some(PixelFormat::Z16),
             _ => None,
         }
     }
@@ -71,27 +76,33 @@ impl PixelFormat {
             PixelFormat::Y8i => *b"Y8I ",
             PixelFormat::Yuyv => *b"YUYV",
             PixelFormat::Mjpeg => *b"MJPG",
+            PixelFormat::Z16 => *b"Z16 ",
         }
     }
 
     pub fn from_fourcc(code: [u8; 4]) -> Option<Self> {
-        Self::PREFERRED.into_iter().find(|f| f.fourcc() == code)
+        Self::PREFERRED
+            .into_iter()
+            .chain([PixelFormat::Z16])
+            .find(|f| f.fourcc() == code)
+    }
+
+    /// Whether it is a depth format (the `--depth` stream's, not a camera's).
+    pub fn is_depth(self) -> bool {
+        self == PixelFormat::Z16
     }
 
     /// Bytes per pixel of the raw formats (None for JPEG).
     fn bytes_per_pixel(self) -> Option<usize> {
         match self {
             PixelFormat::Grey => Some(1),
-            PixelFormat::Y16 | PixelFormat::Y8i | PixelFormat::Yuyv => Some(2),
+            PixelFormat::Y16 | PixelFormat::Y8i | PixelFormat::Yuyv | PixelFormat::Z16 => Some(2),
             PixelFormat::Mjpeg => None,
         }
     }
 
-    /// Converts one device buffer (`data`: the bytes the driver used) to grey.
-    pub fn decode(self, data: &[u8], g: Geometry) -> Result<Decoded, CameraError> {
-        let Some(bpp) = self.bytes_per_pixel() else {
-            return decode_jpeg(data, g).map(Decoded::One);
-        };
+    /// The bytes of each row's pixels (`stride` apart) after checking that `data` holds them.
+    fn row_span(self, data: &[u8], g: Geometry, bpp: usize) -> Result<(usize, usize), CameraError> {
         let (w, h) = (g.width as usize, g.height as usize);
         let row_bytes = w * bpp;
         let stride = if g.stride == 0 { row_bytes } else { g.stride };
@@ -111,6 +122,56 @@ impl PixelFormat {
                 data.len()
             )));
         }
+        Ok((row_bytes, stride))
+    }
+
+    /// Converts one 16-bit depth buffer (`Z16`, or `Y16` from a device that labels its depth
+    /// so) to millimetres: `raw * scale_m` metres, rounded, saturating at 65.535 m; 0 (no
+    /// return) stays 0.
+    pub fn decode_depth(
+        self,
+        data: &[u8],
+        g: Geometry,
+        scale_m: f64,
+    ) -> Result<DepthImage, CameraError> {
+        if !matches!(self, PixelFormat::Z16 | PixelFormat::Y16) {
+            return Err(CameraError::Frame(format!(
+                "{self:?} is not a 16-bit depth format (Z16 or Y16)"
+            )));
+        }
+        let (row_bytes, stride) = self.row_span(data, g, 2)?;
+        let (w, h) = (g.width as usize, g.height as usize);
+        let k = scale_m * 1000.0;
+        let mut out = Vec::with_capacity(w * h);
+        for y in 0..h {
+            let row = &data[y * stride..y * stride + row_bytes];
+            if k == 1.0 {
+                out.extend(
+                    row.chunks_exact(2)
+                        .map(|p| u16::from_le_bytes([p[0], p[1]])),
+                );
+            } else {
+                out.extend(row.chunks_exact(2).map(|p| {
+                    let raw = u16::from_le_bytes([p[0], p[1]]) as f64;
+                    (raw * k).round().min(65535.0) as u16
+                }));
+            }
+        }
+        Ok(DepthImage::from_raw(g.width, g.height, out).expect("sized above"))
+    }
+
+    /// Converts one device buffer (`data`: the bytes the driver used) to grey.
+    pub fn decode(self, data: &[u8], g: Geometry) -> Result<Decoded, CameraError> {
+        if self.is_depth() {
+            return Err(CameraError::Frame(
+                "Z16 is a depth format: give that device as the depth stream (--depth)".into(),
+            ));
+        }
+        let Some(bpp) = self.bytes_per_pixel() else {
+            return decode_jpeg(data, g).map(Decoded::One);
+        };
+        let (w, h) = (g.width as usize, g.height as usize);
+        let (row_bytes, stride) = self.row_span(data, g, bpp)?;
         let rows = || (0..h).map(|y| &data[y * stride..y * stride + row_bytes]);
         let gather = |pick: &dyn Fn(&[u8]) -> u8| {
             let mut out = Vec::with_capacity(w * h);
@@ -129,7 +190,7 @@ impl PixelFormat {
             PixelFormat::Y16 => Decoded::One(gather(&|p| p[1])),
             PixelFormat::Yuyv => Decoded::One(gather(&|p| p[0])),
             PixelFormat::Y8i => Decoded::Pair(gather(&|p| p[0]), gather(&|p| p[1])),
-            PixelFormat::Mjpeg => unreachable!("handled above"),
+            PixelFormat::Mjpeg | PixelFormat::Z16 => unreachable!("handled above"),
         })
     }
 }
@@ -271,6 +332,46 @@ mod tests {
         }
         assert_eq!(PixelFormat::from_name("y8"), Some(PixelFormat::Grey));
         assert_eq!(PixelFormat::from_fourcc(*b"RGB3"), None);
+    }
+
+    #[test]
+    fn z16_gives_millimetres_through_the_depth_scale() {
+        // 3x2 with a 2-byte pad per row: the pads (0xffff) must not appear.
+        let px: [u16; 6] = [0, 1, 1234, 65535, 500, 7];
+        let mut data = Vec::new();
+        for row in px.chunks(3) {
+            for v in row {
+                data.extend_from_slice(&v.to_le_bytes());
+            }
+            data.extend_from_slice(&[0xff, 0xff]);
+        }
+        // RealSense's default unit: 1 mm.
+        let mm = PixelFormat::Z16
+            .decode_depth(&data, geom(3, 2, 8), 0.001)
+            .unwrap();
+        assert_eq!(mm.as_raw(), &px);
+        // 0.1 mm units (D405-style): a tenth, rounded; 0 stays 0.
+        let mm = PixelFormat::Z16
+            .decode_depth(&data, geom(3, 2, 8), 0.0001)
+            .unwrap();
+        assert_eq!(mm.as_raw(), &[0, 0, 123, 6554, 50, 1]);
+        // 2 mm units saturate past 65.535 m.
+        let mm = PixelFormat::Z16
+            .decode_depth(&data, geom(3, 2, 8), 0.002)
+            .unwrap();
+        assert_eq!(mm.as_raw(), &[0, 2, 2468, 65535, 1000, 14]);
+        // Short buffers and non-depth formats are refused; Z16 is no camera format.
+        let e = PixelFormat::Z16.decode_depth(&data[..10], geom(3, 2, 8), 0.001);
+        assert!(e.unwrap_err().to_string().contains("needs"));
+        assert!(
+            PixelFormat::Grey
+                .decode_depth(&data, geom(3, 2, 8), 0.001)
+                .is_err()
+        );
+        let e = PixelFormat::Z16.decode(&data, geom(3, 2, 8)).unwrap_err();
+        assert!(e.to_string().contains("--depth"), "{e}");
+        assert_eq!(PixelFormat::from_fourcc(*b"Z16 "), Some(PixelFormat::Z16));
+        assert_eq!(PixelFormat::from_name("z16"), Some(PixelFormat::Z16));
     }
 
     #[test]

@@ -160,6 +160,12 @@ impl Rig {
         opener: Opener,
         opts: RigOptions,
     ) -> Result<Self, CameraError> {
+        if let Some(u) = urls.iter().find(|u| u.format.is_some_and(|f| f.is_depth())) {
+            return Err(CameraError::Rig(format!(
+                "{}: Z16 is a depth stream, not a camera: give it as the depth URL (--depth)",
+                u.text
+            )));
+        }
         let plan = match urls {
             [u] if u.is_stereo() => Plan::OneDevice,
             [_] => Plan::Mono,

@@ -60,6 +60,15 @@ pub struct SourceConfig {
     /// Replay the folder this many times back to back on continuous time (each loop shifted
     /// by the recording's span; 0 or 1 = once), for soak tests on a short periodic flight.
     pub loops: u32,
+    /// The depth stream's URL (`v4l2:/dev/videoN?format=Z16`, a RealSense depth node); empty
+    /// = none. Feeds the target localisation and `rpeod record`'s depth0/.
+    pub depth: String,
+    /// Metres per depth unit (RealSense: 0.001; D405: 0.0001).
+    pub depth_scale: f64,
+    /// The depth camera's own calibration, an EuRoC camera `sensor.yaml` (intrinsics,
+    /// resolution, `T_BS` in the body frame): a RealSense depth image is not registered to the
+    /// IR camera. Empty = registered to cam0 (cam0's calibration).
+    pub depth_calibration: PathBuf,
 }
 
 impl Default for SourceConfig {
@@ -77,6 +86,9 @@ impl Default for SourceConfig {
             stall_timeout_s: 2.0,
             reopen_max_s: 5.0,
             loops: 1,
+            depth: String::new(),
+            depth_scale: 0.001,
+            depth_calibration: PathBuf::new(),
         }
     }
 }
@@ -132,6 +144,24 @@ impl SourceConfig {
         }
         if !(self.reopen_max_s.is_finite() && self.reopen_max_s >= 0.25) {
             return bad("source.reopen_max_s", "must be >= 0.25 s");
+        }
+        if !self.depth.is_empty() {
+            match crate::camera::CameraUrl::parse(&self.depth) {
+                Err(e) => return Some(("source.depth", e.to_string())),
+                Ok(u) if u.is_stereo() => {
+                    return bad(
+                        "source.depth",
+                        "a depth stream is one image (no layout=sbs)",
+                    );
+                }
+                Ok(_) => {}
+            }
+        }
+        if !pos(self.depth_scale) {
+            return bad(
+                "source.depth_scale",
+                "must be a positive number of m per unit (RealSense: 0.001)",
+            );
         }
         None
     }

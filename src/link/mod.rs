@@ -15,6 +15,8 @@
 //! - [`px4_params`]: the PX4 parameters follow relies on, read at start and checked;
 //! - [`highres_imu`]: PX4's HIGHRES_IMU turned into our IMU samples (FRD -> FLU, the
 //!   autopilot's clock -> ours through the TIMESYNC offset, bad samples counted and skipped);
+//! - [`imu_capture`]: PX4's IMU on its own thread (TIMESYNC, the interval request, the
+//!   samples), for `rpeod record` without the rest of the service;
 //! - [`message_interval`]: MAV_CMD_SET_MESSAGE_INTERVAL, resent until acknowledged;
 //! - [`config`]: the `[mavlink]` and `[follow]` config sections and the checks of their keys.
 //!
@@ -29,6 +31,7 @@ pub mod follow;
 pub mod frames;
 pub mod framing;
 pub mod highres_imu;
+pub mod imu_capture;
 pub mod message_interval;
 pub mod messages;
 pub mod offboard;

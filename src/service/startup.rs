@@ -110,7 +110,7 @@ pub(super) fn open(
     let detector = if cfg.target.model.as_os_str().is_empty() {
         None
     } else {
-        Some(open_detector(cfg, &root, stereo)?)
+        Some(open_detector(cfg, &root, stereo, &cam0)?)
     };
     let link = open_link(cfg)?;
     let t_flu_imu = cfg.mounting().expect("validated with the config");
@@ -161,6 +161,7 @@ fn open_detector(
     cfg: &Config,
     root: &std::path::Path,
     stereo: bool,
+    cam0: &CameraCalibration,
 ) -> Result<(Detector, Option<DepthStream>), ServiceError> {
     let opts = DetectorOptions {
         threads: cfg.target.detector_threads,
@@ -170,7 +171,9 @@ fn open_detector(
         path: cfg.target.model.clone(),
         err,
     })?;
-    let depth = DepthStream::open(root)?;
+    let depth = DepthStream::open(root)?
+        .map(|d| d.for_cam0(cam0))
+        .transpose()?;
     if depth.is_none() {
         if stereo {
             tracing::info!(

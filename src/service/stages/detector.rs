@@ -81,13 +81,16 @@ pub(in crate::service) fn start(
                         )
                     }),
                 Some(r) => match r {
-                    Ok(Some(img)) => crate::target::median_depth(
-                        &img,
-                        &b,
-                        tc.depth_window,
-                        tc.min_depth_m,
-                        tc.max_depth_m,
-                    ),
+                    Ok(Some(img)) => depth.as_ref().and_then(|d| {
+                        d.range(
+                            &img,
+                            &camera,
+                            &b,
+                            tc.depth_window,
+                            tc.min_depth_m,
+                            tc.max_depth_m,
+                        )
+                    }),
                     Ok(None) => None,
                     Err(e) => {
                         tracing::warn!("depth: {e}");
