@@ -173,23 +173,26 @@ impl PixelFormat {
         let (w, h) = (g.width as usize, g.height as usize);
         let (row_bytes, stride) = self.row_span(data, g, bpp)?;
         let rows = || (0..h).map(|y| &data[y * stride..y * stride + row_bytes]);
-        let gather = |pick: &dyn Fn(&[u8]) -> u8| {
+        let image = |px: Vec<u8>| GrayImage::from_raw(g.width, g.height, px).expect("sized above");
+        // Byte `k` of every two-byte pixel (a static closure: the per-pixel pick inlines).
+        let byte_of_two = |k: usize| {
             let mut out = Vec::with_capacity(w * h);
             for row in rows() {
-                out.extend(row.chunks_exact(bpp).map(pick));
+                out.extend(row.chunks_exact(2).map(|p| p[k]));
             }
-            GrayImage::from_raw(g.width, g.height, out).expect("sized above")
+            image(out)
         };
         Ok(match self {
             PixelFormat::Grey => {
                 let mut out = Vec::with_capacity(w * h);
                 rows().for_each(|r| out.extend_from_slice(r));
-                Decoded::One(GrayImage::from_raw(g.width, g.height, out).expect("sized above"))
+                Decoded::One(image(out))
             }
             // Little endian: the high byte is the second.
-            PixelFormat::Y16 => Decoded::One(gather(&|p| p[1])),
-            PixelFormat::Yuyv => Decoded::One(gather(&|p| p[0])),
-            PixelFormat::Y8i => Decoded::Pair(gather(&|p| p[0]), gather(&|p| p[1])),
+            PixelFormat::Y16 => Decoded::One(byte_of_two(1)),
+            PixelFormat::Yuyv => Decoded::One(byte_of_two(0)),
+            // Two vectorised passes beat one pass pushing to two buffers (benches/ingest).
+            PixelFormat::Y8i => Decoded::Pair(byte_of_two(0), byte_of_two(1)),
             PixelFormat::Mjpeg | PixelFormat::Z16 => unreachable!("handled above"),
         })
     }

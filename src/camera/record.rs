@@ -360,6 +360,70 @@ mod tests {
         assert!(yaml.contains("UNCALIBRATED"), "{yaml}");
     }
 
+    /// IMU and depth beside the camera: imu0 read back by the EuRoC reader, depth0 by the
+    /// target's depth stream, which sees from depth0/sensor.yaml that the depth camera is not
+    /// cam0; the time shift moves camera and depth stamps, not the IMU's.
+    #[test]
+    fn imu_and_unregistered_depth_read_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let cal = nominal_calibration(8, 6, 20.0);
+        let mut depth_cal = nominal_calibration(4, 3, 20.0);
+        depth_cal.t_b_s = nalgebra::Isometry3::translation(0.05, 0.0, 0.0);
+        let imu = ImuCalibration::euroc_default();
+        let layout = RecordLayout {
+            cameras: std::slice::from_ref(&cal),
+            imu: Some(&imu),
+            depth: Some(&depth_cal),
+            calibrated: true,
+            time_shift_ns: 1_000,
+        };
+        let mut r = Recorder::create(dir.path(), &layout).unwrap();
+        let t0 = 5_000_000_000;
+        for k in 0..200 {
+            r.write_imu(&ImuSample {
+                t_ns: t0 + k * 5_000_000,
+                gyro: nalgebra::Vector3::new(0.0, 0.0, 0.1),
+                accel: nalgebra::Vector3::new(9.81, 0.0, 0.0),
+            })
+            .unwrap();
+        }
+        for k in 0..4 {
+            r.write(&frame(t0 + k * 50_000_000, k as u8, false))
+                .unwrap();
+            let mm = DepthImage::from_pixel(4, 3, image::Luma([1500 + k as u16]));
+            r.write_depth(t0 + k * 50_000_000, &mm).unwrap();
+        }
+        let s = r.finish().unwrap();
+        assert_eq!((s.frames, s.imu_samples, s.depth_frames), (4, 200, 4));
+        assert!((s.imu_rate_hz - 200.0).abs() < 1e-9, "{s:?}");
+        let seq = EurocSequence::open(dir.path(), &ReadOptions::default()).unwrap();
+        let imu_back = seq.imu.as_ref().unwrap();
+        assert_eq!(imu_back.samples.len(), 200);
+        assert_eq!(imu_back.samples[0].t_ns, t0, "the IMU is not shifted");
+        assert_eq!(imu_back.calib.as_ref().unwrap().rate_hz, imu.rate_hz);
+        assert_eq!(seq.cam0.as_ref().unwrap().frames[0].t_ns, t0 + 1_000);
+        let d = crate::target::DepthStream::open(dir.path())
+            .unwrap()
+            .unwrap();
+        assert_eq!(d.len(), 4);
+        let img = d.load(t0 + 50_000_000 + 1_000, 0).unwrap().unwrap();
+        assert_eq!(img.get_pixel(0, 0).0[0], 1501);
+        let yaml = dir.path().join("mav0/depth0/sensor.yaml");
+        let back = crate::dataset::sensor_yaml::SensorYaml::read(&yaml)
+            .unwrap()
+            .camera()
+            .unwrap();
+        assert_eq!((back.width, back.height), (4, 3));
+        assert!(!crate::target::depth::DepthCamera::is_registered(
+            &back, &cal
+        ));
+        let note = std::fs::read_to_string(dir.path().join("README.txt")).unwrap();
+        assert!(
+            note.contains("0.000001000 s") && note.contains("not registered"),
+            "{note}"
+        );
+    }
+
     #[test]
     fn a_mono_recording_has_no_cam1() {
         let dir = tempfile::tempdir().unwrap();
