@@ -60,6 +60,12 @@ impl DepthCapture {
                 msg: format!("depth scale {scale_m}: must be a positive number of m per unit"),
             });
         }
+        if url.is_stereo() {
+            return Err(CameraError::Url {
+                url: url.text.clone(),
+                msg: "a depth stream is one image (no layout=sbs or Y8I)".into(),
+            });
+        }
         let mut url = url.clone();
         url.format.get_or_insert(super::pixel::PixelFormat::Z16);
         let url = &url;
@@ -284,6 +290,11 @@ mod tests {
                 .all(|(_, i)| i.as_raw().iter().all(|&v| v == 250))
         );
         assert_eq!(d.stats().frames, 3);
+        let sbs = CameraUrl::parse("v4l2:/dev/video9?layout=sbs").unwrap();
+        let e = DepthCapture::open(&sbs, 0.001, opener.clone(), RigOptions::default())
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("one image"), "{e}");
         let e = DepthCapture::open(&url, 0.0, opener, RigOptions::default())
             .err()
             .unwrap();
