@@ -12,14 +12,18 @@
 //!   feature `v4l2`, on by default) and the device listing of `rpeod devices`;
 //! - [`gst`]: that seam on a GStreamer pipeline ending in an appsink (the cargo feature
 //!   `gstreamer`, off by default: it needs the system's GStreamer libraries);
-//! - [`record`]: a live rig written as an EuRoC ASL folder.
+//! - [`depth`]: the 16-bit depth stream (`Z16`) on its own thread, in millimetres;
+//! - [`record`]: a live rig written as an EuRoC ASL folder (with `imu0/`, `depth0/`);
+//! - [`session`]: one `rpeod record` run (rig, PX4's IMU, depth) into that folder.
 
 pub mod clock;
+pub mod depth;
 pub mod gst;
 pub mod pairing;
 pub mod pixel;
 pub mod record;
 pub mod rig;
+pub mod session;
 pub mod url;
 pub mod v4l2;
 
