@@ -16,7 +16,7 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::Duration;
 
-use rpeod::camera::clock::BufferStamp;
+use rpeod::camera::clock::{BufferStamp, RawStamp};
 use rpeod::camera::pixel::{Geometry, PixelFormat};
 use rpeod::camera::record::{RecordLayout, Recorder, nominal_calibration};
 use rpeod::camera::rig::{Device, Opener, RawBuffer, RigOptions};
@@ -60,11 +60,11 @@ impl Device for FakeCamera {
             .collect();
         f(RawBuffer {
             data: &data,
-            stamp: BufferStamp {
+            stamp: RawStamp::V4l2(BufferStamp {
                 sec: t / 1_000_000_000,
                 usec: (t % 1_000_000_000) / 1000,
                 flags: 0x2000,
-            },
+            }),
             arrival_ns: monotonic_ns(),
         });
         Ok(true)

@@ -7,7 +7,7 @@
 //! units are the device's (`[source] depth_scale`, metres per unit: RealSense 0.001).
 //!
 //! A device that fails is reopened with the rig's back-off, as a camera is; its frames are
-//! stamped like a camera's ([`super::clock::frame_time`]).
+//! stamped like a camera's ([`super::clock::raw_frame_time`]).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -16,7 +16,7 @@ use std::time::Duration;
 use crossbeam_channel::{Receiver, Sender, bounded};
 
 use super::CameraError;
-use super::clock::frame_time;
+use super::clock::raw_frame_time;
 use super::rig::{Device, Opener, RigOptions};
 use super::url::CameraUrl;
 use crate::target::depth::DepthImage;
@@ -176,7 +176,7 @@ impl Reader {
             let exposure = d.exposure_ns();
             let mut got = None;
             let r = d.next(POLL, &mut |buf| {
-                let (t, _) = frame_time(buf.stamp, buf.arrival_ns, exposure);
+                let (t, _) = raw_frame_time(buf.stamp, buf.arrival_ns, exposure);
                 got = Some((t, format.decode_depth(buf.data, geom, self.scale_m)));
             });
             match r {
@@ -218,7 +218,7 @@ impl Reader {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::clock::BufferStamp;
+    use crate::camera::clock::{BufferStamp, RawStamp};
     use crate::camera::pixel::{Geometry, PixelFormat};
     use crate::camera::rig::RawBuffer;
     use crate::link::clock::monotonic_ns;
@@ -245,11 +245,11 @@ mod tests {
             let now = monotonic_ns();
             f(RawBuffer {
                 data: &data,
-                stamp: BufferStamp {
+                stamp: RawStamp::V4l2(BufferStamp {
                     sec: now / 1_000_000_000,
                     usec: (now % 1_000_000_000) / 1000,
                     flags: 0x2000,
-                },
+                }),
                 arrival_ns: now,
             });
             Ok(true)
