@@ -16,7 +16,7 @@ component 1):
 - LOCAL_POSITION_NED at 30 Hz once ODOMETRY arrives: the last ODOMETRY position (EKF2 on our
   frame), moved `--local-position-offset` m north;
 - PARAM_VALUE answers to PARAM_REQUEST_READ (EKF2_EV_CTRL 15, EKF2_HGT_REF 3, EKF2_EV_QMIN 1,
-  COM_OF_LOSS_T 1.0 unless `--param NAME=VALUE`; integers encoded bytewise as PX4 does);
+  COM_OF_LOSS_T 1.0, COM_OBL_RC_ACT 4 (Land) unless `--param NAME=VALUE`; integers encoded bytewise as PX4 does);
 - sends malformed bytes a few times (garbage, a truncated frame, a frame with a bad checksum);
 - records everything rpeod sends for `--duration` seconds and prints one JSON object of
   measurements; the Rust test (tests/service.rs) holds the pass/fail thresholds.
@@ -171,7 +171,7 @@ def main():
     a = ap.parse_args()
     odo_log = open(a.odometry_log, "w") if a.odometry_log else None
     params = {"EKF2_EV_CTRL": (15, "i"), "EKF2_HGT_REF": (3, "i"), "EKF2_EV_QMIN": (1, "i"),
-              "COM_OF_LOSS_T": (1.0, "f")}
+              "COM_OF_LOSS_T": (1.0, "f"), "COM_OBL_RC_ACT": (4, "i")}
     for kv in a.param:
         k, v = kv.split("=")
         kind = params.get(k, (0, "f"))[1]

@@ -2,27 +2,38 @@
 //! PARAM_VALUE answers) and checked; an unsafe value is a warning naming the parameter, the
 //! value and the fix (the service still runs: odometry alone does not need them).
 //!
-//! Meanings from PX4's parameter reference (docs.px4.io, `advanced_config/parameter_reference`)
-//! and its offboard mode page (`flight_modes/offboard.md`):
-//! - `EKF2_EV_CTRL`: bitmask of the external vision data EKF2 fuses (0 horizontal position,
-//!   1 vertical position, 2 velocity, 3 yaw). Without horizontal position and yaw, PX4's local
-//!   frame is not ours and our setpoints point elsewhere;
-//! - `EKF2_HGT_REF`: EKF2's height reference (0 baro, 1 GNSS, 2 range, 3 vision). Anything but
-//!   vision lets PX4's height drift from ours, so setpoint heights mean something else;
-//! - `EKF2_EV_QMIN`: ODOMETRY `quality` below this is rejected; at 0 the quality is not read at
-//!   all and a failing estimate is still fused (1 makes PX4 drop our `-1`);
-//! - `COM_OF_LOSS_T`: how long PX4 flies on without setpoints before its offboard-loss action
-//!   (`COM_OBL_RC_ACT`). Our last word when the estimate is lost is to stop the setpoints, so this
-//!   is how long the vehicle goes on after that.
+//! Meanings from PX4's own parameter definitions (PX4-Autopilot `main`):
+//! - `EKF2_EV_CTRL` (`src/modules/ekf2/params_external_vision.yaml`): bitmask of the external
+//!   vision data EKF2 fuses, bit 0 horizontal position, 1 vertical position, 2 3D velocity,
+//!   3 yaw (default 0: nothing fused). Without horizontal position and yaw, PX4's local frame is
+//!   not ours and our setpoints point elsewhere;
+//! - `EKF2_HGT_REF` (`src/modules/ekf2/module.yaml`): the height reference, 0 barometric
+//!   pressure, 1 GNSS (the default), 2 range sensor, 3 vision. Anything but vision lets PX4's
+//!   height drift from ours, so setpoint heights mean something else;
+//! - `EKF2_EV_QMIN` (`params_external_vision.yaml`, used in
+//!   `src/modules/ekf2/EKF/aid_sources/external_vision/ev_control.cpp` as
+//!   `quality_sufficient = (ev_quality_minimum <= 0) || (quality >= ev_quality_minimum)`): at 0
+//!   (the default) the quality is not looked at and a failing estimate is still fused; 1 makes
+//!   PX4 drop our `-1` (failed) and `0` (unknown);
+//! - `COM_OF_LOSS_T` (`src/modules/commander/commander_params.c`, s, default 1, 0..60): how long
+//!   PX4 waits without setpoints before its offboard-loss action. Our last word when the
+//!   estimate is lost is to stop the setpoints, so this is how long the vehicle goes on after;
+//! - `COM_OBL_RC_ACT` (`commander_params.c`, default 0): that action, 0 Position mode,
+//!   1 Altitude mode, 2 Stabilized (named Manual before PX4 1.14), 3 Return mode, 4 Land mode,
+//!   5 Hold mode, 6 Terminate, 7 Disarm. Only Land and Hold keep an unattended vehicle in the
+//!   air safely: 0..2 hand it to RC sticks nobody may hold, Return needs a global position a
+//!   vision-only vehicle lacks, 6 and 7 drop it. (Older PX4 (<= 1.13) chose between
+//!   `COM_OBL_ACT` without RC and `COM_OBL_RC_ACT` with RC, and numbered 0..5 the same way.)
 
 use std::collections::BTreeMap;
 
 /// The parameters read at start.
-pub const FOLLOW_PARAMS: [&str; 4] = [
+pub const FOLLOW_PARAMS: [&str; 5] = [
     "EKF2_EV_CTRL",
     "EKF2_HGT_REF",
     "EKF2_EV_QMIN",
     "COM_OF_LOSS_T",
+    "COM_OBL_RC_ACT",
 ];
 
 /// The longest `COM_OF_LOSS_T` called safe, s.
@@ -117,6 +128,22 @@ pub fn check(name: &str, value: f64) -> Option<&'static str> {
             "PX4 flies on this long after our setpoints stop before its offboard-loss action \
              (COM_OBL_RC_ACT): keep it at most 2 s",
         ),
+        "COM_OBL_RC_ACT" => match value as i64 {
+            4 | 5 => None,
+            0..=2 => Some(
+                "PX4's offboard-loss action hands the vehicle to the RC sticks (Position, Altitude \
+                 or Stabilized): unsafe without a pilot holding them (set 4 Land or 5 Hold)",
+            ),
+            3 => Some(
+                "PX4's offboard-loss action is Return, which needs a global position a vision-only \
+                 vehicle does not have (set 4 Land or 5 Hold)",
+            ),
+            6 | 7 => Some(
+                "PX4's offboard-loss action terminates or disarms in the air: the vehicle falls \
+                 (set 4 Land or 5 Hold)",
+            ),
+            _ => Some("not an offboard-loss action this PX4 documents (set 4 Land or 5 Hold)"),
+        },
         _ => None,
     }
 }
@@ -137,22 +164,34 @@ mod tests {
         assert!(check("EKF2_EV_QMIN", 0.0).is_some());
         assert!(check("COM_OF_LOSS_T", 1.0).is_none());
         assert!(check("COM_OF_LOSS_T", 5.0).is_some());
+        assert!(check("COM_OBL_RC_ACT", 4.0).is_none(), "Land");
+        assert!(check("COM_OBL_RC_ACT", 5.0).is_none(), "Hold");
+        for unsafe_action in [0.0, 1.0, 2.0, 3.0, 6.0, 7.0, 8.0, -1.0] {
+            assert!(
+                check("COM_OBL_RC_ACT", unsafe_action).is_some(),
+                "{unsafe_action}"
+            );
+        }
         assert!(check("SOMETHING_ELSE", 0.0).is_none());
     }
 
     #[test]
     fn requests_until_answered_then_stops() {
         let mut r = ParamReader::new();
-        assert_eq!(r.poll(0.0).len(), 4);
+        assert_eq!(r.poll(0.0).len(), 5);
         assert!(r.poll(0.5).is_empty(), "not before the retry time");
         r.take("EKF2_EV_CTRL", 15.0);
         r.take("EKF2_EV_QMIN", 0.0);
         r.take("NOT_OURS", 1.0);
-        assert_eq!(r.poll(1.0), vec!["EKF2_HGT_REF", "COM_OF_LOSS_T"]);
+        assert_eq!(
+            r.poll(1.0),
+            vec!["EKF2_HGT_REF", "COM_OF_LOSS_T", "COM_OBL_RC_ACT"]
+        );
         r.take("EKF2_HGT_REF", 3.0);
         r.take("COM_OF_LOSS_T", 1.0);
+        r.take("COM_OBL_RC_ACT", 4.0);
         assert!(r.poll(3.0).is_empty());
-        assert_eq!(r.values().len(), 4);
+        assert_eq!(r.values().len(), 5);
         assert_eq!(r.warnings().len(), 1);
         assert!(r.warnings()[0].starts_with("EKF2_EV_QMIN = 0"));
         // A repeated answer is not warned about again.
