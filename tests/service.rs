@@ -84,10 +84,10 @@ fn spawn_rpeod(cfg: &Path, source: &Path, port: u16, extra: &[&str], log: &Path)
 }
 
 /// `tools/fake_autopilot.py` on PORT for `duration_s` with SEQ's ground truth and `extra`
-/// options, run to its end.
-fn run_fake(python: &Path, port: u16, duration_s: u32, seq: &Path, extra: &[&str]) -> Output {
-    Command::new(python)
-        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
+/// options (stdout and stderr piped).
+fn fake_command(python: &Path, port: u16, duration_s: f64, seq: &Path, extra: &[&str]) -> Command {
+    let mut c = Command::new(python);
+    c.arg(Path::new(REPO).join("tools/fake_autopilot.py"))
         .args([
             "--port",
             &port.to_string(),
@@ -96,8 +96,25 @@ fn run_fake(python: &Path, port: u16, duration_s: u32, seq: &Path, extra: &[&str
         ])
         .args(["--sequence", seq.to_str().unwrap()])
         .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    c
+}
+
+/// [`fake_command`] run to its end.
+fn run_fake(python: &Path, port: u16, duration_s: f64, seq: &Path, extra: &[&str]) -> Output {
+    fake_command(python, port, duration_s, seq, extra)
         .output()
         .unwrap()
+}
+
+/// Stops rpeod with SIGTERM unless it already ended, and waits for its exit.
+fn stop(rpeod: &mut Child) -> ExitStatus {
+    if rpeod.try_wait().unwrap().is_none() {
+        let pid = nix::unistd::Pid::from_raw(rpeod.id() as i32);
+        nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).unwrap();
+    }
+    rpeod.wait().unwrap()
 }
 
 fn assert_fake_ok(fake: &Output, log: &Path) {
@@ -278,41 +295,27 @@ fn run_follow(run: &FollowRun) -> Option<FollowOutcome> {
     .unwrap();
     let port = free_udp_port();
     let ready = dir.path().join("fake.ready");
-    let mut fake = Command::new(&python)
-        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
-        .args(["--port", &port.to_string()])
-        .args(["--duration", &run.fake_s.to_string()])
-        .args(["--sequence", seq.to_str().unwrap()])
-        .args([
-            "--standoff",
-            &STANDOFF_M.to_string(),
-            "--height",
-            &HEIGHT_M.to_string(),
-        ])
-        .args(run.fake_args)
+    let (standoff, height) = (STANDOFF_M.to_string(), HEIGHT_M.to_string());
+    let mut fake = fake_command(&python, port, run.fake_s, &seq, run.fake_args)
+        .args(["--standoff", &standoff, "--height", &height])
         .args(["--ready-file", ready.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
         .spawn()
         .unwrap();
     let log_path = dir.path().join("rpeod.log");
     let t = Instant::now();
-    let mut rpeod = Command::new(env!("CARGO_BIN_EXE_rpeod"))
-        .args(["--config", cfg.to_str().unwrap(), "run"])
-        .args(["--source", &format!("euroc:{}", seq.display())])
-        .args([
+    let mut rpeod = spawn_rpeod(
+        &cfg,
+        &seq,
+        port,
+        &[
             "--speed",
             "1",
-            "--mavlink",
-            &format!("udpin:127.0.0.1:{port}"),
-        ])
-        .args(["--follow", "--model", model.to_str().unwrap()])
-        .env_remove("RUST_LOG")
-        .env_remove("NOTIFY_SOCKET")
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(&log_path).unwrap())
-        .spawn()
-        .unwrap();
+            "--follow",
+            "--model",
+            model.to_str().unwrap(),
+        ],
+        &log_path,
+    );
     let pid = nix::unistd::Pid::from_raw(rpeod.id() as i32);
     let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
     // The schedule below counts from the fake's first message from rpeod, whatever rpeod's
@@ -373,23 +376,8 @@ fn run_follow(run: &FollowRun) -> Option<FollowOutcome> {
         std::thread::sleep(Duration::from_millis(10));
     };
     let stop_s = t.elapsed().as_secs_f64();
-    let mut out = String::new();
-    rpeod
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    let log = log();
-    let fake_out = fake_out.unwrap_or_else(|| fake_done(fake.take().unwrap(), &log));
-    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
-    assert!(!log.contains("panicked"), "{log}");
-    let fake: serde_json::Value = serde_json::from_str(common::stdout(&fake_out).trim()).unwrap();
-    let report: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| {
-        panic!("rpeod's report is not JSON ({e}): {out}\n{log}");
-    });
-    println!("fake autopilot: {fake}");
-    println!("rpeod report: {report}");
+    let fake_out = fake_out.unwrap_or_else(|| fake_done(fake.take().unwrap(), &log()));
+    let (fake, report, log) = reports(&fake_out, &mut rpeod, status, &log_path);
     for l in log.lines().filter(|l| {
         l.contains("status:") || l.contains("WARN") || l.contains("follow") || l.contains("PX4")
     }) {
@@ -649,6 +637,7 @@ fn follow_without_a_target_never_arms_or_climbs() {
         "EKF2_HGT_REF",
         "EKF2_EV_QMIN",
         "COM_OF_LOSS_T",
+        "COM_OBL_RC_ACT",
     ] {
         assert_eq!(
             asked.iter().filter(|a| *a == p).count(),
@@ -966,7 +955,7 @@ fn mavlink_imu_against_a_fake_autopilot() {
     let fake = run_fake(
         &python,
         port,
-        15,
+        15.0,
         &seq,
         &[
             "--imu-epoch-mono-ns",
@@ -1128,7 +1117,7 @@ fn signed_link_against_a_fake_autopilot() {
     let fake = run_fake(
         &python,
         port,
-        6,
+        6.0,
         &seq,
         &[
             "--signing-key",
@@ -1141,12 +1130,7 @@ fn signed_link_against_a_fake_autopilot() {
             "3",
         ],
     );
-    nix::sys::signal::kill(
-        nix::unistd::Pid::from_raw(rpeod.id() as i32),
-        nix::sys::signal::Signal::SIGTERM,
-    )
-    .unwrap();
-    let status = rpeod.wait().unwrap();
+    let status = stop(&mut rpeod);
     let (j, r, _log) = reports(&fake, &mut rpeod, status, &log_path);
     // rpeod's side verified by pymavlink: everything signed with the key, nothing refused.
     assert_eq!(j["rpeod_unsigned_or_bad"], 0, "{j}");
@@ -1229,49 +1213,10 @@ fn a_dead_camera_degrades_stops_odometry_and_recovers() {
     std::fs::write(&cfg, "[service]\nstatus_interval_s = 1.0\n").unwrap();
     let port = free_udp_port();
     let log_path = dir.path().join("rpeod.log");
-    let mut rpeod = Command::new(env!("CARGO_BIN_EXE_rpeod"))
-        .args(["--config", cfg.to_str().unwrap(), "run"])
-        .args(["--source", &format!("euroc:{}", seq.display())])
-        .args(["--mavlink", &format!("udpin:127.0.0.1:{port}")])
-        .env_remove("RUST_LOG")
-        .env_remove("NOTIFY_SOCKET")
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(&log_path).unwrap())
-        .spawn()
-        .unwrap();
-    let fake = Command::new(&python)
-        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
-        .args(["--port", &port.to_string(), "--duration", "16"])
-        .args(["--sequence", seq.to_str().unwrap()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let fake = fake.wait_with_output().unwrap();
-    let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
-    assert!(
-        fake.status.success(),
-        "fake autopilot failed:\n{}\nrpeod log:\n{}",
-        common::stderr(&fake),
-        log()
-    );
-    if rpeod.try_wait().unwrap().is_none() {
-        let pid = nix::unistd::Pid::from_raw(rpeod.id() as i32);
-        nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).unwrap();
-    }
-    let status = rpeod.wait().unwrap();
-    let mut out = String::new();
-    rpeod
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    let log = log();
-    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
-    let j: serde_json::Value = serde_json::from_str(common::stdout(&fake).trim()).unwrap();
-    let r: serde_json::Value = serde_json::from_str(out.trim())
-        .unwrap_or_else(|e| panic!("rpeod's report is not JSON ({e}): {out}\n{log}"));
+    let mut rpeod = spawn_rpeod(&cfg, &seq, port, &[], &log_path);
+    let fake = run_fake(&python, port, 16.0, &seq, &[]);
+    let status = stop(&mut rpeod);
+    let (j, r, log) = reports(&fake, &mut rpeod, status, &log_path);
     for l in log
         .lines()
         .filter(|l| l.contains("status:") || l.contains("vision"))

@@ -7,15 +7,16 @@
 //! `rpeod simulate --trajectory` flight is), else the estimator sees the pose jump at each wrap.
 //!
 //! Pacing is the replay's own: on the recording's clock at `speed` x wall clock (the folder's
-//! IMU with its frames), or, with the MAVLink IMU, frames only, stamped and paced on our clock
-//! from `start_ns` as [`super::source::ReplayCamera`] does (the autopilot then loops the same
+//! IMU with its frames), or, with the MAVLink IMU ([`LoopPacing::Live`], also the single-pass
+//! replayed camera of `[source] imu = "mavlink"`), frames only, stamped and paced on our clock
+//! from `start_ns`, as a camera driver stamps the exposure (the autopilot then loops the same
 //! IMU with the same span).
 
 use std::time::{Duration, Instant};
 
 use crate::dataset::{EurocSequence, Event, Player, PlayerOptions};
 use crate::link::clock::monotonic_ns;
-use crate::service::source::{Source, first_frame_ns};
+use crate::service::source::Source;
 use crate::types::TimestampNs;
 
 /// How a looped replay is paced and stamped.
@@ -74,6 +75,11 @@ impl LoopedReplay {
     }
 }
 
+/// The first cam0 timestamp of a sequence (the replay's anchor).
+pub fn first_frame_ns(seq: &EurocSequence) -> Option<TimestampNs> {
+    seq.cam0.as_ref()?.frames.first().map(|f| f.t_ns)
+}
+
 /// Waits until `due` (a wall-clock instant), in steps of at most 100 ms; false when stopped.
 fn wait_until(due: Instant, stopped: &dyn Fn() -> bool) -> bool {
     loop {
@@ -88,25 +94,39 @@ fn wait_until(due: Instant, stopped: &dyn Fn() -> bool) -> bool {
     }
 }
 
+/// Sleeps until our clock reaches `due_ns`, in steps of at most 100 ms; false when stopped.
+fn sleep_until(due_ns: TimestampNs, stopped: &dyn Fn() -> bool) -> bool {
+    loop {
+        if stopped() {
+            return false;
+        }
+        let left = due_ns - monotonic_ns();
+        if left <= 0 {
+            return true;
+        }
+        std::thread::sleep(Duration::from_nanos(left.min(100_000_000) as u64));
+    }
+}
+
 impl Source for LoopedReplay {
     fn run(self: Box<Self>, stopped: &dyn Fn() -> bool, sink: &mut dyn FnMut(Event) -> bool) {
         let span = loop_span_ns(&self.seq);
         let shift = self.shift_ns();
-        // The wall-clock instant of recording time `t0` (the first event), for the pacing.
-        let mut anchor: Option<(Instant, TimestampNs)> = None;
         if let LoopPacing::Live { start_ns } = self.pacing {
-            let ahead = start_ns - monotonic_ns();
-            let now = Instant::now();
-            let due = if ahead >= 0 {
-                now + Duration::from_nanos(ahead as u64)
-            } else {
-                now.checked_sub(Duration::from_nanos(ahead.unsigned_abs()))
-                    .unwrap_or(now)
-            };
-            anchor = first_frame_ns(&self.seq).map(|t0| (due, t0));
+            let late = monotonic_ns() - start_ns;
+            if late > 1_000_000_000 {
+                tracing::warn!(
+                    "replayed camera: its start is {:.1} s in the past; the first frames go out at once",
+                    late as f64 * 1e-9
+                );
+            }
         }
+        // On the recording's clock: the wall-clock instant of the first event's time.
+        let mut anchor: Option<(Instant, TimestampNs)> = None;
         for k in 0..self.loops {
             let offset = span * k as TimestampNs;
+            // Pacing is ours (speed 0 = no sleeping in the player); images decode before the
+            // wait.
             let player = Player::new(
                 &self.seq,
                 PlayerOptions {
@@ -125,22 +145,32 @@ impl Source for LoopedReplay {
                     }
                 };
                 let t = ev.t_ns() + offset;
-                let (start, t0) = *anchor.get_or_insert((Instant::now(), t));
-                let speed = match self.pacing {
-                    LoopPacing::Recording { speed } => speed,
-                    LoopPacing::Live { .. } => 1.0,
+                let on_time = match (self.pacing, &mut ev) {
+                    // Frames due, and stamped, at their time on CLOCK_MONOTONIC.
+                    (LoopPacing::Live { .. }, Event::Frame(f)) => {
+                        f.t_ns = t + shift;
+                        sleep_until(f.t_ns, stopped)
+                    }
+                    (LoopPacing::Live { .. }, Event::Imu(_)) => unreachable!("skipped above"),
+                    (LoopPacing::Recording { speed }, ev) => {
+                        match ev {
+                            Event::Imu(s) => s.t_ns = t,
+                            Event::Frame(f) => f.t_ns = t,
+                        }
+                        let (start, t0) = *anchor.get_or_insert((Instant::now(), t));
+                        let due =
+                            start + Duration::from_secs_f64((t - t0).max(0) as f64 * 1e-9 / speed);
+                        wait_until(due, stopped)
+                    }
                 };
-                let due = start + Duration::from_secs_f64((t - t0).max(0) as f64 * 1e-9 / speed);
-                match &mut ev {
-                    Event::Imu(s) => s.t_ns = t,
-                    Event::Frame(f) => f.t_ns = t + shift,
-                }
-                if !wait_until(due, stopped) || !sink(ev) {
+                if !on_time || !sink(ev) {
                     return;
                 }
             }
             if span <= 0 {
-                tracing::warn!("looped replay: the sequence has under 2 frames; played once");
+                if self.loops > 1 {
+                    tracing::warn!("looped replay: the sequence has under 2 frames; played once");
+                }
                 return;
             }
         }
@@ -150,9 +180,12 @@ impl Source for LoopedReplay {
         let how = match self.pacing {
             LoopPacing::Recording { speed } => format!("at {speed}x"),
             LoopPacing::Live { start_ns } => {
-                format!("live on CLOCK_MONOTONIC (first frame at {start_ns} ns)")
+                format!("frames only, live on CLOCK_MONOTONIC (first frame at {start_ns} ns)")
             }
         };
+        if self.loops == 1 {
+            return format!("replay of {} {how}", self.seq.root.display());
+        }
         format!(
             "{} loops of {} ({:.3} s each, continuous time) {how}",
             self.loops,

@@ -9,7 +9,7 @@
 //! ```
 //!
 //! With `[source] imu = "mavlink"` the camera source replays only frames, stamped on our clock
-//! (`source::ReplayCamera`), the IMU comes from PX4's HIGHRES_IMU on the link (asked for with
+//! (`looped::LoopedReplay` with live pacing), the IMU comes from PX4's HIGHRES_IMU on the link (asked for with
 //! MAV_CMD_SET_MESSAGE_INTERVAL by link tx), and the run ends when the frames end.
 //!
 //! Back-pressure: ingest never waits on the front end (its queue drops the oldest frame and

@@ -1,16 +1,14 @@
 //! Where the pipeline's sensor data comes from. The ingest thread only knows [`Source`]: the
 //! live cameras ([`LiveCameras`], `crate::camera`) deliver [`Event::Frame`]s stamped on our
-//! clock just as the replays do, and the pipeline does not change. The IMU comes either from the same source (the
+//! clock just as the replays do ([`EurocReplay`] on the recording's clock,
+//! [`super::looped::LoopedReplay`] looped and/or frames-only live on ours), and the pipeline
+//! does not change. The IMU comes either from the same source (the
 //! EuRoC replay) or, with `[source] imu = "mavlink"`, from the autopilot link
 //! (`link::highres_imu`), which feeds the same IMU queue from the MAVLink receive thread.
-
-use std::time::Duration;
 
 use crate::camera::Rig;
 use crate::dataset::player::Frame;
 use crate::dataset::{EurocSequence, Event, Player, PlayerOptions};
-use crate::link::clock::monotonic_ns;
-use crate::types::TimestampNs;
 
 /// A sensor source that pushes events in time order (IMU before a frame of the same time) at
 /// their real pace, until it ends, `stopped()` turns true or `sink` returns false.
@@ -58,95 +56,6 @@ impl Source for EurocReplay {
             "EuRoC replay of {} at {}x",
             self.seq.root.display(),
             self.speed
-        )
-    }
-}
-
-/// The frames of an EuRoC folder replayed as a live camera, in real time, stamped on OUR
-/// clock (CLOCK_MONOTONIC): the recording's first cam0 frame is due at `start_ns` and every
-/// frame `t - t_first` later; its timestamp is that due time, as a camera driver stamps the
-/// exposure. The folder's IMU is not replayed (the IMU comes from the autopilot).
-pub struct ReplayCamera {
-    pub seq: EurocSequence,
-    pub stereo: bool,
-    /// When the first cam0 frame is due, our clock, ns.
-    pub start_ns: TimestampNs,
-}
-
-impl ReplayCamera {
-    /// A camera-only replay of `seq` (its IMU samples are dropped here, never replayed).
-    pub fn new(mut seq: EurocSequence, stereo: bool, start_ns: TimestampNs) -> Self {
-        seq.imu = None;
-        ReplayCamera {
-            seq,
-            stereo,
-            start_ns,
-        }
-    }
-
-    /// Our clock minus the recording's, ns: `t_ours = t_recorded + shift`.
-    pub fn shift_ns(&self) -> TimestampNs {
-        self.start_ns - first_frame_ns(&self.seq).unwrap_or(0)
-    }
-}
-
-/// The first cam0 timestamp of a sequence (the replay's anchor).
-pub fn first_frame_ns(seq: &EurocSequence) -> Option<TimestampNs> {
-    seq.cam0.as_ref()?.frames.first().map(|f| f.t_ns)
-}
-
-/// Sleeps until our clock reaches `due_ns`, in steps of at most 100 ms; false when stopped.
-fn sleep_until(due_ns: TimestampNs, stopped: &dyn Fn() -> bool) -> bool {
-    loop {
-        if stopped() {
-            return false;
-        }
-        let left = due_ns - monotonic_ns();
-        if left <= 0 {
-            return true;
-        }
-        std::thread::sleep(Duration::from_nanos(left.min(100_000_000) as u64));
-    }
-}
-
-impl Source for ReplayCamera {
-    fn run(self: Box<Self>, stopped: &dyn Fn() -> bool, sink: &mut dyn FnMut(Event) -> bool) {
-        let shift = self.shift_ns();
-        let late = monotonic_ns() - self.start_ns;
-        if late > 1_000_000_000 {
-            tracing::warn!(
-                "replayed camera: its start is {:.1} s in the past; the first frames go out at once",
-                late as f64 * 1e-9
-            );
-        }
-        // Pacing is ours (speed 0 = no sleeping in the player); images decode before the wait.
-        let player = Player::new(
-            &self.seq,
-            PlayerOptions {
-                speed: 0.0,
-                stereo: self.stereo,
-                load_images: true,
-            },
-        );
-        for ev in player {
-            match ev {
-                Ok(Event::Frame(mut f)) => {
-                    f.t_ns += shift;
-                    if !sleep_until(f.t_ns, stopped) || !sink(Event::Frame(f)) {
-                        return;
-                    }
-                }
-                Ok(Event::Imu(_)) => {}
-                Err(e) => tracing::warn!("skipped a frame: {e}"),
-            }
-        }
-    }
-
-    fn describe(&self) -> String {
-        format!(
-            "camera replay of {} in real time on CLOCK_MONOTONIC (first frame at {} ns)",
-            self.seq.root.display(),
-            self.start_ns
         )
     }
 }

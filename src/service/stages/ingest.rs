@@ -17,7 +17,7 @@ use crate::service::error::ServiceError;
 use crate::service::looped::{LoopPacing, LoopedReplay};
 use crate::service::queue::DropOldestSender;
 use crate::service::shared::{Shared, Stamped, lock};
-use crate::service::source::{EurocReplay, LiveCameras, ReplayCamera, Source};
+use crate::service::source::{EurocReplay, LiveCameras, Source};
 use crate::service::stats::Counters;
 use crate::types::{ImuSample, TimestampNs};
 
@@ -37,7 +37,8 @@ pub(in crate::service) fn source(
     };
     let (source, depth_shift): (Box<dyn Source>, TimestampNs) = if let Some(rig) = rig {
         (Box::new(LiveCameras { rig, stereo }), 0)
-    } else if cfg.source.loops > 1 {
+    } else if cfg.source.loops > 1 || live_imu {
+        // With the MAVLink IMU the folder's frames replay live on our clock (once, or looped).
         let pacing = if live_imu {
             LoopPacing::Live { start_ns: start() }
         } else {
@@ -48,11 +49,6 @@ pub(in crate::service) fn source(
         let looped = LoopedReplay::new(seq, stereo, cfg.source.loops, pacing);
         let shift = looped.shift_ns();
         (Box::new(looped), shift)
-    } else if live_imu {
-        let start = start();
-        let cam = ReplayCamera::new(seq, stereo, start);
-        let shift = cam.shift_ns();
-        (Box::new(cam), shift)
     } else {
         let replay = EurocReplay {
             seq,
