@@ -140,6 +140,18 @@ impl VioCore {
         self.pending.len()
     }
 
+    /// Drops the frames waiting for IMU stamped before `t_ns` (an IMU break: nothing links
+    /// them to the window any more); returns how many.
+    pub fn drop_pending_before(&mut self, t_ns: TimestampNs) -> usize {
+        let mut n = 0;
+        while self.pending.front().is_some_and(|f| f.t_ns < t_ns) {
+            let f = self.pending.pop_front().expect("checked");
+            self.pending_spare.push(f);
+            n += 1;
+        }
+        n
+    }
+
     fn optimise(&mut self, f: &FrameFeatures) -> Option<Result<EstimatorOutput, EstimatorError>> {
         let o = match self.estimator.push_frame(f) {
             Ok(Some(o)) => o,

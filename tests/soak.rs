@@ -1,22 +1,26 @@
 //! The soak and fault test, short (CI) version: `tools/soak.py` flies a closed 12 s lap in
 //! loops for 45 s of `rpeod run` against `tools/fake_autopilot.py` (PX4's IMU over MAVLink),
-//! with a camera blackout, frozen frames and an IMU gap in every lap, a 5 s link loss and an
-//! autopilot reboot (TIMESYNC jump, HIGHRES_IMU forgotten). The 20-minute
+//! with a camera blackout, frozen frames, an IMU gap and IMU spikes in every lap, a 5 s link
+//! loss and an autopilot reboot (TIMESYNC jump, HIGHRES_IMU forgotten). The 20-minute
 //! benchmark is the same tool with `--minutes 20` (BENCHMARKS.md).
 //!
 //! The service's own recovery is asserted for every fault (ODOMETRY flowing again, the
 //! HIGHRES_IMU interval asked for again and the clock jump noticed after the reboot, no IMU
-//! sample lost unexplained); the ESTIMATE's recovery (position error back under 0.3 m) for the
-//! camera blackout, the frozen frames and the 200 ms IMU gap, on their first occurrence (before
-//! the link faults). The VIO does not yet come back from IMU spikes (three 8 g samples: the
-//! benchmark injects them, this test leaves them out) nor from the multi-second IMU gaps a lost
-//! link or a reboot cause when the IMU is PX4's: those errors are printed, not asserted (the
-//! estimator's robustness work owns them).
+//! sample lost unexplained, the spikes replaced and the IMU breaks counted); the ESTIMATE's
+//! recovery (position error back under 0.3 m) for the camera blackout, the frozen frames, the
+//! 200 ms IMU gap and the spikes on their first occurrence (before the link faults). The link
+//! loss and the reboot are 5 s without IMU: the estimator resets when it resumes (the autopilot
+//! sees ODOMETRY stop, then a `reset_counter` step) from its last state, so the position is
+//! back within [`BREAK_ERR_M`] only (the motion during the break is unknown; how the reset
+//! resumes is the estimator's).
 //!
 //! Needs python3 with pymavlink (CI's `target/ci-venv`, or `RPEOD_PYTHON`); skips otherwise
 //! unless `RPEOD_REQUIRE_SHARED` is set.
 
 mod common;
+
+/// The position error allowed after a 5 s IMU break (the lap's speed is about 1.5 m/s), m.
+const BREAK_ERR_M: f64 = 1.5;
 
 use std::path::Path;
 use std::process::Command;
@@ -44,7 +48,7 @@ fn soak_with_faults_recovers_from_each() {
         .args(["--seconds", "45", "--period", "12", "--rss-from", "20"])
         .args([
             "--faults",
-            "camera_blackout,frozen_frames,imu_gap,link_loss,reboot",
+            "camera_blackout,frozen_frames,imu_gap,imu_spikes,link_loss,reboot",
         ])
         .args(["--out", dir.path().to_str().unwrap()])
         .args(["--rpeod", env!("CARGO_BIN_EXE_rpeod")])
@@ -92,7 +96,7 @@ fn soak_with_faults_recovers_from_each() {
 
     // Each fault recovered: ODOMETRY flowing again within 2 s after the window.
     let faults = &j["faults"];
-    for name in ["camera_blackout", "frozen_frames", "imu_gap"] {
+    for name in ["camera_blackout", "frozen_frames", "imu_gap", "imu_spikes"] {
         let v = &faults[name];
         assert!(f(v, "occurrences") >= 1.0, "{name}: {v}");
         assert_eq!(
@@ -106,12 +110,26 @@ fn soak_with_faults_recovers_from_each() {
             "{name}: the estimate did not recover: {first}"
         );
     }
-    // (After the reboot the IMU resumes once TIMESYNC has restarted: 3 answers at 1 Hz.)
+    // Three spikes a lap replaced (the laps whose spikes fall in a link fault excepted).
+    let report = &j["report"];
+    assert!(f(report, "imu_spikes") >= 6.0, "{report}");
+    // (After the reboot the IMU resumes once TIMESYNC has restarted: 3 answers, at 5 Hz once
+    // the jump is suspected.)
     for (name, within) in [("link_loss", 3.0), ("reboot", 5.0)] {
         let v = &faults[name];
         let back = f(v, "first_after_end_s");
         assert!(back < within, "{name}: ODOMETRY back after {back} s: {v}");
+        let resets = v["reset_counters"].as_array().unwrap();
+        assert!(
+            resets.len() >= 2,
+            "{name}: no reset across the IMU break: {v}"
+        );
+        assert!(
+            f(v, "pos_err_after_m") < BREAK_ERR_M,
+            "{name}: the estimate did not come back: {v}"
+        );
     }
+    assert!(f(report, "imu_gaps") >= 2.0, "{report}");
     // The reboot: the clock jump detected, HIGHRES_IMU asked for again.
     let reboot = &faults["reboot"];
     assert!(

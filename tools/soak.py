@@ -20,7 +20,6 @@ with what the autopilot saw around it. Pass/fail thresholds are the caller's (te
     python3 tools/soak.py trajectory OUT.tum --period 20     # only the flight
 """
 import argparse
-import bisect
 import json
 import math
 import os
@@ -217,7 +216,26 @@ def window_view(odo, t0, t1, base_ns):
     def err(lo, hi):
         e = [o[7] for o in sel if o[7] is not None and lo <= (o[0] - base_ns) * 1e-9 < hi]
         return round(pct(e, 0.5), 3) if e else None
+
+    # The state changes as the autopilot sees them: ODOMETRY degraded (quality falling below
+    # half its value before the fault), stopped (no ODOMETRY for over 0.5 s: lost), a reset
+    # (reset_counter stepping), back (the quality recovered), at s from the window's start.
+    events, q_ref, degraded = [], None, False
+    for prev, o in zip(sel, sel[1:]):
+        t = round((o[0] - base_ns) * 1e-9 - t0, 2)
+        q_ref = q_ref or prev[2]
+        if (o[0] - prev[0]) * 1e-9 > 0.5:
+            events.append([t, f"stopped {round((o[0] - prev[0]) * 1e-9, 2)} s"])
+        if o[3] != prev[3]:
+            events.append([t, f"reset {prev[3]}->{o[3]}"])
+        if not degraded and o[2] < 0.5 * q_ref:
+            degraded = True
+            events.append([t, f"degraded (quality {o[2]})"])
+        elif degraded and o[2] >= 0.5 * q_ref:
+            degraded = False
+            events.append([t, f"back (quality {o[2]})"])
     return {
+        "autopilot_saw": events,
         "pos_err_before_m": err(t0 - 1.0, t0),
         "pos_err_during_max_m": max((o[7] for o in sel if o[7] is not None), default=None),
         "pos_err_after_m": err(t1 + 4.0, t1 + 5.0),
@@ -381,7 +399,9 @@ def main():
             m.get(k, 0) for k in ("before_timesync", "bad_time", "out_of_order", "non_finite", "not_updated"))
     # Each data fault in every loop, from the autopilot's side.
     # (Occurrences that overlap the link loss or the reboot are left to those.)
-    link_windows = [(ev["t"], ev["t"] + ev["for"]) for ev in j.get("silences", []) + j.get("reboots", [])]
+    # (A reboot's window runs on until TIMESYNC has restarted and the IMU flows again: 2 s more.)
+    link_windows = [(ev["t"], ev["t"] + ev["for"]) for ev in j.get("silences", [])] + [
+        (ev["t"], ev["t"] + ev["for"] + 2.0) for ev in j.get("reboots", [])]
     views, overlapped = {}, {}
     for name, (w0, w1) in windows.items():
         for k in range(loops):
@@ -401,7 +421,9 @@ def main():
                      "recovered": sum(1 for v in vs if v["first_after_end_s"] is not None and v["first_after_end_s"] < 2.0),
                      "quality_min": min((v["quality_min"] for v in vs if v["quality_min"] is not None), default=None),
                      "pos_err_after_max_m": max((v["pos_err_after_m"] for v in vs if v["pos_err_after_m"] is not None), default=None),
-                     "first": vs[0] if vs else None}
+                     "first": vs[0] if vs else None,
+                     "each": [{k: v[k] for k in ("window_s", "first_after_end_s", "pos_err_after_m",
+                                                  "reset_counters", "autopilot_saw")} for v in vs]}
     for key, name in (("silences", "link_loss"), ("reboots", "reboot")):
         for ev in j.get(key, []):
             t0, t1 = ev["t"], ev["t"] + ev["for"]

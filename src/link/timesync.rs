@@ -129,6 +129,12 @@ impl TimeSync {
         self.offset_ns.map(|o| o.round() as i64)
     }
 
+    /// Whether a suspected jump waits for its confirming samples: until then the IMU maps far
+    /// from now and is skipped, so the requester asks faster.
+    pub fn confirming_jump(&self) -> bool {
+        self.suspect > 0
+    }
+
     /// Clock jumps seen (the estimate restarted).
     pub fn jumps(&self) -> u64 {
         self.jumps
@@ -188,17 +194,20 @@ mod tests {
         assert_eq!(ts.offset_ns(), Some(50_000_000_000));
         // Reboot: the autopilot's clock restarts near zero.
         let after = -14_000_000_000;
+        assert!(!ts.confirming_jump());
         answer(&mut ts, 15, after);
         assert_eq!(
             ts.offset_ns(),
             Some(50_000_000_000),
             "one sample: set aside"
         );
+        assert!(ts.confirming_jump(), "the requester asks faster now");
         answer(&mut ts, 16, after + 5_000_000);
         assert_eq!(ts.offset_ns(), Some(50_000_000_000));
         answer(&mut ts, 17, after);
         assert_eq!(ts.offset_ns(), Some(after));
         assert_eq!(ts.jumps(), 1);
+        assert!(!ts.confirming_jump());
         // A lone sample off by less than the threshold is averaged in as before.
         answer(&mut ts, 18, after + 50_000_000);
         assert_eq!(ts.offset_ns(), Some(after + 50_000_000 / 2));

@@ -19,9 +19,11 @@
 //! - [`odometry`]: the estimator seam ([`Odometry`]) and [`GroundTruthOdometry`]
 //!   (ground-truth replay, for motion-capture feeds and link tests; not VIO);
 //! - [`vio_odometry`]: [`VioOdometry`], the sliding-window VIO in that seam (the default);
-//! - [`source`]: the sensor source seam ([`source::Source`]), the EuRoC replay and the
-//!   camera-only live replay used with the MAVLink IMU (`[source] imu = "mavlink"`);
-//! - [`looped`]: a replay repeated on continuous time (`[source] loops`), for soak tests;
+//! - [`source`]: the sensor source seam ([`source::Source`]), the EuRoC replay and the live
+//!   cameras;
+//! - [`looped`]: a replay repeated on continuous time (`[source] loops`), for soak tests, and
+//!   the camera-only live replay used with the MAVLink IMU (`[source] imu = "mavlink"`);
+//! - [`imu_guard`]: breaks and lone spikes in the IMU stream, found before the estimator;
 //! - [`queue`]: the drop-oldest frame queue;
 //! - [`stats`]: counters and latency percentiles for the status line.
 
@@ -30,6 +32,7 @@ pub mod error;
 pub mod ev_stream;
 pub mod health;
 mod heartbeat;
+pub mod imu_guard;
 pub mod looped;
 pub mod notify;
 pub mod odometry;

@@ -28,6 +28,12 @@ pub trait Odometry: Send {
     }
     /// Asks for a re-initialisation (the next estimates count one more reset). Default: none.
     fn request_reset(&mut self) {}
+    /// The IMU stream broke from `last_ns` to `next_ns` (`super::imu_guard`): what was measured
+    /// across it cannot be integrated. Default: a reset.
+    fn imu_gap(&mut self, last_ns: TimestampNs, next_ns: TimestampNs) {
+        let _ = (last_ns, next_ns);
+        self.request_reset();
+    }
 }
 
 /// [`GroundTruthOdometry`] over the sequence's ground truth (an error naming the folder when it

@@ -24,6 +24,10 @@ pub struct RunReport {
     /// How long ingest took to deliver the whole source (None when stopped before its end), s.
     pub ingest_s: Option<f64>,
     pub imu_in: u64,
+    /// Breaks in the IMU stream (each a reset of the estimator) and lone spikes replaced
+    /// (`service::imu_guard`).
+    pub imu_gaps: u64,
+    pub imu_spikes: u64,
     pub frames_in: u64,
     pub frames_dropped: u64,
     pub frames_tracked: u64,
@@ -103,6 +107,8 @@ impl RunReport {
             stop_s: run.stop_s,
             ingest_s: *lock(&shared.ingest_s),
             imu_in: Counters::get(&c.imu_in),
+            imu_gaps: Counters::get(&c.imu_gaps),
+            imu_spikes: Counters::get(&c.imu_spikes),
             frames_in: Counters::get(&c.frames_in),
             frames_dropped,
             frames_tracked: Counters::get(&c.frames_tracked),

@@ -47,6 +47,18 @@ pub(super) struct Stamped<T> {
     pub mono_ns: i64,
 }
 
+impl<T> AsRef<T> for Stamped<T> {
+    fn as_ref(&self) -> &T {
+        &self.v
+    }
+}
+
+impl<T> AsMut<T> for Stamped<T> {
+    fn as_mut(&mut self) -> &mut T {
+        &mut self.v
+    }
+}
+
 impl<T> Stamped<T> {
     pub fn now(v: T) -> Self {
         Stamped {

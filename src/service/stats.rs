@@ -7,6 +7,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 #[derive(Debug, Default)]
 pub struct Counters {
     pub imu_in: AtomicU64,
+    /// Breaks in the IMU stream longer than `imu_guard::MAX_IMU_GAP_NS` (each a reset).
+    pub imu_gaps: AtomicU64,
+    /// Lone IMU spikes replaced by their neighbours' mean (`imu_guard`).
+    pub imu_spikes: AtomicU64,
     pub frames_in: AtomicU64,
     pub frames_tracked: AtomicU64,
     pub frontend_errors: AtomicU64,

@@ -5,7 +5,7 @@
 use crate::dataset::EurocSequence;
 use crate::estimator::{EstimatorOutput, EstimatorParams, Rig};
 use crate::frontend::FrameFeatures;
-use crate::types::ImuSample;
+use crate::types::{ImuSample, TimestampNs};
 use crate::vio::{VioCore, imu_params};
 
 use super::Odometry;
@@ -26,6 +26,8 @@ pub fn vio_odometry(
 
 pub struct VioOdometry {
     core: VioCore,
+    /// After an IMU break: frames before this time (no IMU to link them) are dropped, ns.
+    resume_ns: TimestampNs,
 }
 
 impl VioOdometry {
@@ -48,6 +50,7 @@ impl VioOdometry {
         let rig = Rig::from_calibration(&cam0.calib, cam1);
         Ok(VioOdometry {
             core: VioCore::new(params, rig, imu_params(seq)),
+            resume_ns: TimestampNs::MIN,
         })
     }
 }
@@ -71,6 +74,10 @@ impl Odometry for VioOdometry {
     }
 
     fn frame(&mut self, f: &FrameFeatures) -> Option<EstimatorOutput> {
+        if f.t_ns < self.resume_ns {
+            tracing::debug!("vio: frame at {} ns inside an IMU break dropped", f.t_ns);
+            return None;
+        }
         logged(self.core.push_frame(f))
     }
 
@@ -79,6 +86,17 @@ impl Odometry for VioOdometry {
     }
 
     fn request_reset(&mut self) {
+        self.core.estimator_mut().request_reset();
+    }
+
+    /// The frames waiting for IMU inside the break, and any still to come from it, are dropped;
+    /// the window resets at the first frame after it, so no factor spans the break.
+    fn imu_gap(&mut self, _last_ns: TimestampNs, next_ns: TimestampNs) {
+        let dropped = self.core.drop_pending_before(next_ns);
+        if dropped > 0 {
+            tracing::debug!("vio: {dropped} frames waiting inside an IMU break dropped");
+        }
+        self.resume_ns = next_ns;
         self.core.estimator_mut().request_reset();
     }
 }

@@ -158,13 +158,15 @@ fn transmit(
         }
         if m.timesync_hz > 0.0 && now >= next_ts {
             let ts1 = monotonic_ns();
-            let known = {
+            // Fast while no offset is known or a clock jump (a reboot) is being confirmed: the
+            // MAVLink IMU is unusable meanwhile.
+            let fast = {
                 let mut ts = lock(&shared.timesync);
                 ts.sent(ts1);
-                ts.offset_ns().is_some()
+                ts.offset_ns().is_none() || ts.confirming_jump()
             };
             send(&messages::timesync_request(ts1));
-            let every = if live_imu && !known {
+            let every = if live_imu && fast {
                 period(m.timesync_hz.max(5.0))
             } else {
                 period(m.timesync_hz)
