@@ -5,10 +5,13 @@
 //!   seconds put the estimate tens of metres off. The estimator stage resets the estimator
 //!   instead ([`super::Odometry::imu_gap`]);
 //! - a lone spike (one sample far from both neighbours, which agree) is replaced by the mean of
-//!   its neighbours and counted. PX4's HIGHRES_IMU is low-pass filtered (its IMU drivers run
-//!   the accelerometer and gyro through ~30 Hz filters), so at 200 Hz a true motion cannot
-//!   jump [`SPIKE_ACCEL`] or [`SPIKE_GYRO`] for one sample and come back; an 8 g knock of one
-//!   sample otherwise kicks the velocity by 0.4 m/s, which the visual factors then fight.
+//!   its neighbours and counted. A flying vehicle's specific force and rate do not jump
+//!   [`SPIKE_ACCEL`] or [`SPIKE_GYRO`] for one 5 ms sample and come back (PX4's readings are
+//!   averaged over each sample's interval by its IMU integration; its `IMU_ACCEL_CUTOFF` /
+//!   `IMU_GYRO_CUTOFF` low-pass filters, by their own descriptions in PX4's `imu_*_params.c`,
+//!   shape only the controllers' signal, not what the estimators and HIGHRES_IMU get), while
+//!   an 8 g sample kicks the integrated velocity by 0.4 m/s, which the visual factors then
+//!   fight. An impact (a hard landing, a collision) of one sample is smoothed the same way.
 //!
 //! Judging a sample needs the next one, so every sample goes on one sample late (5 ms at
 //! 200 Hz): a frame's estimate waits for the IMU sample after the one that closes it. Frames
