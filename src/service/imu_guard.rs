@@ -8,7 +8,7 @@
 //!   its neighbours and counted. A flying vehicle's specific force and rate do not jump
 //!   [`SPIKE_ACCEL`] or [`SPIKE_GYRO`] for one 5 ms sample and come back (PX4's readings are
 //!   averaged over each sample's interval by its IMU integration; its `IMU_ACCEL_CUTOFF` /
-//!   `IMU_GYRO_CUTOFF` low-pass filters, by their own descriptions in PX4's `imu_*_params.c`,
+//!   `IMU_GYRO_CUTOFF` low-pass filters, by their own parameter descriptions in PX4-Autopilot,
 //!   shape only the controllers' signal, not what the estimators and HIGHRES_IMU get), while
 //!   an 8 g sample kicks the integrated velocity by 0.4 m/s, which the visual factors then
 //!   fight. An impact (a hard landing, a collision) of one sample is smoothed the same way.
