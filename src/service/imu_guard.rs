@@ -9,7 +9,7 @@
 //!   [`SPIKE_ACCEL`] or [`SPIKE_GYRO`] for one 5 ms sample and come back (PX4's readings are
 //!   averaged over each sample's interval by its IMU integration; its `IMU_ACCEL_CUTOFF` /
 //!   `IMU_GYRO_CUTOFF` low-pass filters, by their own parameter descriptions in PX4-Autopilot,
-//!   shape only the controllers' signal, not what the estimators and HIGHRES_IMU get), while
+//!   shape only the controllers' signal, not what the estimators get), while
 //!   an 8 g sample kicks the integrated velocity by 0.4 m/s, which the visual factors then
 //!   fight. An impact (a hard landing, a collision) of one sample is smoothed the same way.
 //!
