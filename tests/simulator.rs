@@ -442,3 +442,135 @@ fn yolov5n_finds_the_simulated_target() {
         "person found in {found} of {visible} frames"
     );
 }
+
+/// cam0 image of frame `k`.
+fn cam0_image(seq: &EurocSequence, k: usize) -> image::GrayImage {
+    let cam0 = seq.cam0.as_ref().unwrap();
+    rpeod::dataset::euroc::load_image(&cam0.frames[k].path, Some(&cam0.calib)).unwrap()
+}
+
+/// Mean squared horizontal gradient (sharpness) and mean level of an image.
+fn sharpness_and_level(img: &image::GrayImage) -> (f64, f64) {
+    let (w, h) = img.dimensions();
+    let (mut g, mut m) = (0.0, 0.0);
+    for y in 0..h {
+        for x in 0..w - 1 {
+            let (a, b) = (
+                img.get_pixel(x, y).0[0] as f64,
+                img.get_pixel(x + 1, y).0[0] as f64,
+            );
+            g += (b - a).powi(2);
+            m += a;
+        }
+    }
+    let n = (h * (w - 1)) as f64;
+    (g / n, m / n)
+}
+
+#[test]
+fn dropped_frames_and_blackout_are_seeded_and_skip_both_cameras() {
+    use rpeod::sim::{Blackout, Faults};
+    let opts = |seed| SimOptions {
+        seconds: 4.0,
+        seed,
+        rate_cam_hz: 10.0,
+        faults: Faults {
+            drop_frames: 0.3,
+            blackout: Some(Blackout {
+                start_s: 1.0,
+                seconds: 1.0,
+            }),
+            ..Faults::default()
+        },
+        ..Default::default()
+    };
+    let stamps =
+        |seq: &EurocSequence| -> Vec<i64> { seq.stereo_pairs.iter().map(|p| p.t_ns).collect() };
+    let (d1, d2, d3) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let (a, b, c) = (
+        sim(d1.path(), opts(5)),
+        sim(d2.path(), opts(5)),
+        sim(d3.path(), opts(6)),
+    );
+    let t0 = rpeod::sim::SIM_T0_NS;
+    let sa = stamps(&a);
+    // 41 frame times, 10 blacked out, about 30 % of the other 31 dropped.
+    assert!((14..=28).contains(&sa.len()), "{} frames kept", sa.len());
+    assert!(
+        sa.iter()
+            .all(|t| !(t0 + 1_000_000_000..t0 + 2_000_000_000).contains(t))
+    );
+    // Both cameras lose the same frames: every cam0 frame has its cam1 partner.
+    assert_eq!(a.cam0.as_ref().unwrap().frames.len(), sa.len());
+    assert_eq!(a.cam1.as_ref().unwrap().frames.len(), sa.len());
+    assert_eq!(sa, stamps(&b), "same seed, same drops");
+    assert_ne!(sa, stamps(&c), "another seed, other drops");
+    assert_eq!(cam0_image(&a, 3), cam0_image(&b, 3));
+    // Invalid requests are refused before anything is written.
+    let mut bad = opts(1);
+    bad.faults.drop_frames = 1.0;
+    assert!(simulate(tempfile::tempdir().unwrap().path(), &bad, &|_, _| {}).is_err());
+    assert!("3".parse::<Blackout>().is_err());
+    assert!("3:-1".parse::<Blackout>().is_err());
+    assert_eq!(
+        "2.5:1".parse::<Blackout>().unwrap(),
+        Blackout {
+            start_s: 2.5,
+            seconds: 1.0
+        }
+    );
+}
+
+#[test]
+fn exposure_blurs_and_gain_drift_changes_the_brightness() {
+    use rpeod::sim::Faults;
+    let opts = |faults| SimOptions {
+        motion: MotionSource::Scenario(Scenario::ViconFast),
+        seconds: 6.0,
+        noise: false,
+        rate_cam_hz: 1.0,
+        faults,
+        ..Default::default()
+    };
+    let dirs: Vec<_> = (0..3).map(|_| tempfile::tempdir().unwrap()).collect();
+    let clean = sim(dirs[0].path(), opts(Faults::default()));
+    let blurred = sim(
+        dirs[1].path(),
+        opts(Faults {
+            exposure_ms: 10.0,
+            ..Faults::default()
+        }),
+    );
+    let gained = sim(
+        dirs[2].path(),
+        opts(Faults {
+            gain_drift: 0.3,
+            ..Faults::default()
+        }),
+    );
+    // In full flight (frames 3..6) the blur removes detail; the level stays.
+    let mut ratios = Vec::new();
+    for k in 3..7 {
+        let (s0, m0) = sharpness_and_level(&cam0_image(&clean, k));
+        let (s1, m1) = sharpness_and_level(&cam0_image(&blurred, k));
+        assert!(s1 < 0.9 * s0, "frame {k}: sharpness {s1} vs {s0} unblurred");
+        assert!(
+            (m1 / m0 - 1.0).abs() < 0.03,
+            "frame {k}: level {m1} vs {m0}"
+        );
+        let (_, mg) = sharpness_and_level(&cam0_image(&gained, k));
+        ratios.push(mg / m0);
+    }
+    // The gain wanders within +-30 % (clipping aside) and is not a constant.
+    assert!(
+        ratios.iter().all(|r| (0.65..1.35).contains(r)),
+        "{ratios:?}"
+    );
+    let spread = ratios.iter().cloned().fold(f64::MIN, f64::max)
+        - ratios.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(spread > 0.03, "gain barely changes: {ratios:?}");
+}

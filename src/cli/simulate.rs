@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use rpeod::sim::scenarios::Scenario;
-use rpeod::sim::{CameraKind, MotionSource, SimOptions, simulate};
+use rpeod::sim::{Blackout, CameraKind, Faults, MotionSource, SimOptions, simulate};
 
 use super::{Context, print_json};
 
@@ -68,6 +68,21 @@ pub struct Args {
     /// ... and shifted by this much (along a fixed body-frame direction), m.
     #[arg(long, value_name = "M", default_value_t = 0.0)]
     pub extrinsic_error_m: f64,
+    /// Motion blur of a real exposure of MS milliseconds (sub-poses enough for the motion).
+    #[arg(long, value_name = "MS", default_value_t = 0.0)]
+    pub exposure_ms: f64,
+    /// Auto-exposure/gain changes within +-F (e.g. 0.3), seeded.
+    #[arg(long, value_name = "F", default_value_t = 0.0)]
+    pub gain_drift: f64,
+    /// Drop this share of stereo frames (both cameras), seeded.
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub drop_frames: f64,
+    /// No frames from START_S for SECONDS (e.g. 10:1).
+    #[arg(long, value_name = "START_S:SECONDS")]
+    pub blackout: Option<Blackout>,
+    /// Walls, floor and boxes with periodic patterns (ambiguous for stereo matching).
+    #[arg(long)]
+    pub repeated_texture: bool,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -92,6 +107,13 @@ pub fn run(_ctx: &Context, a: Args) -> anyhow::Result<()> {
         time_offset_s: a.time_offset_ms * 1e-3,
         extrinsic_error_deg: a.extrinsic_error_deg,
         extrinsic_error_m: a.extrinsic_error_m,
+        faults: Faults {
+            exposure_ms: a.exposure_ms,
+            gain_drift: a.gain_drift,
+            drop_frames: a.drop_frames,
+            blackout: a.blackout,
+            repeated_texture: a.repeated_texture,
+        },
         ..SimOptions::default()
     };
     if opts.photos.is_none() {

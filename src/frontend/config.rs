@@ -122,6 +122,7 @@ section_keys! {
     ransac_iterations => tracker.ransac_iterations;
     epipolar_threshold_px => tracker.epipolar_threshold_px;
     stereo => tracker.stereo;
+    reject_ambiguous_stereo => tracker.reject_ambiguous_stereo;
     anchor_max_px => tracker.anchor_max_px;
 }
 

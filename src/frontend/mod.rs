@@ -11,6 +11,7 @@ pub mod klt;
 pub mod pyramid;
 pub mod ransac;
 pub mod shi_tomasi;
+pub mod stereo_check;
 pub mod tracker;
 
 pub use config::{Backend, FrontendConfig};

@@ -1,7 +1,7 @@
 //! The feature manager: one call per (stereo) frame tracks the previous frame's features into the
 //! new cam0 image (with a forward-backward check and RANSAC), tops the set up with new corners,
-//! matches every cam0 feature into cam1 (back-checked and gated by the calibrated epipolar
-//! geometry), and reports stable ids with undistorted coordinates and velocities.
+//! matches every cam0 feature into cam1 (back-checked, gated by the calibrated epipolar
+//! geometry, and dropped where the match is ambiguous along the epipolar line), and reports stable ids with undistorted coordinates and velocities.
 //!
 //! Buffers (pyramids, id lists, output) live in the tracker and are reused: after the first frame
 //! a call does not allocate except when the feature count grows.
@@ -16,6 +16,7 @@ use super::klt::{self, KltParams};
 use super::pyramid::{Level, Pyramid};
 use super::ransac::{fundamental_inliers, sampson_sq};
 use super::shi_tomasi::{DetectParams, Detector};
+use super::stereo_check;
 use crate::calib::CameraCalibration;
 use crate::geometry::Camera;
 use crate::gpu::{GpuContext, GpuError};
@@ -52,6 +53,9 @@ pub struct TrackerParams {
     pub epipolar_threshold_px: f64,
     /// Match features into cam1.
     pub stereo: bool,
+    /// Drop stereo matches that have a look-alike along the epipolar line (repeated texture,
+    /// see [`stereo_check`]).
+    pub reject_ambiguous_stereo: bool,
     /// Drift correction (see [`affine`]): each frame-to-frame track is refined by aligning
     /// the feature's anchor patch with an affine warp; when that fails or moves the feature
     /// farther than this, px, the anchor is renewed from the current frame. 0 disables it.
@@ -69,10 +73,14 @@ impl Default for TrackerParams {
             ransac_iterations: 100,
             epipolar_threshold_px: 2.0,
             stereo: true,
+            reject_ambiguous_stereo: true,
             anchor_max_px: 1.0,
         }
     }
 }
+
+/// A cam1 match: its pixel and its undistorted normalised coordinates.
+type StereoMatch = ((f32, f32), (f64, f64));
 
 /// The feature manager.
 pub struct Tracker {
@@ -99,6 +107,8 @@ pub struct Tracker {
     inliers: Vec<bool>,
     right_pts: Vec<Option<(f32, f32)>>,
     right_new: Vec<Option<(f32, f32)>>,
+    /// Per feature of the frame: its stereo match (pixel, normalised) once it passed the checks.
+    right_checked: Vec<Option<StereoMatch>>,
     /// Stereo matches of the temporally tracked points, per previous feature (CPU path).
     right_tracked: Vec<Option<(f32, f32)>>,
     /// For each tracked entry of `next`, its index in `feats` (the GPU's stereo results are
@@ -323,6 +333,7 @@ impl Tracker {
             inliers: Vec::new(),
             right_pts: Vec::new(),
             right_new: Vec::new(),
+            right_checked: Vec::new(),
             right_tracked: Vec::new(),
             next_src: Vec::new(),
             gpu: None,
@@ -707,14 +718,48 @@ impl Tracker {
             self.right_pts.extend_from_slice(&self.right_new);
             let e = self.essential_01.expect("stereo has an epipolar matrix");
             let thr = (params.epipolar_threshold_px / focal0).powi(2);
+            let (cams, cur, right) = (&self.cams, &self.cur, &self.right);
+            self.right_checked.clear();
+            self.right_checked.resize(next.pts.len(), None);
+            self.right_checked
+                .par_iter_mut()
+                .enumerate()
+                .for_each(|(i, slot)| {
+                    let Some(q) = self.right_pts[i] else { return };
+                    let Some(n1) = undistort(cams, 1, q) else {
+                        return;
+                    };
+                    if sampson_sq(&e, next.norm[i], n1) > thr {
+                        return;
+                    }
+                    if params.reject_ambiguous_stereo {
+                        let (x0, y0) = next.norm[i];
+                        // The epipolar line in cam1, a x + b y + c = 0 (normalised), runs
+                        // along (b, -a); in pixels along (b fx, -a fy).
+                        let l = e * nalgebra::Vector3::new(x0, y0, 1.0);
+                        let k1 = cams[1].k;
+                        let d = Vector2::new(l.y * k1.fx, -l.x * k1.fy);
+                        let d = if d.norm() > 0.0 {
+                            d.normalize()
+                        } else {
+                            Vector2::x()
+                        };
+                        if stereo_check::is_ambiguous(
+                            &cur.levels[0],
+                            &right.levels[0],
+                            next.pts[i],
+                            q,
+                            (d.x as f32, d.y as f32),
+                        ) {
+                            return;
+                        }
+                    }
+                    *slot = Some((q, n1));
+                });
             for i in 0..next.pts.len() {
-                let Some(q) = self.right_pts[i] else { continue };
-                let Some(n1) = undistort(&self.cams, 1, q) else {
+                let Some((q, n1)) = self.right_checked[i] else {
                     continue;
                 };
-                if sampson_sq(&e, next.norm[i], n1) > thr {
-                    continue;
-                }
                 out.obs.push(FeatureObs {
                     id: next.ids[i],
                     cam: 1,

@@ -28,7 +28,7 @@ use crate::dataset::DatasetError;
 use crate::dataset::euroc_writer::{EurocWriter, WriterSetup};
 use crate::types::TimestampNs;
 use flight::Flight;
-pub use options::{CameraKind, MotionSource, SimOptions, SimReport};
+pub use options::{Blackout, CameraKind, Faults, MotionSource, SimOptions, SimReport};
 use rig::Rig;
 pub use rig::{
     EXTRINSIC_ERROR_AXIS, EXTRINSIC_ERROR_DIRECTION, euroc_stereo, fisheye_stereo,

@@ -48,6 +48,65 @@ pub struct SimOptions {
     /// mounting): see [`super::perturb_extrinsics`]. Rotation, deg, and translation, m.
     pub extrinsic_error_deg: f64,
     pub extrinsic_error_m: f64,
+    /// Image faults: a real exposure's motion blur, gain drift, dropped frames, a blackout,
+    /// and walls that make stereo matching ambiguous.
+    pub faults: Faults,
+}
+
+/// A span with no camera frames (the camera stalls or is covered), seconds from the start.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Blackout {
+    pub start_s: f64,
+    pub seconds: f64,
+}
+
+impl std::str::FromStr for Blackout {
+    type Err = String;
+
+    /// `START_S:SECONDS`, e.g. `10:1`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (a, b) = s
+            .split_once(':')
+            .ok_or_else(|| format!("blackout `{s}`: expected START_S:SECONDS, e.g. 10:1"))?;
+        let num = |x: &str, what: &str| {
+            x.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite() && *v >= 0.0)
+                .ok_or_else(|| format!("blackout `{s}`: {what} `{x}` is not a number >= 0"))
+        };
+        Ok(Blackout {
+            start_s: num(a, "start")?,
+            seconds: num(b, "length")?,
+        })
+    }
+}
+
+/// Faults of the camera stream, off by default. Every random choice is drawn from the seed,
+/// so a faulted sequence is as reproducible as a clean one.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Faults {
+    /// Exposure time, ms: each frame averages the views over this span (0 = an instantaneous
+    /// shutter, or the hard scenarios' built-in 8 ms).
+    pub exposure_ms: f64,
+    /// Auto-exposure/gain changes: the gain wanders (and jumps) within 1 +- this (e.g. 0.3).
+    pub gain_drift: f64,
+    /// Share of stereo frames dropped (both cameras), 0..1.
+    pub drop_frames: f64,
+    pub blackout: Option<Blackout>,
+    /// Walls, floor and boxes carry periodic patterns (stereo matching becomes ambiguous).
+    pub repeated_texture: bool,
+}
+
+impl Faults {
+    /// Whether a frame at `t` s after the start is written (dropped frames and the blackout
+    /// are not); `draw` is the frame's uniform draw in [0, 1).
+    pub fn keeps_frame(&self, t: f64, draw: f64) -> bool {
+        let blacked_out = self
+            .blackout
+            .is_some_and(|b| t >= b.start_s && t < b.start_s + b.seconds);
+        !blacked_out && draw >= self.drop_frames
+    }
 }
 
 impl Default for SimOptions {
@@ -67,6 +126,7 @@ impl Default for SimOptions {
             time_offset_s: 0.0,
             extrinsic_error_deg: 0.0,
             extrinsic_error_m: 0.0,
+            faults: Faults::default(),
         }
     }
 }
@@ -115,6 +175,32 @@ impl SimOptions {
                     .into(),
             ));
         }
+        let f = &self.faults;
+        if !(f.exposure_ms.is_finite() && (0.0..=100.0).contains(&f.exposure_ms)) {
+            return Err(SimError::Invalid(
+                "--exposure-ms must be between 0 and 100".into(),
+            ));
+        }
+        if !(f.gain_drift.is_finite() && (0.0..0.9).contains(&f.gain_drift)) {
+            return Err(SimError::Invalid(
+                "--gain-drift must be at least 0 and below 0.9".into(),
+            ));
+        }
+        if !(f.drop_frames.is_finite() && (0.0..1.0).contains(&f.drop_frames)) {
+            return Err(SimError::Invalid(
+                "--drop-frames must be at least 0 and below 1".into(),
+            ));
+        }
+        if let Some(b) = f.blackout
+            && !(b.start_s.is_finite()
+                && b.seconds.is_finite()
+                && b.start_s >= 0.0
+                && b.seconds >= 0.0)
+        {
+            return Err(SimError::Invalid(
+                "--blackout needs START_S:SECONDS, both >= 0".into(),
+            ));
+        }
         Ok(())
     }
 
@@ -137,6 +223,22 @@ impl SimOptions {
                 "; T_BS off by {} deg, {} m (sim::perturb_extrinsics)",
                 self.extrinsic_error_deg, self.extrinsic_error_m
             );
+        }
+        let f = &self.faults;
+        if f.exposure_ms > 0.0 {
+            note += &format!("; exposure {} ms", f.exposure_ms);
+        }
+        if f.gain_drift > 0.0 {
+            note += &format!("; gain drift +-{}", f.gain_drift);
+        }
+        if f.drop_frames > 0.0 {
+            note += &format!("; {} of frames dropped", f.drop_frames);
+        }
+        if let Some(b) = f.blackout {
+            note += &format!("; no frames for {} s from {} s", b.seconds, b.start_s);
+        }
+        if f.repeated_texture {
+            note += "; repeated textures";
         }
         note
     }

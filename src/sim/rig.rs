@@ -143,6 +143,10 @@ pub struct Rig {
     pub td_ns: TimestampNs,
     /// Motion blur and image effects (a hard scenario with noise on).
     rough: bool,
+    /// `--exposure-ms`, ns (0: none asked).
+    exposure_ns: i64,
+    /// `--gain-drift`.
+    gain: Option<GainDrift>,
 }
 
 impl Rig {
@@ -170,29 +174,174 @@ impl Rig {
             imu,
             td_ns: (opts.time_offset_s * 1e9).round() as TimestampNs,
             rough: flight.hard && opts.noise,
+            exposure_ns: (opts.faults.exposure_ms * 1e6).round() as i64,
+            gain: (opts.faults.gain_drift > 0.0)
+                .then(|| GainDrift::new(opts.seed, opts.faults.gain_drift, flight.duration)),
         }
     }
 
-    /// The body poses seen during the exposure of the frame at `t_ns` (8 ms: three sub-poses
-    /// for motion blur when rough, else one), and the image effects.
-    pub fn exposure(&self, flight: &Flight, t_ns: TimestampNs) -> (Vec<Isometry3<f64>>, Effects) {
-        if !self.rough {
-            return (vec![flight.state_at(t_ns).pose], Effects::default());
-        }
-        let poses = [-4_000_000, 0, 4_000_000]
-            .iter()
-            .map(|dt| {
-                flight
-                    .state_at((t_ns + dt).clamp(flight.t0_ns, flight.end_ns))
-                    .pose
-            })
-            .collect();
-        let t = (t_ns - flight.t0_ns) as f64 * 1e-9;
-        let effects = Effects {
-            noise_sigma: 2.5,
-            vignetting: 0.35,
-            gain: 1.0 + 0.25 * (0.5 * t).sin() as f32,
+    /// The body poses seen during the exposure of the frame at `t_ns`, and the image effects of
+    /// camera `cam`. An `--exposure-ms` shutter is sampled finely enough that the image moves at
+    /// most [`BLUR_STEP_PX`] between sub-poses (see [`blur_sub_poses`]); without one, the hard
+    /// scenarios keep their 8 ms of three sub-poses and the others a single pose.
+    pub fn exposure(
+        &self,
+        flight: &Flight,
+        t_ns: TimestampNs,
+        cam: usize,
+    ) -> (Vec<Isometry3<f64>>, Effects) {
+        let at = |dt: i64| {
+            flight
+                .state_at((t_ns + dt).clamp(flight.t0_ns, flight.end_ns))
+                .pose
         };
+        let poses = if self.exposure_ns > 0 {
+            let st = flight.state_at(t_ns);
+            let n = blur_sub_poses(
+                st.omega_body.norm(),
+                st.velocity.norm(),
+                self.exposure_ns as f64 * 1e-9,
+                self.cams[0].intrinsics.fx,
+            );
+            (0..n)
+                .map(|k| {
+                    let f = (k as f64 + 0.5) / n as f64 - 0.5;
+                    at((f * self.exposure_ns as f64).round() as i64)
+                })
+                .collect()
+        } else if self.rough {
+            [-4_000_000, 0, 4_000_000]
+                .iter()
+                .map(|&dt| at(dt))
+                .collect()
+        } else {
+            vec![at(0)]
+        };
+        let t = (t_ns - flight.t0_ns) as f64 * 1e-9;
+        let mut effects = if self.rough {
+            Effects {
+                noise_sigma: 2.5,
+                vignetting: 0.35,
+                gain: 1.0 + 0.25 * (0.5 * t).sin() as f32,
+            }
+        } else {
+            Effects::default()
+        };
+        if let Some(g) = &self.gain {
+            effects.gain = g.at(t, cam) as f32;
+        }
         (poses, effects)
+    }
+}
+
+/// Largest image motion between two blur sub-poses, px: finer than a pixel, so a long exposure
+/// smears into a continuous streak rather than a few ghost copies.
+pub const BLUR_STEP_PX: f64 = 0.75;
+/// Nearest scene the blur estimate assumes, m (closer surfaces blur more than sampled).
+const BLUR_NEAR_M: f64 = 1.0;
+/// Most sub-poses per frame (rendering time grows with them).
+const BLUR_MAX_SUB_POSES: usize = 24;
+
+/// How many sub-poses an exposure of `exposure_s` needs at angular rate `omega` (rad/s) and
+/// speed `speed` (m/s) with focal length `fx` (px): the image moves by about
+/// `fx (omega + speed / BLUR_NEAR_M) exposure` pixels.
+pub fn blur_sub_poses(omega: f64, speed: f64, exposure_s: f64, fx: f64) -> usize {
+    let smear_px = fx * (omega + speed / BLUR_NEAR_M) * exposure_s;
+    ((smear_px / BLUR_STEP_PX).ceil() as usize + 1).clamp(2, BLUR_MAX_SUB_POSES)
+}
+
+/// An auto-exposure that keeps changing the gain: a slow seeded wander plus seeded steps (the
+/// exposure controller reacting to a new view), shared by both cameras with a small
+/// per-camera part (each sensor's own analogue gain), always within `1 +- amplitude`.
+#[derive(Debug, Clone)]
+pub struct GainDrift {
+    amplitude: f64,
+    /// (period s, phase rad) of the two slow waves.
+    waves: [(f64, f64); 2],
+    /// Times of the steps, s, and the level after each (in -1..1).
+    steps: Vec<(f64, f64)>,
+    /// Per-camera phase of a small fast wave.
+    cam_phase: [f64; 2],
+}
+
+impl GainDrift {
+    pub fn new(seed: u64, amplitude: f64, duration_s: f64) -> Self {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6a1d_0d51);
+        let waves = [
+            (
+                rng.random_range(4.0..9.0),
+                rng.random_range(0.0..std::f64::consts::TAU),
+            ),
+            (
+                rng.random_range(1.5..3.0),
+                rng.random_range(0.0..std::f64::consts::TAU),
+            ),
+        ];
+        let mut steps = Vec::new();
+        let mut t = rng.random_range(1.0..4.0);
+        while t < duration_s {
+            steps.push((t, rng.random_range(-1.0..1.0)));
+            t += rng.random_range(2.0..6.0);
+        }
+        GainDrift {
+            amplitude,
+            waves,
+            steps,
+            cam_phase: [rng.random_range(0.0..6.0), rng.random_range(0.0..6.0)],
+        }
+    }
+
+    /// Gain of camera `cam` at `t` s from the start.
+    pub fn at(&self, t: f64, cam: usize) -> f64 {
+        let wave = |(period, phase): (f64, f64)| (std::f64::consts::TAU * t / period + phase).sin();
+        let step = self
+            .steps
+            .iter()
+            .rev()
+            .find(|s| s.0 <= t)
+            .map_or(0.0, |s| s.1);
+        let own = (std::f64::consts::TAU * t / 0.9 + self.cam_phase[cam.min(1)]).sin();
+        // Weights sum to 1, so |level| <= 1.
+        let level =
+            0.35 * wave(self.waves[0]) + 0.2 * wave(self.waves[1]) + 0.35 * step + 0.1 * own;
+        1.0 + self.amplitude * level
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blur_sampling_follows_the_motion() {
+        // Still: the minimum; a fast turn: many; always within the bounds.
+        assert_eq!(blur_sub_poses(0.0, 0.0, 0.008, 458.0), 2);
+        let fast = blur_sub_poses(1.0, 1.0, 0.008, 458.0);
+        assert!(fast > 8 && fast <= BLUR_MAX_SUB_POSES, "{fast}");
+        assert!(blur_sub_poses(0.3, 0.2, 0.008, 458.0) < fast);
+        assert_eq!(blur_sub_poses(50.0, 9.0, 0.1, 458.0), BLUR_MAX_SUB_POSES);
+    }
+
+    #[test]
+    fn gain_drift_is_bounded_seeded_and_moves() {
+        let a = GainDrift::new(3, 0.3, 30.0);
+        let b = GainDrift::new(3, 0.3, 30.0);
+        let c = GainDrift::new(4, 0.3, 30.0);
+        let ts: Vec<f64> = (0..600).map(|k| k as f64 * 0.05).collect();
+        let g: Vec<f64> = ts.iter().map(|&t| a.at(t, 0)).collect();
+        assert!(g.iter().all(|v| (0.7 - 1e-9..=1.3 + 1e-9).contains(v)));
+        let (lo, hi) = g
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+        assert!(hi - lo > 0.2, "gain barely moves: {lo}..{hi}");
+        assert!(ts.iter().all(|&t| a.at(t, 1) == b.at(t, 1)));
+        assert!(ts.iter().any(|&t| (a.at(t, 0) - c.at(t, 0)).abs() > 0.05));
+        // The cameras differ a little, not a lot.
+        let d = ts
+            .iter()
+            .map(|&t| (a.at(t, 0) - a.at(t, 1)).abs())
+            .fold(0.0, f64::max);
+        assert!(d > 0.0 && d <= 0.2 * 0.3 + 1e-9, "{d}");
     }
 }

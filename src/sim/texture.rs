@@ -77,6 +77,36 @@ impl Texture {
         Self::from_level0(size, data)
     }
 
+    /// A texture that repeats a `tile` x `tile` texel motif (`tile` a power of two dividing
+    /// `size`): value noise with a few hard-edged squares, so every period holds Shi-Tomasi
+    /// corners that look exactly like their neighbours one period away (tiles, grilles, brick:
+    /// the surfaces where a stereo matcher can lock onto the wrong copy).
+    pub fn periodic(seed: u64, size: usize, tile: usize) -> Self {
+        assert!(
+            tile.is_power_of_two() && tile >= 8 && size % tile == 0,
+            "tile must be a power of two >= 8 dividing the size"
+        );
+        // The value noise's grid wraps, so a procedural texture of the tile's size tiles.
+        let motif = Self::procedural(seed, tile);
+        let mut m = motif.levels[0].data.clone();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e9e);
+        for _ in 0..3 {
+            let (cx, cy) = (rng.random_range(0..tile), rng.random_range(0..tile));
+            let side = rng.random_range(tile / 8..tile / 3);
+            let v = if rng.random::<bool>() { 80.0 } else { -80.0 };
+            for y in cy..cy + side {
+                for x in cx..cx + side {
+                    let i = (y % tile) * tile + x % tile;
+                    m[i] = (m[i] + v).clamp(0.0, 255.0);
+                }
+            }
+        }
+        let data = (0..size * size)
+            .map(|i| m[(i / size % tile) * tile + i % size % tile])
+            .collect();
+        Self::from_level0(size, data)
+    }
+
     fn from_level0(size: usize, data: Vec<f32>) -> Self {
         assert!(
             size.is_power_of_two(),
@@ -181,5 +211,23 @@ mod tests {
         let spread =
             v.iter().cloned().fold(f32::MIN, f32::max) - v.iter().cloned().fold(f32::MAX, f32::min);
         assert!(spread > 30.0, "procedural texture too flat: {spread}");
+    }
+
+    #[test]
+    fn periodic_texture_repeats_its_tile_and_has_contrast() {
+        let t = Texture::periodic(5, 256, 32);
+        let l = &t.levels[0];
+        for (x, y) in [(3usize, 7usize), (31, 0), (17, 29)] {
+            let v = l.data[y * 256 + x];
+            assert_eq!(v, l.data[(y + 32) * 256 + x + 64]);
+            assert_eq!(v, l.data[(y + 96) * 256 + x + 32]);
+        }
+        let tile: Vec<f32> = (0..32).map(|x| l.data[5 * 256 + x]).collect();
+        let spread = tile.iter().cloned().fold(f32::MIN, f32::max)
+            - tile.iter().cloned().fold(f32::MAX, f32::min);
+        assert!(spread > 30.0, "periodic texture too flat: {spread}");
+        // Another seed, another motif.
+        let u = Texture::periodic(6, 256, 32);
+        assert!((0..32).any(|x| (u.levels[0].data[5 * 256 + x] - tile[x]).abs() > 5.0));
     }
 }

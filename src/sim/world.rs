@@ -20,8 +20,12 @@ use crate::types::TimestampNs;
 /// Wall textures: the CC0 photos without people (a person on a wall would be a false target for
 /// the detector) plus procedural ones; the astronaut photo, when found, is appended last and used
 /// only for the target billboard. Returns the textures, how many are for walls, and the
-/// astronaut's index.
-fn load_textures(photos: Option<&Path>, seed: u64) -> (Vec<Texture>, usize, Option<usize>) {
+/// astronaut's index. With `repeated`, the walls get periodic motifs instead (see [`Texture::periodic`]).
+fn load_textures(
+    photos: Option<&Path>,
+    seed: u64,
+    repeated: bool,
+) -> (Vec<Texture>, usize, Option<usize>) {
     let mut textures = Vec::new();
     let load = |name: &str| -> Option<Texture> {
         let path = photos?.join(name);
@@ -33,16 +37,26 @@ fn load_textures(photos: Option<&Path>, seed: u64) -> (Vec<Texture>, usize, Opti
             }
         }
     };
-    for name in [
-        "chelsea.png",
-        "coffee.png",
-        "motorcycle_left.png",
-        "rocket.jpg",
-    ] {
+    let photo_walls: &[&str] = if repeated {
+        &[]
+    } else {
+        &[
+            "chelsea.png",
+            "coffee.png",
+            "motorcycle_left.png",
+            "rocket.jpg",
+        ]
+    };
+    for name in photo_walls.iter().copied() {
         textures.extend(load(name));
     }
     for k in 0..4 {
-        textures.push(Texture::procedural(seed.wrapping_add(k * 7919), 512));
+        let s = seed.wrapping_add(k * 7919);
+        textures.push(match repeated {
+            // Tiles of 16 and 32 texels: 5-30 px periods at the rooms' viewing distances.
+            true => Texture::periodic(s, 512, 16 << (k % 2)),
+            false => Texture::procedural(s, 512),
+        });
     }
     let walls = textures.len();
     let astronaut = load("astronaut.png").map(|t| {
@@ -82,13 +96,16 @@ fn build_scene(
     keep_clear: &[Vector3<f64>],
     photos: Option<&Path>,
     seed: u64,
+    repeated: bool,
 ) -> (Scene, Option<usize>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (textures, n, astronaut) = load_textures(photos, seed);
+    let (textures, n, astronaut) = load_textures(photos, seed, repeated);
     let (wall_density, panel_m, n_boxes, size_range, clearance) = match room {
         Room::Vicon => (300.0, 1.1, 8, (0.4, 1.3), 0.9),
         Room::Hall => (160.0, 2.5, 16, (1.0, 3.5), 1.5),
     };
+    // Repeated textures cover whole walls: panel seams would give every view unique corners.
+    let panel_m = if repeated { f64::INFINITY } else { panel_m };
     let room_faces =
         std::array::from_fn(|i| random_material(&mut rng, n, wall_density, FACE_LIGHT[i], panel_m));
     let mut boxes = Vec::new();
@@ -223,8 +240,14 @@ impl World {
             }
         }
         let world_seed = opts.seed ^ if room == Room::Hall { 0x4a11 } else { 0x51c0 };
-        let (scene, astronaut) =
-            build_scene(room, bounds, &keep, opts.photos.as_deref(), world_seed);
+        let (scene, astronaut) = build_scene(
+            room,
+            bounds,
+            &keep,
+            opts.photos.as_deref(),
+            world_seed,
+            opts.faults.repeated_texture,
+        );
         let target = match (target, astronaut) {
             (Some(_), None) => {
                 return Err(SimError::Invalid(

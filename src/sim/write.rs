@@ -7,6 +7,7 @@ use std::io::{BufWriter, Write as _};
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector3;
+use rand::{Rng as _, SeedableRng as _};
 
 use super::SimError;
 use super::flight::{CopiedImu, Flight};
@@ -209,7 +210,8 @@ impl DepthWriter {
 }
 
 /// Renders and writes every frame (and the target's track and the depth with them), reporting
-/// progress as (frames done, frames total); returns the frame count.
+/// progress as (frames done, frames total); returns the count of frames written (dropped frames
+/// and a blackout write none: no image, no `data.csv` row, as a camera driver that loses them).
 pub fn frames(
     out: &Path,
     w: &mut EurocWriter,
@@ -232,16 +234,28 @@ pub fn frames(
         true => Some(DepthWriter::create(out, &rig.written[0])?),
         false => None,
     };
+    // One draw per frame whether or not it is used, so a blackout does not shift the drops.
+    let mut drops = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed ^ 0xd20b_f4a3);
+    let mut written = 0;
     for j in 0..n_frames {
         let t_ns = flight.t0_ns + (j as f64 * 1e9 / opts.rate_cam_hz).round() as TimestampNs;
+        let draw: f64 = drops.random();
+        if !opts
+            .faults
+            .keeps_frame((t_ns - flight.t0_ns) as f64 * 1e-9, draw)
+        {
+            progress(j + 1, n_frames);
+            continue;
+        }
+        written += 1;
         if let (Some((p, v)), Some(csv)) = (world.place_target(flight, t_ns), &mut target_csv) {
             csv.row(format_args!(
                 "{t_ns},{:?},{:?},{:?},{:?},{:?},{:?}",
                 p.x, p.y, p.z, v.x, v.y, v.z
             ))?;
         }
-        let (poses, effects) = rig.exposure(flight, t_ns);
         for (c, renderer) in renderers.iter().enumerate() {
+            let (poses, effects) = rig.exposure(flight, t_ns, c);
             let want_depth = c == 0 && opts.depth;
             let (img, d) = renderer.render(
                 &world.scene,
@@ -262,5 +276,5 @@ pub fn frames(
     for csv in [target_csv, depth.map(|d| d.csv)].into_iter().flatten() {
         csv.finish()?;
     }
-    Ok(n_frames)
+    Ok(written)
 }
