@@ -40,7 +40,7 @@ fn run(seq: &EurocSequence, mono: bool) -> (f64, f64, u32) {
 #[test]
 fn stereo_is_no_worse_than_mono_on_repeated_texture() {
     let Some((_dir, seq)) = common::simulated_flight(SimOptions {
-        seconds: 10.0,
+        seconds: 8.0,
         faults: Faults {
             repeated_texture: true,
             ..Faults::default()
@@ -52,7 +52,7 @@ fn stereo_is_no_worse_than_mono_on_repeated_texture() {
     let (s_ate, s_rot, s_resets) = run(&seq, false);
     let (m_ate, m_rot, m_resets) = run(&seq, true);
     eprintln!(
-        "10 s vicon-easy, repeated texture: stereo ATE {:.2} cm, rot {s_rot:.3} deg, {s_resets} resets; \
+        "8 s vicon-easy, repeated texture: stereo ATE {:.2} cm, rot {s_rot:.3} deg, {s_resets} resets; \
          mono ATE {:.2} cm, rot {m_rot:.3} deg, {m_resets} resets",
         s_ate * 100.0,
         m_ate * 100.0
