@@ -44,6 +44,10 @@ pub(super) const NEWEST_INLIER_MIN: f64 = 0.5;
 /// Consecutive suspect frames that make a reset: 0.15 s at 20 Hz, which leaves the 1 s the
 /// detection is allowed from the onset of a divergence to the solve's own lag.
 pub(super) const SUSPECT_FRAMES: usize = 3;
+/// Frames solved with visual residuals after the structure first appears (a monocular
+/// alignment, a resume) before the visual checks count: as many as a reset needs in a row, so a
+/// convergence transient cannot make one on its own.
+pub(super) const VISUAL_SETTLE_FRAMES: usize = SUSPECT_FRAMES;
 /// A last good state older than this is not propagated by the IMU alone (its velocity error
 /// grows with the accelerometer bias and tilt errors times the age, the position's with its
 /// square): the reset then keeps only position and yaw, s.
@@ -131,10 +135,19 @@ impl SlidingWindow {
         } else {
             self.lost_count = 0;
         }
-        // NaN statistics (no IMU factor or no kept residual yet) fail nothing.
+        // NaN statistics (no IMU factor or no kept residual yet) fail nothing. Right after the
+        // structure first appears (a monocular alignment, a resume) its depths are still
+        // converging and the newest frame's observations of fresh landmarks fail the outlier
+        // gate for a few frames: the visual checks start after [`VISUAL_SETTLE_FRAMES`] frames
+        // solved with visual residuals.
+        if c.visual_chi2_per_dof.is_finite() {
+            self.visual_frames += 1;
+        }
+        let visual_settled = self.visual_frames > VISUAL_SETTLE_FRAMES;
         let imu_bad = c.imu_chi2 > IMU_CHI2_MAX;
-        let visual_bad = c.visual_chi2_per_dof > VISUAL_CHI2_PER_DOF_MAX
-            || c.newest_inlier_ratio < NEWEST_INLIER_MIN;
+        let visual_bad = visual_settled
+            && (c.visual_chi2_per_dof > VISUAL_CHI2_PER_DOF_MAX
+                || c.newest_inlier_ratio < NEWEST_INLIER_MIN);
         if imu_bad || visual_bad {
             self.suspect_count += 1;
             if self.suspect_count >= SUSPECT_FRAMES {
@@ -252,6 +265,7 @@ impl SlidingWindow {
         self.prior = None;
         self.lost_count = 0;
         self.suspect_count = 0;
+        self.visual_frames = 0;
         self.resets += 1;
         self.last_reset = Some(reason);
         self.newest_cov = [f64::NAN; 9];

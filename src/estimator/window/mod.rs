@@ -149,6 +149,9 @@ pub struct SlidingWindow {
     /// propagated by the IMU), and the consecutive frames that failed one.
     good: Option<GoodState>,
     suspect_count: usize,
+    /// Frames solved with visual residuals since the last (re)initialisation: the visual
+    /// checks wait for `VISUAL_SETTLE_FRAMES` of them (`health`).
+    visual_frames: usize,
     /// The newest frame's observations of estimated landmarks the last outlier pass kept, and
     /// all of them.
     newest_inliers: (usize, usize),
@@ -210,6 +213,7 @@ impl SlidingWindow {
             resume: None,
             good: None,
             suspect_count: 0,
+            visual_frames: 0,
             newest_inliers: (0, 0),
             first_frame_ns: None,
             initialised_at_ns: None,
