@@ -7,11 +7,13 @@
 //! - the newest IMU factor's squared whitened residual is chi-square with 15 dof when the IMU
 //!   model holds ([`IMU_CHI2_MAX`]): a corrupted IMU segment, or a window whose velocity or
 //!   bias jumped away from what the IMU measured, fails it;
-//! - the kept reprojection residuals' mean square, per dof, is about 1 when the tracks are as
-//!   noisy as `pixel_sigma` says and far less on good tracks ([`VISUAL_CHI2_PER_DOF_MAX`]): a
-//!   window that cannot fit its observations any more (wrong depths, a scale running away)
-//!   fails it.
-//!
+//! - the kept reprojection residuals' mean square per dof against the window's own noise level
+//!   ([`NoiseBaseline`], learnt from the frames that passed, and rising only slowly): a window
+//!   that cannot fit its observations any more (wrong depths, a scale running away) sees it
+//!   jump past [`VISUAL_CHI2_RATIO_MAX`] times that level and past the configured
+//!   `pixel_sigma` (the noise the solve's covariance assumes). Against `pixel_sigma` alone, a
+//!   camera noisier than configured would fail it on every frame; against the baseline alone,
+//!   residuals that grow with the motion (a time offset, blur) would;
 //! - the newest frame's observations of estimated landmarks mostly survive the outlier gate
 //!   ([`NEWEST_INLIER_MIN`]): the normalised innovation of the new frame. A window that follows
 //!   a wrong IMU (or a wrong state) while the outlier gate drops the observations that disagree
@@ -29,12 +31,20 @@ use super::SlidingWindow;
 /// The newest IMU factor's chi-square (15 dof) above which the frame is suspect: the upper
 /// 1e-6 quantile, so that a consistent IMU model fails it once in about 14 hours at 20 Hz.
 pub(super) const IMU_CHI2_MAX: f64 = 56.5;
-/// The window's visual chi-square per dof above which the frame is suspect: the kept
-/// residuals are, on average, noisier than the configured `pixel_sigma` (under which a
-/// consistent window reads about 0.95, the 3 px outlier gate cutting the Gaussian's tail). The
-/// solve's covariance assumes that noise; beyond it the estimate no longer explains its own
-/// observations.
-pub(super) const VISUAL_CHI2_PER_DOF_MAX: f64 = 1.0;
+/// The window's visual chi-square per dof over its [`NoiseBaseline`] above which the frame is
+/// suspect: the residuals' standard deviation doubled. Tracking noise changes with blur and
+/// exposure, but by tens of percent between frames, not twice; a window whose states no longer
+/// explain their tracks (a scale or velocity running away) grows its residuals by that much
+/// within a second.
+pub(super) const VISUAL_CHI2_RATIO_MAX: f64 = 4.0;
+/// Frames that passed before the [`NoiseBaseline`] is the window's own (until then it is the
+/// configured `pixel_sigma`): one second at 20 Hz.
+pub(super) const BASELINE_MIN_FRAMES: usize = 20;
+/// The [`NoiseBaseline`]'s rate of following the residuals upwards, per frame (in the log of
+/// the chi-square): 200 frames, 10 s at 20 Hz, so a divergence that grows its residuals over
+/// seconds still stands out against it; downwards it follows ten times faster.
+pub(super) const BASELINE_RISE: f64 = 1.0 / 200.0;
+pub(super) const BASELINE_FALL: f64 = 1.0 / 20.0;
 /// The newest frame's share of observations (of estimated landmarks) kept by the 3 px outlier
 /// gate below which the frame is suspect: at the configured 1 px noise the gate drops about 1 %
 /// of correct observations (`exp(-4.5)`), so a frame that loses half is not noise but a state
@@ -50,8 +60,12 @@ pub(super) const SUSPECT_FRAMES: usize = 3;
 pub(super) const VISUAL_SETTLE_FRAMES: usize = SUSPECT_FRAMES;
 /// A last good state older than this is not propagated by the IMU alone (its velocity error
 /// grows with the accelerometer bias and tilt errors times the age, the position's with its
-/// square): the reset then keeps only position and yaw, s.
-pub(super) const MAX_RESUME_AGE_S: f64 = 2.0;
+/// square): the reset then keeps only position and yaw, s. It must outlast a camera blackout
+/// that the service rides out (its `health_timeout_s.lost` is 1 s) plus the `lost_frames` a
+/// reset waits for (10 frames, 0.5 s at 20 Hz): after a 2 s blackout the last good state is
+/// 2.5 s old, and a restart that
+/// forgets the velocity (the fallback) is metres off where a propagation is centimetres off.
+pub(super) const MAX_RESUME_AGE_S: f64 = 4.0;
 
 /// Why the estimator last reset (for logs and counters).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -63,7 +77,7 @@ pub enum ResetReason {
     NonFinite,
     /// The newest IMU factor failed [`IMU_CHI2_MAX`] for [`SUSPECT_FRAMES`] frames.
     ImuInconsistent,
-    /// The window's reprojection residuals failed [`VISUAL_CHI2_PER_DOF_MAX`] or the newest
+    /// The window's reprojection residuals jumped past [`VISUAL_CHI2_RATIO_MAX`] times their baseline or the newest
     /// frame's [`NEWEST_INLIER_MIN`] for [`SUSPECT_FRAMES`] frames.
     VisualInconsistent,
     Requested,
@@ -80,6 +94,48 @@ pub(super) struct Consistency {
     /// The newest frame's share of observations kept by the outlier gate (NaN with fewer than
     /// `min_tracked_landmarks`).
     pub(super) newest_inlier_ratio: f64,
+}
+
+/// The window's visual noise level: the chi-square per dof (in units of `pixel_sigma`) of the
+/// frames that passed every check, followed in the log domain, slowly upwards and faster
+/// downwards ([`BASELINE_RISE`], [`BASELINE_FALL`]), the configured `pixel_sigma` (1) until
+/// [`BASELINE_MIN_FRAMES`] have passed. It survives resets: the camera's noise is not the
+/// estimate's.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct NoiseBaseline {
+    log_level: f64,
+    frames: usize,
+}
+
+impl NoiseBaseline {
+    /// The chi-square per dof a consistent window reads now.
+    pub(super) fn reference(&self) -> f64 {
+        if self.frames < BASELINE_MIN_FRAMES {
+            1.0
+        } else {
+            self.log_level.exp()
+        }
+    }
+
+    /// Learns from a frame that passed; non-positive or non-finite values are ignored.
+    pub(super) fn update(&mut self, chi2_per_dof: f64) {
+        if !(chi2_per_dof.is_finite() && chi2_per_dof > 0.0) {
+            return;
+        }
+        let x = chi2_per_dof.ln();
+        self.frames += 1;
+        if self.frames <= BASELINE_MIN_FRAMES {
+            // The mean of the first ones.
+            self.log_level += (x - self.log_level) / self.frames as f64;
+            return;
+        }
+        let rate = if x > self.log_level {
+            BASELINE_RISE
+        } else {
+            BASELINE_FALL
+        };
+        self.log_level += rate * (x - self.log_level);
+    }
 }
 
 /// A state that passed every check: what a reset resumes from.
@@ -114,12 +170,13 @@ impl SlidingWindow {
         let c = self.consistency();
         tracing::debug!(
             "estimator: health at {} ns: imu chi2 {:.2}, visual chi2/dof {:.3}, newest inliers \
-             {:.3}, sigma {:.3} px, speed {:.3}, |ba| {:.3}, |bg| {:.4}",
+             {:.3}, sigma {:.3} px, baseline {:.3}, speed {:.3}, |ba| {:.3}, |bg| {:.4}",
             f.t_ns,
             c.imu_chi2,
             c.visual_chi2_per_dof,
             c.newest_inlier_ratio,
             self.timing.residual_sigma_px,
+            self.noise_baseline.reference(),
             f.state.velocity.norm(),
             f.bias.accel.norm(),
             f.bias.gyro.norm()
@@ -145,9 +202,12 @@ impl SlidingWindow {
         }
         let visual_settled = self.visual_frames > VISUAL_SETTLE_FRAMES;
         let imu_bad = c.imu_chi2 > IMU_CHI2_MAX;
+        // Never below the configured noise (chi-square per dof 1): residuals that grow with the
+        // motion (a time offset, blur) from a sub-pixel baseline are not a divergence while the
+        // solve's own noise model still covers them.
+        let visual_max = (VISUAL_CHI2_RATIO_MAX * self.noise_baseline.reference()).max(1.0);
         let visual_bad = visual_settled
-            && (c.visual_chi2_per_dof > VISUAL_CHI2_PER_DOF_MAX
-                || c.newest_inlier_ratio < NEWEST_INLIER_MIN);
+            && (c.visual_chi2_per_dof > visual_max || c.newest_inlier_ratio < NEWEST_INLIER_MIN);
         if imu_bad || visual_bad {
             self.suspect_count += 1;
             if self.suspect_count >= SUSPECT_FRAMES {
@@ -161,6 +221,9 @@ impl SlidingWindow {
             self.suspect_count = 0;
         }
         if !lost && self.suspect_count == 0 {
+            if visual_settled && c.visual_chi2_per_dof.is_finite() {
+                self.noise_baseline.update(c.visual_chi2_per_dof);
+            }
             self.good = Some(GoodState {
                 t_ns: f.t_ns,
                 state: f.state,
@@ -290,4 +353,55 @@ pub(super) fn propagated_velocity_sigma(
     age_s: f64,
 ) -> f64 {
     sigma_v0 + (sigma_ba + g * sigma_tilt) * age_s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn noise_baseline_starts_at_the_configured_sigma_then_learns_the_cameras() {
+        let mut b = NoiseBaseline::default();
+        assert_eq!(b.reference(), 1.0);
+        for _ in 0..BASELINE_MIN_FRAMES - 1 {
+            b.update(0.0625);
+        }
+        assert_eq!(b.reference(), 1.0, "not yet the window's own");
+        b.update(0.0625);
+        assert!((b.reference() - 0.0625).abs() < 1e-12, "{}", b.reference());
+        // Garbage teaches nothing.
+        b.update(f64::NAN);
+        b.update(0.0);
+        assert!((b.reference() - 0.0625).abs() < 1e-12);
+    }
+
+    #[test]
+    fn noise_baseline_rises_slowly_and_falls_fast() {
+        let mut b = NoiseBaseline::default();
+        for _ in 0..BASELINE_MIN_FRAMES {
+            b.update(0.0625);
+        }
+        // A residual level growing 16x (0.25 px -> 1 px) over 7 s at 20 Hz: the baseline
+        // follows it by less than the ratio, so the check fires before the end.
+        let n = 140;
+        let mut fired_at = None;
+        for k in 1..=n {
+            let x = 0.0625 * 16f64.powf(k as f64 / n as f64);
+            if fired_at.is_none() && x > VISUAL_CHI2_RATIO_MAX * b.reference() {
+                fired_at = Some(k);
+            }
+            b.update(x);
+        }
+        let k = fired_at.expect("a 16x rise over 7 s must stand out");
+        assert!(k < n, "fired at frame {k}");
+        // A cleaner camera is learnt within a second or two.
+        let mut c = NoiseBaseline::default();
+        for _ in 0..BASELINE_MIN_FRAMES {
+            c.update(1.0);
+        }
+        for _ in 0..40 {
+            c.update(0.1);
+        }
+        assert!(c.reference() < 0.2, "{}", c.reference());
+    }
 }

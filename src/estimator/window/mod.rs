@@ -46,8 +46,8 @@ mod robust;
 mod solve;
 mod state;
 
-use health::GoodState;
 pub use health::ResetReason;
+use health::{GoodState, NoiseBaseline};
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -149,6 +149,8 @@ pub struct SlidingWindow {
     /// propagated by the IMU), and the consecutive frames that failed one.
     good: Option<GoodState>,
     suspect_count: usize,
+    /// The visual noise level the visual chi-square is judged against (`health`).
+    noise_baseline: NoiseBaseline,
     /// Frames solved with visual residuals since the last (re)initialisation: the visual
     /// checks wait for `VISUAL_SETTLE_FRAMES` of them (`health`).
     visual_frames: usize,
@@ -213,6 +215,7 @@ impl SlidingWindow {
             resume: None,
             good: None,
             suspect_count: 0,
+            noise_baseline: NoiseBaseline::default(),
             visual_frames: 0,
             newest_inliers: (0, 0),
             first_frame_ns: None,
