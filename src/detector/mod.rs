@@ -18,6 +18,8 @@ pub mod kernels;
 #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
 #[clippy::msrv = "1.89"]
 pub mod microkernel;
+#[cfg(target_arch = "x86_64")]
+pub mod microkernel_avx2;
 pub mod onnx;
 pub mod plan;
 pub mod tensor;

@@ -1,7 +1,9 @@
-//! Convolution, the whole cost of a YOLO network, as a GEMM: `W[cout, k] x col[k, hw]` with the
-//! `gemm` crate's blocked SIMD kernels (runtime-dispatched AVX2/AVX-512 on x86), where `col` is the
-//! input itself for 1x1 stride-1 convolutions and an im2col matrix otherwise. Bias and activation
-//! are applied in one pass over each output row. Depthwise convolutions run directly (a GEMM with
+//! Convolution, the whole cost of a YOLO network, as a GEMM: `W[cout, k] x col[k, hw]`, where
+//! `col` is the input itself for 1x1 stride-1 convolutions and an im2col matrix otherwise. The
+//! GEMM is one of the micro-kernels with bias and activation in registers (AVX-512, else
+//! AVX2 + FMA: `bias_act_kernel`), or, below AVX2 or with `RPEOD_SIMD=portable`, the `gemm`
+//! crate's blocked kernels followed by one bias + activation pass over each output row (that
+//! path allocates its packing buffers per call). Depthwise convolutions run directly (a GEMM with
 //! one row per group is all overhead). Work is split over the calling rayon pool: GEMM threads
 //! inside `gemm`, rows of im2col and of the output pass with `par_chunks`.
 
@@ -159,6 +161,36 @@ impl OutPtr {
     }
 }
 
+/// A GEMM with bias and activation in registers, `C = act(A x B + bias)` (the micro-kernels'
+/// signature).
+type BiasActKernel = unsafe fn(
+    usize,
+    usize,
+    usize,
+    *const f32,
+    usize,
+    *const f32,
+    usize,
+    *mut f32,
+    usize,
+    *const f32,
+    crate::detector::activation::Act,
+);
+
+/// The widest micro-kernel this CPU and [`crate::simd::level`] allow: AVX-512, else AVX2 + FMA;
+/// `None` leaves the convolution to the `gemm` crate (which allocates per call).
+fn bias_act_kernel() -> Option<BiasActKernel> {
+    #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
+    if crate::detector::microkernel::available() {
+        return Some(crate::detector::microkernel::gemm_bias_act);
+    }
+    #[cfg(target_arch = "x86_64")]
+    if crate::detector::microkernel_avx2::available() {
+        return Some(crate::detector::microkernel_avx2::gemm_bias_act);
+    }
+    None
+}
+
 /// One column tile of a (non-depthwise) convolution of one image: im2col (unless pointwise),
 /// one GEMM per group into the output columns, then bias + activation while the tile is hot.
 ///
@@ -180,8 +212,7 @@ unsafe fn conv_tile(
     if !pointwise {
         im2col_tile(p, x, j0, nb, col, gemm_threads);
     }
-    #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
-    if crate::detector::microkernel::available() {
+    if let Some(kernel) = bias_act_kernel() {
         let col: &[f32] = col;
         // Row blocks of whole 6-row micro-tiles, one per thread when the caller has threads
         // to spare (tiles too few to spread).
@@ -194,11 +225,11 @@ unsafe fn conv_tile(
                 (col[g * kg * nb..].as_ptr(), nb)
             };
             let co = g * cog + r0;
-            // SAFETY: AVX-512F is available; weights rows co.., rhs rows of group g, output
-            // rows co.. columns j0..j0+nb and bias co.. are inside their buffers, and this
-            // task alone writes those output elements.
+            // SAFETY: the kernel's CPU features are available (`bias_act_kernel`); weights
+            // rows co.., rhs rows of group g, output rows co.. columns j0..j0+nb and bias co..
+            // are inside their buffers, and this task alone writes those output elements.
             unsafe {
-                crate::detector::microkernel::gemm_bias_act(
+                kernel(
                     rows,
                     nb,
                     kg,
