@@ -62,36 +62,6 @@ fn stream_rows(seq: &Path, stream: &str) -> Vec<(i64, String)> {
         .collect()
 }
 
-/// A camera-only copy of `seq` for `rpeod run --imu mavlink` (as tests/service.rs makes it):
-/// cam0/cam1 with their extrinsics in the FLU body the MAVLink IMU gives the estimator, and
-/// imu0/sensor.yaml (the noise model) without imu0/data.csv. It is the live run's calibration.
-fn camera_only_copy(seq: &Path, out: &Path) {
-    use rpeod::dataset::sensor_yaml::{SensorYaml, camera_yaml};
-    let t_flu_imu = rpeod::config::Config::default().mounting().unwrap();
-    for cam in ["cam0", "cam1"] {
-        let (src, dst) = (seq.join("mav0").join(cam), out.join("mav0").join(cam));
-        std::fs::create_dir_all(&dst).unwrap();
-        std::os::unix::fs::symlink(src.join("data"), dst.join("data")).unwrap();
-        std::fs::copy(src.join("data.csv"), dst.join("data.csv")).unwrap();
-        let mut c = SensorYaml::read(&src.join("sensor.yaml"))
-            .unwrap()
-            .camera()
-            .unwrap();
-        c.t_b_s = t_flu_imu * c.t_b_s;
-        std::fs::write(
-            dst.join("sensor.yaml"),
-            camera_yaml(
-                "extrinsics in the FLU body (PX4's IMU after FRD -> FLU)",
-                &c,
-            ),
-        )
-        .unwrap();
-    }
-    let imu = out.join("mav0/imu0");
-    std::fs::create_dir_all(&imu).unwrap();
-    std::fs::copy(seq.join("mav0/imu0/sensor.yaml"), imu.join("sensor.yaml")).unwrap();
-}
-
 /// `multifilesrc` reads numbered files: `dir/<cam>/000000.png ..` linked to the flight's PNGs
 /// in time order. Returns the `gst:` URL playing them at `hz` in real time.
 fn numbered_pipeline(seq: &Path, cam: &str, dir: &Path, hz: u32) -> String {
@@ -155,7 +125,7 @@ fn two_gst_pipelines_and_a_fake_autopilot_fly_the_simulated_flight() {
     };
     simulate(&seq, &opts, &|_, _| {}).unwrap();
     let cam = dir.path().join("cam");
-    camera_only_copy(&seq, &cam);
+    common::camera_only_copy(&seq, &cam);
     let frames = stream_rows(&seq, "cam0");
     // The pipelines' PTS are k / 20 Hz: the flight's frames must be that evenly spaced.
     let period = 1_000_000_000 / hz as i64;

@@ -194,3 +194,34 @@ pub fn simulated_flight(
     let seq = rpeod::dataset::EurocSequence::open(dir.path(), &Default::default()).unwrap();
     Some((dir, seq))
 }
+
+/// A camera-only copy of the ASL folder `seq` for `rpeod run --imu mavlink`: cam0/cam1 with
+/// their extrinsics re-expressed in the FLU body the MAVLink IMU gives the estimator (`T_flu_c =
+/// T_flu_imu * T_imu_c`, the simulator's IMU being EuRoC's x up, y right, z forward), the images
+/// linked, and imu0/sensor.yaml (the noise model) without imu0/data.csv.
+pub fn camera_only_copy(seq: &Path, out: &Path) {
+    use rpeod::dataset::sensor_yaml::{SensorYaml, camera_yaml};
+    let t_flu_imu = rpeod::config::Config::default().mounting().unwrap();
+    for cam in ["cam0", "cam1"] {
+        let (src, dst) = (seq.join("mav0").join(cam), out.join("mav0").join(cam));
+        std::fs::create_dir_all(&dst).unwrap();
+        std::os::unix::fs::symlink(src.join("data"), dst.join("data")).unwrap();
+        std::fs::copy(src.join("data.csv"), dst.join("data.csv")).unwrap();
+        let mut c = SensorYaml::read(&src.join("sensor.yaml"))
+            .unwrap()
+            .camera()
+            .unwrap();
+        c.t_b_s = t_flu_imu * c.t_b_s;
+        std::fs::write(
+            dst.join("sensor.yaml"),
+            camera_yaml(
+                "extrinsics in the FLU body (PX4's IMU after FRD -> FLU)",
+                &c,
+            ),
+        )
+        .unwrap();
+    }
+    let imu = out.join("mav0/imu0");
+    std::fs::create_dir_all(&imu).unwrap();
+    std::fs::copy(seq.join("mav0/imu0/sensor.yaml"), imu.join("sensor.yaml")).unwrap();
+}
