@@ -23,7 +23,8 @@ pub struct EstimatorOutput {
     pub velocity_var: Vector3<f64>,
     /// Estimator resets (re-initialisations) so far; PX4's `reset_counter` follows it.
     pub resets: u32,
-    /// Tracking health 0..=100 (0 = not initialised / lost).
+    /// Tracking health 0..=100 (0 = not initialised / lost): the tracked landmarks, halved
+    /// while the window fails a consistency check (`estimator::window::health`).
     pub quality: u8,
     /// True for an optimised keyframe/frame estimate, false for an IMU-rate propagation.
     pub optimised: bool,

@@ -1,8 +1,71 @@
 //! Failure detection and resets: the checks after each solve (non-finite or implausible
-//! states, lost tracking) and the reset that empties the window and keeps what the next
-//! initialisation continues from.
+//! states, lost tracking, a window inconsistent with its IMU or visual noise models), the last
+//! state that passed them, and the reset that empties the window and resumes from that state.
+//!
+//! The consistency checks are statistical tests against the noise models the solve itself
+//! assumes, so they hold across scenes rather than being tuned to one:
+//! - the newest IMU factor's squared whitened residual is chi-square with 15 dof when the IMU
+//!   model holds ([`IMU_CHI2_MAX`]): a corrupted IMU segment, or a window whose velocity or
+//!   bias jumped away from what the IMU measured, fails it;
+//! - the kept reprojection residuals' mean square per dof against the window's own noise level
+//!   ([`NoiseBaseline`], learnt from the frames that passed, and rising only slowly): a window
+//!   that cannot fit its observations any more (wrong depths, a scale running away) sees it
+//!   jump past [`VISUAL_CHI2_RATIO_MAX`] times that level and past the configured
+//!   `pixel_sigma` (the noise the solve's covariance assumes). Against `pixel_sigma` alone, a
+//!   camera noisier than configured would fail it on every frame; against the baseline alone,
+//!   residuals that grow with the motion (a time offset, blur) would;
+//! - the newest frame's observations of estimated landmarks mostly survive the outlier gate
+//!   ([`NEWEST_INLIER_MIN`]): the normalised innovation of the new frame. A window that follows
+//!   a wrong IMU (or a wrong state) while the outlier gate drops the observations that disagree
+//!   keeps small residuals among the few it keeps, so the visual chi-square alone cannot see it.
+//!
+//! One failing frame is an outlier, not a divergence: a reset needs [`SUSPECT_FRAMES`] in a row,
+//! and the states of such a streak are not trusted to resume from.
+
+use crate::estimator::prior::Vector15;
+use crate::imu::{ImuBias, NavState, Preintegration};
+use crate::types::TimestampNs;
 
 use super::SlidingWindow;
+
+/// The newest IMU factor's chi-square (15 dof) above which the frame is suspect: the upper
+/// 1e-6 quantile, so that a consistent IMU model fails it once in about 14 hours at 20 Hz.
+pub(super) const IMU_CHI2_MAX: f64 = 56.5;
+/// The window's visual chi-square per dof over its [`NoiseBaseline`] above which the frame is
+/// suspect: the residuals' standard deviation doubled. Tracking noise changes with blur and
+/// exposure, but by tens of percent between frames, not twice; a window whose states no longer
+/// explain their tracks (a scale or velocity running away) grows its residuals by that much
+/// within a second.
+pub(super) const VISUAL_CHI2_RATIO_MAX: f64 = 4.0;
+/// Frames that passed before the [`NoiseBaseline`] is the window's own (until then it is the
+/// configured `pixel_sigma`): one second at 20 Hz.
+pub(super) const BASELINE_MIN_FRAMES: usize = 20;
+/// The [`NoiseBaseline`]'s rate of following the residuals upwards, per frame (in the log of
+/// the chi-square): 200 frames, 10 s at 20 Hz, so a divergence that grows its residuals over
+/// seconds still stands out against it; downwards it follows ten times faster.
+pub(super) const BASELINE_RISE: f64 = 1.0 / 200.0;
+pub(super) const BASELINE_FALL: f64 = 1.0 / 20.0;
+/// The newest frame's share of observations (of estimated landmarks) kept by the 3 px outlier
+/// gate below which the frame is suspect: at the configured 1 px noise the gate drops about 1 %
+/// of correct observations (`exp(-4.5)`), so a frame that loses half is not noise but a state
+/// (or a burst of matches) that its image contradicts. Judged only with at least
+/// `min_tracked_landmarks` such observations.
+pub(super) const NEWEST_INLIER_MIN: f64 = 0.5;
+/// Consecutive suspect frames that make a reset: 0.15 s at 20 Hz, which leaves the 1 s the
+/// detection is allowed from the onset of a divergence to the solve's own lag.
+pub(super) const SUSPECT_FRAMES: usize = 3;
+/// Frames solved with visual residuals after the structure first appears (a monocular
+/// alignment, a resume) before the visual checks count: as many as a reset needs in a row, so a
+/// convergence transient cannot make one on its own.
+pub(super) const VISUAL_SETTLE_FRAMES: usize = SUSPECT_FRAMES;
+/// A last good state older than this is not propagated by the IMU alone (its velocity error
+/// grows with the accelerometer bias and tilt errors times the age, the position's with its
+/// square): the reset then keeps only position and yaw, s. It must outlast a camera blackout
+/// that the service rides out (its `health_timeout_s.lost` is 1 s) plus the `lost_frames` a
+/// reset waits for (10 frames, 0.5 s at 20 Hz): after a 2 s blackout the last good state is
+/// 2.5 s old, and a restart that
+/// forgets the velocity (the fallback) is metres off where a propagation is centimetres off.
+pub(super) const MAX_RESUME_AGE_S: f64 = 4.0;
 
 /// Why the estimator last reset (for logs and counters).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -12,12 +75,81 @@ pub enum ResetReason {
     Speed,
     Lost,
     NonFinite,
+    /// The newest IMU factor failed [`IMU_CHI2_MAX`] for [`SUSPECT_FRAMES`] frames.
+    ImuInconsistent,
+    /// The window's reprojection residuals jumped past [`VISUAL_CHI2_RATIO_MAX`] times their baseline or the newest
+    /// frame's [`NEWEST_INLIER_MIN`] for [`SUSPECT_FRAMES`] frames.
+    VisualInconsistent,
     Requested,
+}
+
+/// The statistics the checks read after a solve (logged at debug level per frame).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Consistency {
+    /// The newest IMU factor's squared whitened residual (15 dof).
+    pub(super) imu_chi2: f64,
+    /// Mean squared whitened reprojection residual of the kept observations over its
+    /// expectation (2 per observation): the window cost against its dof.
+    pub(super) visual_chi2_per_dof: f64,
+    /// The newest frame's share of observations kept by the outlier gate (NaN with fewer than
+    /// `min_tracked_landmarks`).
+    pub(super) newest_inlier_ratio: f64,
+}
+
+/// The window's visual noise level: the chi-square per dof (in units of `pixel_sigma`) of the
+/// frames that passed every check, followed in the log domain, slowly upwards and faster
+/// downwards ([`BASELINE_RISE`], [`BASELINE_FALL`]), the configured `pixel_sigma` (1) until
+/// [`BASELINE_MIN_FRAMES`] have passed. It survives resets: the camera's noise is not the
+/// estimate's.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct NoiseBaseline {
+    log_level: f64,
+    frames: usize,
+}
+
+impl NoiseBaseline {
+    /// The chi-square per dof a consistent window reads now.
+    pub(super) fn reference(&self) -> f64 {
+        if self.frames < BASELINE_MIN_FRAMES {
+            1.0
+        } else {
+            self.log_level.exp()
+        }
+    }
+
+    /// Learns from a frame that passed; non-positive or non-finite values are ignored.
+    pub(super) fn update(&mut self, chi2_per_dof: f64) {
+        if !(chi2_per_dof.is_finite() && chi2_per_dof > 0.0) {
+            return;
+        }
+        let x = chi2_per_dof.ln();
+        self.frames += 1;
+        if self.frames <= BASELINE_MIN_FRAMES {
+            // The mean of the first ones.
+            self.log_level += (x - self.log_level) / self.frames as f64;
+            return;
+        }
+        let rate = if x > self.log_level {
+            BASELINE_RISE
+        } else {
+            BASELINE_FALL
+        };
+        self.log_level += rate * (x - self.log_level);
+    }
+}
+
+/// A state that passed every check: what a reset resumes from.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct GoodState {
+    pub(super) t_ns: TimestampNs,
+    pub(super) state: NavState,
+    pub(super) bias: ImuBias,
 }
 
 impl SlidingWindow {
     /// Why the window must reset after this frame's solve, if it must; counts the frames with
-    /// too few tracks towards `lost_frames`.
+    /// too few tracks towards `lost_frames` and the inconsistent ones towards
+    /// [`SUSPECT_FRAMES`], and keeps the newest state that passed everything.
     pub(super) fn failure(&mut self) -> Option<ResetReason> {
         let f = self.frames.last()?;
         let finite = f.state.position.iter().all(|x| x.is_finite())
@@ -35,9 +167,24 @@ impl SlidingWindow {
         if f.state.velocity.norm() > self.params.max_speed {
             return Some(ResetReason::Speed);
         }
+        let c = self.consistency();
+        tracing::debug!(
+            "estimator: health at {} ns: imu chi2 {:.2}, visual chi2/dof {:.3}, newest inliers \
+             {:.3}, sigma {:.3} px, baseline {:.3}, speed {:.3}, |ba| {:.3}, |bg| {:.4}",
+            f.t_ns,
+            c.imu_chi2,
+            c.visual_chi2_per_dof,
+            c.newest_inlier_ratio,
+            self.timing.residual_sigma_px,
+            self.noise_baseline.reference(),
+            f.state.velocity.norm(),
+            f.bias.accel.norm(),
+            f.bias.gyro.norm()
+        );
         // Tracking, not triangulation, decides "lost": a monocular window at rest has no depths
         // yet but is not lost.
-        if self.observed_in_newest < self.params.min_tracked_landmarks {
+        let lost = self.observed_in_newest < self.params.min_tracked_landmarks;
+        if lost {
             self.lost_count += 1;
             if self.lost_count >= self.params.lost_frames {
                 return Some(ResetReason::Lost);
@@ -45,12 +192,120 @@ impl SlidingWindow {
         } else {
             self.lost_count = 0;
         }
+        // NaN statistics (no IMU factor or no kept residual yet) fail nothing. Right after the
+        // structure first appears (a monocular alignment, a resume) its depths are still
+        // converging and the newest frame's observations of fresh landmarks fail the outlier
+        // gate for a few frames: the visual checks start after [`VISUAL_SETTLE_FRAMES`] frames
+        // solved with visual residuals.
+        if c.visual_chi2_per_dof.is_finite() {
+            self.visual_frames += 1;
+        }
+        let visual_settled = self.visual_frames > VISUAL_SETTLE_FRAMES;
+        let imu_bad = c.imu_chi2 > IMU_CHI2_MAX;
+        // Never below the configured noise (chi-square per dof 1): residuals that grow with the
+        // motion (a time offset, blur) from a sub-pixel baseline are not a divergence while the
+        // solve's own noise model still covers them.
+        let visual_max = (VISUAL_CHI2_RATIO_MAX * self.noise_baseline.reference()).max(1.0);
+        let visual_bad = visual_settled
+            && (c.visual_chi2_per_dof > visual_max || c.newest_inlier_ratio < NEWEST_INLIER_MIN);
+        if imu_bad || visual_bad {
+            self.suspect_count += 1;
+            if self.suspect_count >= SUSPECT_FRAMES {
+                return Some(if imu_bad {
+                    ResetReason::ImuInconsistent
+                } else {
+                    ResetReason::VisualInconsistent
+                });
+            }
+        } else {
+            self.suspect_count = 0;
+        }
+        if !lost && self.suspect_count == 0 {
+            if visual_settled && c.visual_chi2_per_dof.is_finite() {
+                self.noise_baseline.update(c.visual_chi2_per_dof);
+            }
+            self.good = Some(GoodState {
+                t_ns: f.t_ns,
+                state: f.state,
+                bias: f.bias,
+            });
+        }
         None
     }
 
+    /// Whether the newest frame failed a consistency check (a streak towards a reset).
+    pub(super) fn suspect(&self) -> bool {
+        self.suspect_count > 0
+    }
+
+    /// The statistics of the window after this frame's solve.
+    pub(super) fn consistency(&self) -> Consistency {
+        let n = self.frames.len();
+        let mut c = Consistency {
+            imu_chi2: f64::NAN,
+            visual_chi2_per_dof: f64::NAN,
+            newest_inlier_ratio: f64::NAN,
+        };
+        let (kept, seen) = self.newest_inliers;
+        if seen >= self.params.min_tracked_landmarks.max(1) {
+            c.newest_inlier_ratio = kept as f64 / seen as f64;
+        }
+        if n >= 2 {
+            let (fi, fj) = (&self.frames[n - 2], &self.frames[n - 1]);
+            if let Some(pre) = &fj.preint {
+                let r9 = pre.residual(&fi.state, &fj.state, &fi.bias);
+                let mut r = Vector15::zeros();
+                r.fixed_rows_mut::<9>(0).copy_from(&r9);
+                r.fixed_rows_mut::<3>(9)
+                    .copy_from(&(fj.bias.gyro - fi.bias.gyro));
+                r.fixed_rows_mut::<3>(12)
+                    .copy_from(&(fj.bias.accel - fi.bias.accel));
+                c.imu_chi2 = r.dot(&(fj.info * r));
+            }
+        }
+        let norms = &self.scratch.residual_norms;
+        if !norms.is_empty() {
+            c.visual_chi2_per_dof =
+                norms.iter().map(|x| x * x).sum::<f64>() / (2.0 * norms.len() as f64);
+        }
+        c
+    }
+
+    /// The last good state propagated by the IMU to `t_ns` (its bias held), if there is one
+    /// no older than [`MAX_RESUME_AGE_S`] and the IMU covers the span; and its age, s.
+    pub(super) fn propagated_good(&self, t_ns: TimestampNs) -> Option<(GoodState, f64)> {
+        let g = self.good?;
+        let age = (t_ns - g.t_ns) as f64 * 1e-9;
+        if !(0.0..=MAX_RESUME_AGE_S).contains(&age) {
+            return None;
+        }
+        if age == 0.0 {
+            return Some((g, 0.0));
+        }
+        let pre = Preintegration::new(&self.imu, g.t_ns, t_ns, g.bias, self.imu_params)
+            .inspect_err(|e| {
+                tracing::debug!("estimator: cannot propagate the last good state: {e}")
+            })
+            .ok()?;
+        let state = pre.predict(&g.state, &g.bias);
+        let ok = state
+            .position
+            .iter()
+            .chain(state.velocity.iter())
+            .all(|x| x.is_finite());
+        ok.then_some((
+            GoodState {
+                t_ns,
+                state,
+                bias: g.bias,
+            },
+            age,
+        ))
+    }
+
     pub(super) fn reset(&mut self, reason: ResetReason) {
-        // Resume from the newest state unless it is the reason for the reset.
-        let trusted = matches!(reason, ResetReason::Requested | ResetReason::Lost);
+        // The fallback when no good state can be propagated: the newest finite state's
+        // position and yaw, so the world frame the outputs live in does not jump.
         self.resume = self
             .frames
             .iter()
@@ -63,7 +318,6 @@ impl SlidingWindow {
                     .all(|x| x.is_finite())
                     && s.rotation.coords.iter().all(|x| x.is_finite())
             })
-            .map(|s| (s, trusted))
             .or(self.resume);
         self.frames.clear();
         self.spare_obs.extend(self.landmarks.drain(..).map(|mut l| {
@@ -73,6 +327,8 @@ impl SlidingWindow {
         self.index.clear();
         self.prior = None;
         self.lost_count = 0;
+        self.suspect_count = 0;
+        self.visual_frames = 0;
         self.resets += 1;
         self.last_reset = Some(reason);
         self.newest_cov = [f64::NAN; 9];
@@ -82,5 +338,70 @@ impl SlidingWindow {
             // The estimate may be what failed: start again from the configuration.
             self.set_calib(self.calib_cfg);
         }
+    }
+}
+
+/// The velocity standard deviation of a state propagated by the IMU alone for `age_s` from one
+/// known to `sigma_v0`, with its tilt known to `sigma_tilt` (rad) and its accelerometer bias to
+/// `sigma_ba` (m/s^2): each error integrates into the velocity linearly, a tilt error as the
+/// share of gravity (`g`, m/s^2) it leaks into the horizontal.
+pub(super) fn propagated_velocity_sigma(
+    sigma_v0: f64,
+    sigma_tilt: f64,
+    sigma_ba: f64,
+    g: f64,
+    age_s: f64,
+) -> f64 {
+    sigma_v0 + (sigma_ba + g * sigma_tilt) * age_s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn noise_baseline_starts_at_the_configured_sigma_then_learns_the_cameras() {
+        let mut b = NoiseBaseline::default();
+        assert_eq!(b.reference(), 1.0);
+        for _ in 0..BASELINE_MIN_FRAMES - 1 {
+            b.update(0.0625);
+        }
+        assert_eq!(b.reference(), 1.0, "not yet the window's own");
+        b.update(0.0625);
+        assert!((b.reference() - 0.0625).abs() < 1e-12, "{}", b.reference());
+        // Garbage teaches nothing.
+        b.update(f64::NAN);
+        b.update(0.0);
+        assert!((b.reference() - 0.0625).abs() < 1e-12);
+    }
+
+    #[test]
+    fn noise_baseline_rises_slowly_and_falls_fast() {
+        let mut b = NoiseBaseline::default();
+        for _ in 0..BASELINE_MIN_FRAMES {
+            b.update(0.0625);
+        }
+        // A residual level growing 16x (0.25 px -> 1 px) over 7 s at 20 Hz: the baseline
+        // follows it by less than the ratio, so the check fires before the end.
+        let n = 140;
+        let mut fired_at = None;
+        for k in 1..=n {
+            let x = 0.0625 * 16f64.powf(k as f64 / n as f64);
+            if fired_at.is_none() && x > VISUAL_CHI2_RATIO_MAX * b.reference() {
+                fired_at = Some(k);
+            }
+            b.update(x);
+        }
+        let k = fired_at.expect("a 16x rise over 7 s must stand out");
+        assert!(k < n, "fired at frame {k}");
+        // A cleaner camera is learnt within a second or two.
+        let mut c = NoiseBaseline::default();
+        for _ in 0..BASELINE_MIN_FRAMES {
+            c.update(1.0);
+        }
+        for _ in 0..40 {
+            c.update(0.1);
+        }
+        assert!(c.reference() < 0.2, "{}", c.reference());
     }
 }

@@ -14,6 +14,7 @@ use crate::measurement::FrameFeatures;
 use crate::types::{ImuSample, TimestampNs};
 
 use super::SlidingWindow;
+use super::health::propagated_velocity_sigma;
 use super::state::{Frame, information};
 
 /// What [`SlidingWindow::initialise`] did.
@@ -37,11 +38,25 @@ const ALIGN_BUFFER_S: f64 = 5.0;
 /// for gentler motion (the simulator's vicon-easy gives a scale over ~2 s from 3 s into the
 /// flight, only over ~4.5 s from 10 s in, where it flies at a nearly constant 0.7 m/s).
 const ALIGN_SPACINGS_S: [f64; 3] = [0.1, 0.2, 0.5];
+/// A reset's restart from the last good state: its tilt is trusted to about a degree (rad), its
+/// velocity to 5 cm/s and its gyro bias to 0.005 rad/s, a sliding window's accuracy after
+/// seconds of flight; the velocity's uncertainty then grows with the IMU propagation's age
+/// (`health::propagated_velocity_sigma`, with the 0.2 m/s^2 accelerometer bias prior).
+const RESUME_SIGMA_TILT: f64 = 0.02;
+const RESUME_SIGMA_V: f64 = 0.05;
+const RESUME_SIGMA_BG: f64 = 0.005;
+const RESUME_SIGMA_BA: f64 = 0.2;
+/// Above this speed, m/s, the last estimate before a reset rules out a start at rest whatever
+/// the IMU says (a smooth flight can look still to it for half a second).
+const MOVING_SPEED_MPS: f64 = 0.1;
 
 impl SlidingWindow {
     /// Gravity (and, at rest, the gyro bias) from the IMU before the first frame; for a
     /// monocular start in motion, the visual-inertial alignment of the frames so far.
     pub(super) fn initialise(&mut self, ff: &FrameFeatures) -> Init {
+        if self.resume_good(ff) {
+            return Init::Single;
+        }
         let align = self.params.mono && self.params.mono_align;
         if align {
             self.align_buffer.push(ff.clone());
@@ -84,6 +99,16 @@ impl SlidingWindow {
             });
             tracing::debug!("estimator: the IMU looks still but the image flows at {flow:.0} px/s");
         }
+        if let Some(last) = &self.resume
+            && stillness.is_ok()
+            && last.velocity.norm() > MOVING_SPEED_MPS
+        {
+            stillness = Err(StaticInitError::Moving {
+                accel_std: f64::NAN,
+                gyro_std: f64::NAN,
+            });
+            tracing::debug!("estimator: the IMU looks still but the last estimate was moving");
+        }
         let (rotation, gyro_bias, at_rest) = match stillness {
             Ok(init) => (init.rotation, init.gyro_bias, true),
             Err(why) => {
@@ -123,8 +148,7 @@ impl SlidingWindow {
             position: Vector3::zeros(),
             velocity: Vector3::zeros(),
         };
-        let mut resumed_velocity = false;
-        if let Some((last, trusted)) = self.resume.take() {
+        if let Some(last) = self.resume.take() {
             // Keep the last yaw: the rotation about world z that takes the new (gravity-only)
             // attitude closest to the last one. Read off `R_last R_new^T`, which is a yaw when
             // the tilts agree; any body axis may point up (EuRoC's IMU has x up).
@@ -133,27 +157,34 @@ impl SlidingWindow {
             let dyaw = m[(1, 0)].atan2(m[(0, 0)]);
             state.rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), dyaw) * rotation;
             state.position = last.position;
-            if trusted && !at_rest {
-                state.velocity = last.velocity;
-                resumed_velocity = true;
-            }
         }
         let rotation = state.rotation;
         let bias = ImuBias::new(gyro_bias, Vector3::zeros());
         // The prior fixes the gauge (position, yaw) and states what rest tells.
         let (sigma_rp, sigma_v, sigma_bg) = if at_rest {
             (0.02, 0.02, 0.003)
-        } else if resumed_velocity {
-            (0.05, 0.3, 0.02)
         } else {
             (0.05, 1.0, 0.02)
         };
         let info = start_information(&rotation, sigma_rp, sigma_v, sigma_bg);
+        self.start_frame(ff.t_ns, state, bias, info);
+        self.initialised_at_ns.get_or_insert(ff.t_ns);
+        tracing::info!(
+            "estimator: initialised at {} ns ({})",
+            ff.t_ns,
+            if at_rest { "at rest" } else { "moving" }
+        );
+        Init::Single
+    }
+
+    /// The window's first frame, alone, with the prior `info` centred on its state; the
+    /// alignment's buffer is done with.
+    fn start_frame(&mut self, t_ns: TimestampNs, state: NavState, bias: ImuBias, info: Matrix15) {
         let seq = self.next_seq;
         self.next_seq += 1;
         let frame = Frame {
             seq,
-            t_ns: ff.t_ns,
+            t_ns,
             state,
             bias,
             preint: None,
@@ -163,15 +194,43 @@ impl SlidingWindow {
         };
         self.prior = Some(Prior::on_frame(seq, frame.lin_point(), info));
         self.frames.push(frame);
-        self.initialised_at_ns.get_or_insert(ff.t_ns);
         self.align_buffer.clear();
         self.align_since_ns = None;
-        tracing::info!(
-            "estimator: initialised at {} ns ({})",
-            ff.t_ns,
-            if at_rest { "at rest" } else { "moving" }
+    }
+
+    /// A reset's restart from the last state that passed the checks (`health`), propagated by
+    /// the IMU to this frame: rotation, position, velocity and biases continue under a prior
+    /// that fixes position and yaw (the gauge) and states what the propagation left uncertain.
+    /// False when there is no such state (none yet, too old, or the IMU does not cover it).
+    fn resume_good(&mut self, ff: &FrameFeatures) -> bool {
+        if self.resets == 0 {
+            return false;
+        }
+        let Some((g, age)) = self.propagated_good(ff.t_ns) else {
+            return false;
+        };
+        let sigma_v = propagated_velocity_sigma(
+            RESUME_SIGMA_V,
+            RESUME_SIGMA_TILT,
+            RESUME_SIGMA_BA,
+            self.imu_params.gravity.norm(),
+            age,
         );
-        Init::Single
+        let info = start_information(
+            &g.state.rotation,
+            RESUME_SIGMA_TILT,
+            sigma_v,
+            RESUME_SIGMA_BG,
+        );
+        self.start_frame(ff.t_ns, g.state, g.bias, info);
+        self.resume = None;
+        tracing::info!(
+            "estimator: resumed at {} ns from the last good state {age:.2} s before ({:.2} m/s, \
+             velocity sigma {sigma_v:.2} m/s)",
+            ff.t_ns,
+            g.state.velocity.norm()
+        );
+        true
     }
 
     /// Median image speed of the cam0 tracks in the buffered frames since `t0`, px/s (`None`
@@ -257,7 +316,7 @@ impl SlidingWindow {
             .collect();
         let mut states = a.states.clone();
         let mut points: HashMap<u64, Vector3<f64>> = a.points.iter().copied().collect();
-        if let Some((last, _)) = self.resume.take() {
+        if let Some(last) = self.resume.take() {
             // Continue the last estimate's position and yaw (see `initialise`).
             let rel = (last.rotation * states[0].rotation.inverse()).to_rotation_matrix();
             let m = rel.matrix();

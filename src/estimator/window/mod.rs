@@ -47,6 +47,7 @@ mod solve;
 mod state;
 
 pub use health::ResetReason;
+use health::{GoodState, NoiseBaseline};
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -140,10 +141,22 @@ pub struct SlidingWindow {
     reset_requested: bool,
     lost_count: usize,
     observed_in_newest: usize,
-    /// The last estimate before a reset: the next initialisation continues its position and yaw
-    /// (and, for a requested reset, its velocity) so the world frame the outputs live in does
-    /// not jump; PX4 is told through `resets` all the same.
-    resume: Option<(NavState, bool)>,
+    /// The last estimate before a reset, for when no good state can be resumed: the next
+    /// initialisation continues its position and yaw so the world frame the outputs live in
+    /// does not jump; PX4 is told through `resets` all the same.
+    resume: Option<NavState>,
+    /// The newest state that passed every check of `health` (what a reset resumes from,
+    /// propagated by the IMU), and the consecutive frames that failed one.
+    good: Option<GoodState>,
+    suspect_count: usize,
+    /// The visual noise level the visual chi-square is judged against (`health`).
+    noise_baseline: NoiseBaseline,
+    /// Frames solved with visual residuals since the last (re)initialisation: the visual
+    /// checks wait for `VISUAL_SETTLE_FRAMES` of them (`health`).
+    visual_frames: usize,
+    /// The newest frame's observations of estimated landmarks the last outlier pass kept, and
+    /// all of them.
+    newest_inliers: (usize, usize),
     first_frame_ns: Option<TimestampNs>,
     initialised_at_ns: Option<TimestampNs>,
     timing: FrameTiming,
@@ -200,6 +213,11 @@ impl SlidingWindow {
             lost_count: 0,
             observed_in_newest: 0,
             resume: None,
+            good: None,
+            suspect_count: 0,
+            noise_baseline: NoiseBaseline::default(),
+            visual_frames: 0,
+            newest_inliers: (0, 0),
             first_frame_ns: None,
             initialised_at_ns: None,
             timing: FrameTiming {
@@ -254,7 +272,9 @@ impl SlidingWindow {
         self.landmarks.iter().filter(|l| l.ready()).count()
     }
 
-    /// Asks for a reset at the next frame (the service's hook; counted like any other).
+    /// Asks for a reset at the next frame (the service's SIGUSR1 hook; counted like any other):
+    /// the window restarts from the newest state that passed the checks, propagated by the IMU,
+    /// so a reset in flight keeps its velocity.
     pub fn request_reset(&mut self) {
         self.reset_requested = true;
     }
@@ -431,7 +451,8 @@ impl SlidingWindow {
             position_var: Vector3::new(c[3], c[4], c[5]),
             velocity_var: Vector3::new(c[6], c[7], c[8]),
             resets: self.resets,
-            quality: ((tracked * 100) / 60).min(100) as u8,
+            // Halved while a consistency check fails (a streak towards a reset).
+            quality: (((tracked * 100) / 60).min(100) >> usize::from(self.suspect())) as u8,
             optimised: true,
         }
     }

@@ -73,6 +73,8 @@ impl SlidingWindow {
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         let norms = &mut self.scratch.residual_norms;
         norms.clear();
+        let newest = frames.last().map_or(u64::MAX, |f| f.seq);
+        let (mut kept_newest, mut seen_newest) = (0usize, 0usize);
         for l in &mut self.landmarks {
             if !l.rho.is_finite() {
                 continue;
@@ -98,6 +100,10 @@ impl SlidingWindow {
                 if keep {
                     norms.push(n);
                 }
+                if o.frame == newest {
+                    seen_newest += 1;
+                    kept_newest += usize::from(keep);
+                }
                 keep
             });
             let depth = 1.0 / l.rho;
@@ -106,6 +112,7 @@ impl SlidingWindow {
             }
         }
         self.timing.residual_sigma_px = noise_sigma(norms) * self.params.pixel_sigma;
+        self.newest_inliers = (kept_newest, seen_newest);
     }
 }
 
