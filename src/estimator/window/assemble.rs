@@ -2,7 +2,7 @@
 //! accumulated into the block lower triangle of the pose system plus one 1x1 block per
 //! landmark (Basalt's linearisation step); and the cost alone, for an accept/reject test.
 
-use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector3, Vector6};
+use nalgebra::{DMatrix, DVector, Matrix3, Matrix6, Vector2, Vector3, Vector6};
 
 use crate::estimator::cholesky::DenseCholesky;
 use crate::estimator::online_calib::{CalibState, GlobalVector, add_priors};
@@ -11,11 +11,11 @@ use crate::estimator::reprojection::{AnchoredCalib, AnchoredPoint, CameraExtrins
 use crate::imu::{ImuBias, NavState};
 use crate::types::ImuSample;
 
-use super::SlidingWindow;
 use super::global_rows::{CalibRows, accumulate_calib, add_prior_calib};
 use super::landmarks::{bearing_at_stamp, obs_at_stamp};
 use super::robust::residual_scale;
 use super::state::{Frame, jacobian_rotations, prior_lin_point, transposed_rotations};
+use super::{SlidingWindow, ZUPT_SIGMA_V};
 
 /// Per-landmark Schur data of one linearisation.
 #[derive(Debug, Clone, Copy, Default)]
@@ -50,6 +50,10 @@ pub(super) struct Scratch {
     pub(super) chol: DenseCholesky,
     /// The kept observations' residual norms of the last outlier pass (whitened).
     pub(super) residual_norms: Vec<f64>,
+    /// The newest frame's observations of estimated landmarks in the last outlier pass: each
+    /// residual (on the residual's scale) and the observation's image velocity, 1/s.
+    pub(super) newest_motion: Vec<(Vector2<f64>, Vector2<f64>)>,
+    pub(super) shifts: Vec<f64>,
     pub(super) dx: DVector<f64>,
     /// The prior's `H dx`, then its gradient `g0 + H dx`.
     pub(super) prior_hdx: DVector<f64>,
@@ -210,6 +214,26 @@ impl SlidingWindow {
             gb += wji.transpose() * r;
             let mut gb = sc.g.fixed_rows_mut::<15>(oj);
             gb += wjj.transpose() * r;
+        }
+
+        // Zero-velocity factors (frames at rest before the first motion, see `push_frame`).
+        let zupt_info = 1.0 / (ZUPT_SIGMA_V * ZUPT_SIGMA_V);
+        let zupt_range = match sel {
+            Selection::All => 0..n,
+            Selection::Oldest => 0..n.min(1),
+        };
+        for i in zupt_range {
+            let f = &self.frames[i];
+            if !f.still {
+                continue;
+            }
+            let v = f.state.velocity;
+            cost += zupt_info * v.norm_squared();
+            let o = i * FRAME_DOF + 6;
+            for d in 0..3 {
+                sc.h[(o + d, o + d)] += zupt_info;
+                sc.g[o + d] += zupt_info * v[d];
+            }
         }
 
         // Visual factors. Only the lower triangle of the pose-pose blocks is accumulated (the
@@ -416,6 +440,13 @@ impl SlidingWindow {
             let r = imu_residual(&pre.residual(&fi.state, &fj.state, &fi.bias), fi, fj);
             cost += r.dot(&(fj.info * r));
         }
+        let zupt_info = 1.0 / (ZUPT_SIGMA_V * ZUPT_SIGMA_V);
+        cost += self
+            .frames
+            .iter()
+            .filter(|f| f.still)
+            .map(|f| zupt_info * f.state.velocity.norm_squared())
+            .sum::<f64>();
         let rot_t = &mut self.scratch.rot_t;
         transposed_rotations(&self.frames, rot_t);
         let cam0 = CameraExtrinsics::new(&self.rig.t_b_c0);

@@ -73,6 +73,8 @@ pub(super) fn window_with(robust_loss: RobustLoss) -> SlidingWindow {
             info,
             td_ns: 0,
             fej: None,
+            // One frame at rest exercises the zero-velocity factor.
+            still: k == 1,
         });
     }
     let x0 = w.frames[0].lin_point();

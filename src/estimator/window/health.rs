@@ -19,8 +19,17 @@
 //!   a wrong IMU (or a wrong state) while the outlier gate drops the observations that disagree
 //!   keeps small residuals among the few it keeps, so the visual chi-square alone cannot see it.
 //!
+//!   A camera-IMU time offset that is not estimated fails it too in a fast turn (10 ms at
+//!   2 rad/s moves every track by ~9 px) while the estimate stays good, so a frame whose
+//!   residuals one time shift along their image motion explains
+//!   ([`time_shift_explained`], within [`TIME_SHIFT_EXPLAINED_MAX_S`]) is judged on what is
+//!   left: a wrong velocity or position moves the tracks by their parallax, not by their
+//!   motion, and a plausible shift cannot explain it.
+//!
 //! One failing frame is an outlier, not a divergence: a reset needs [`SUSPECT_FRAMES`] in a row,
 //! and the states of such a streak are not trusted to resume from.
+
+use nalgebra::Vector2;
 
 use crate::estimator::prior::Vector15;
 use crate::imu::{ImuBias, NavState, Preintegration};
@@ -51,6 +60,12 @@ pub(super) const BASELINE_FALL: f64 = 1.0 / 20.0;
 /// (or a burst of matches) that its image contradicts. Judged only with at least
 /// `min_tracked_landmarks` such observations.
 pub(super) const NEWEST_INLIER_MIN: f64 = 0.5;
+/// The largest camera-IMU time shift that may explain the newest frame's misfit: unsynchronised
+/// cameras are off by a few frames' exposure and transfer, tens of ms; a shift past this is a
+/// state error that happens to correlate with the image motion.
+pub(super) const TIME_SHIFT_EXPLAINED_MAX_S: f64 = 0.03;
+/// Observations fast enough to show a time shift, at least this many, before one is fitted.
+const TIME_SHIFT_MIN_TRACKS: usize = 8;
 /// Consecutive suspect frames that make a reset: 0.15 s at 20 Hz, which leaves the 1 s the
 /// detection is allowed from the onset of a divergence to the solve's own lag.
 pub(super) const SUSPECT_FRAMES: usize = 3;
@@ -94,6 +109,52 @@ pub(super) struct Consistency {
     /// The newest frame's share of observations kept by the outlier gate (NaN with fewer than
     /// `min_tracked_landmarks`).
     pub(super) newest_inlier_ratio: f64,
+    /// The newest frame's share of observations within the gate once its residuals are
+    /// explained by one time shift along their image motion ([`time_shift_explained`]), and
+    /// that shift, s (NaN where none could be fitted).
+    pub(super) newest_shifted_ratio: f64,
+    pub(super) newest_time_shift_s: f64,
+}
+
+/// The time shift `tau` (s) that best explains residuals `r` of observations moving at image
+/// velocity `v` as `r = tau v` (each pair on the residual's scale, `v` per second), and how many
+/// observations are then within `gate`. A time offset between the camera and the IMU moves
+/// every observation along its own image motion by the same time; a state error does not.
+/// `tau` is the median of the per-observation shifts of the observations fast enough to show
+/// one ([`TIME_SHIFT_EXPLAINED_MAX_S`] of their motion is at least half the gate), refined by
+/// least squares on those it then fits; NaN with fewer than [`TIME_SHIFT_MIN_TRACKS`] of them.
+/// `shifts` is scratch.
+pub(super) fn time_shift_explained(
+    motion: &[(Vector2<f64>, Vector2<f64>)],
+    gate: f64,
+    shifts: &mut Vec<f64>,
+) -> (usize, f64) {
+    let v_min = 0.5 * gate / TIME_SHIFT_EXPLAINED_MAX_S;
+    shifts.clear();
+    shifts.extend(
+        motion
+            .iter()
+            .filter(|(_, v)| v.norm() >= v_min)
+            .map(|(r, v)| r.dot(v) / v.norm_squared()),
+    );
+    if shifts.len() < TIME_SHIFT_MIN_TRACKS {
+        return (0, f64::NAN);
+    }
+    let mid = shifts.len() / 2;
+    let (_, &mut median, _) = shifts.select_nth_unstable_by(mid, f64::total_cmp);
+    let (mut rv, mut vv) = (0.0, 0.0);
+    for (r, v) in motion {
+        if v.norm() >= v_min && (r - median * v).norm() <= gate {
+            rv += r.dot(v);
+            vv += v.norm_squared();
+        }
+    }
+    let tau = if vv > 0.0 { rv / vv } else { median };
+    let kept = motion
+        .iter()
+        .filter(|(r, v)| (r - tau * v).norm() <= gate)
+        .count();
+    (kept, tau)
 }
 
 /// The window's visual noise level: the chi-square per dof (in units of `pixel_sigma`) of the
@@ -170,11 +231,14 @@ impl SlidingWindow {
         let c = self.consistency();
         tracing::debug!(
             "estimator: health at {} ns: imu chi2 {:.2}, visual chi2/dof {:.3}, newest inliers \
-             {:.3}, sigma {:.3} px, baseline {:.3}, speed {:.3}, |ba| {:.3}, |bg| {:.4}",
+             {:.3} ({:.3} shifted by {:.1} ms), sigma {:.3} px, baseline {:.3}, speed {:.3}, \
+             |ba| {:.3}, |bg| {:.4}",
             f.t_ns,
             c.imu_chi2,
             c.visual_chi2_per_dof,
             c.newest_inlier_ratio,
+            c.newest_shifted_ratio,
+            c.newest_time_shift_s * 1e3,
             self.timing.residual_sigma_px,
             self.noise_baseline.reference(),
             f.state.velocity.norm(),
@@ -206,8 +270,21 @@ impl SlidingWindow {
         // motion (a time offset, blur) from a sub-pixel baseline are not a divergence while the
         // solve's own noise model still covers them.
         let visual_max = (VISUAL_CHI2_RATIO_MAX * self.noise_baseline.reference()).max(1.0);
-        let visual_bad = visual_settled
-            && (c.visual_chi2_per_dof > visual_max || c.newest_inlier_ratio < NEWEST_INLIER_MIN);
+        // An unestimated time offset in a fast turn, not a wrong state: judged on the tracks
+        // once shifted (see the module's notes).
+        let shift_explains = c.newest_time_shift_s.abs() <= TIME_SHIFT_EXPLAINED_MAX_S
+            && c.newest_shifted_ratio >= NEWEST_INLIER_MIN;
+        if shift_explains && c.newest_inlier_ratio < NEWEST_INLIER_MIN {
+            tracing::debug!(
+                "estimator: the newest frame's misfit at {} ns follows its image motion: a \
+                 {:.1} ms camera-IMU time shift explains {:.2} of its tracks (estimate_time_offset)",
+                f.t_ns,
+                c.newest_time_shift_s * 1e3,
+                c.newest_shifted_ratio
+            );
+        }
+        let inliers_bad = c.newest_inlier_ratio < NEWEST_INLIER_MIN && !shift_explains;
+        let visual_bad = visual_settled && (c.visual_chi2_per_dof > visual_max || inliers_bad);
         if imu_bad || visual_bad {
             self.suspect_count += 1;
             if self.suspect_count >= SUSPECT_FRAMES {
@@ -245,10 +322,17 @@ impl SlidingWindow {
             imu_chi2: f64::NAN,
             visual_chi2_per_dof: f64::NAN,
             newest_inlier_ratio: f64::NAN,
+            newest_shifted_ratio: f64::NAN,
+            newest_time_shift_s: f64::NAN,
         };
         let (kept, seen) = self.newest_inliers;
         if seen >= self.params.min_tracked_landmarks.max(1) {
             c.newest_inlier_ratio = kept as f64 / seen as f64;
+            let (shifted, tau) = self.newest_shifted;
+            if tau.is_finite() {
+                c.newest_shifted_ratio = shifted as f64 / seen as f64;
+                c.newest_time_shift_s = tau;
+            }
         }
         if n >= 2 {
             let (fi, fj) = (&self.frames[n - 2], &self.frames[n - 1]);
@@ -329,6 +413,7 @@ impl SlidingWindow {
         self.lost_count = 0;
         self.suspect_count = 0;
         self.visual_frames = 0;
+        self.resting = false;
         self.resets += 1;
         self.last_reset = Some(reason);
         self.newest_cov = [f64::NAN; 9];
@@ -358,6 +443,56 @@ pub(super) fn propagated_velocity_sigma(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Tracks moving in a turn (the rotation's flow, depth-free) and, at `depth`, a lateral
+    /// position error's parallax: what a time offset and a wrong state do to the residuals.
+    fn turn_tracks(n: usize) -> Vec<(Vector2<f64>, Vector2<f64>, f64)> {
+        (0..n)
+            .map(|k| {
+                let (x, y) = ((k % 10) as f64 * 0.1 - 0.45, (k / 10) as f64 * 0.1 - 0.3);
+                // Yaw and a little roll at 2 rad/s: flow (1 + x^2, xy) w_y + (y, -x) w_z.
+                let (wy, wz) = (2.0, 0.4);
+                let v = Vector2::new((1.0 + x * x) * wy + y * wz, x * y * wy - x * wz);
+                let depth = 1.5 + (k * 7 % 11) as f64 * 0.4;
+                (Vector2::new(x, y), v, depth)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_time_offset_is_explained_and_a_state_error_is_not() {
+        // On the residual's scale of a 458 px camera at 1 px noise: the gate is 3 px.
+        let f = 458.0;
+        let gate = 3.0;
+        let tracks = turn_tracks(60);
+        let mut scratch = Vec::new();
+        // 10 ms off: every track ~9 px along its motion, plus 0.3 px of alternating noise.
+        let offset: Vec<_> = tracks
+            .iter()
+            .enumerate()
+            .map(|(k, (_, v, _))| {
+                let noise = if k % 2 == 0 { 0.3 } else { -0.3 };
+                (v * f * 0.010 + Vector2::new(noise, -noise), v * f)
+            })
+            .collect();
+        let raw = offset.iter().filter(|(r, _)| r.norm() <= gate).count();
+        assert!(raw < 30, "the offset fails the gate for most ({raw})");
+        let (kept, tau) = time_shift_explained(&offset, gate, &mut scratch);
+        assert!((tau - 0.010).abs() < 5e-4, "{tau}");
+        assert_eq!(kept, tracks.len());
+        // A 10 cm lateral position error (the same turn): parallax f dp / depth, 9-30 px.
+        let state: Vec<_> = tracks
+            .iter()
+            .map(|(_, v, depth)| (Vector2::new(f * 0.1 / depth, 0.0), v * f))
+            .collect();
+        let (kept, tau) = time_shift_explained(&state, gate, &mut scratch);
+        let explained = tau.abs() <= TIME_SHIFT_EXPLAINED_MAX_S
+            && kept as f64 >= NEWEST_INLIER_MIN * tracks.len() as f64;
+        assert!(!explained, "{kept} of {} kept at {tau} s", tracks.len());
+        // Tracks at rest show no shift.
+        let still: Vec<_> = offset.iter().map(|(r, _)| (*r, Vector2::zeros())).collect();
+        assert!(time_shift_explained(&still, gate, &mut scratch).1.is_nan());
+    }
 
     #[test]
     fn noise_baseline_starts_at_the_configured_sigma_then_learns_the_cameras() {

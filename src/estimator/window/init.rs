@@ -50,6 +50,19 @@ const RESUME_SIGMA_BA: f64 = 0.2;
 /// the IMU says (a smooth flight can look still to it for half a second).
 const MOVING_SPEED_MPS: f64 = 0.1;
 
+/// The accelerometer bias that rest shows: its component along gravity, the mean specific
+/// force's norm minus `g` (across gravity a bias is a tilt, which the static rotation absorbs).
+/// Left at zero, that component integrates into a vertical velocity while nothing else can see
+/// it: a monocular window at rest has no depths, so on V1_02's trajectory (0.12 m/s^2 along its
+/// up axis in the simulator's truth) the estimate rose at 0.5 m/s before take-off.
+fn rest_accel_bias(mean_accel: &Vector3<f64>, g: f64) -> Vector3<f64> {
+    let n = mean_accel.norm();
+    if !(n.is_finite() && n > 0.0) {
+        return Vector3::zeros();
+    }
+    mean_accel * ((n - g) / n)
+}
+
 impl SlidingWindow {
     /// Gravity (and, at rest, the gyro bias) from the IMU before the first frame; for a
     /// monocular start in motion, the visual-inertial alignment of the frames so far.
@@ -109,8 +122,16 @@ impl SlidingWindow {
             });
             tracing::debug!("estimator: the IMU looks still but the last estimate was moving");
         }
-        let (rotation, gyro_bias, at_rest) = match stillness {
-            Ok(init) => (init.rotation, init.gyro_bias, true),
+        let (rotation, gyro_bias, accel_bias, at_rest) = match stillness {
+            Ok(init) => {
+                let g = self.imu_params.gravity.norm();
+                (
+                    init.rotation,
+                    init.gyro_bias,
+                    rest_accel_bias(&init.mean_accel, g),
+                    true,
+                )
+            }
             Err(why) => {
                 tracing::debug!("estimator: not a static start: {why}");
                 if align {
@@ -140,7 +161,7 @@ impl SlidingWindow {
                     / samples.len().max(1) as f64;
                 let q = UnitQuaternion::rotation_between(&mean, &Vector3::z())
                     .unwrap_or_else(UnitQuaternion::identity);
-                (q, Vector3::zeros(), false)
+                (q, Vector3::zeros(), Vector3::zeros(), false)
             }
         };
         let mut state = NavState {
@@ -159,7 +180,7 @@ impl SlidingWindow {
             state.position = last.position;
         }
         let rotation = state.rotation;
-        let bias = ImuBias::new(gyro_bias, Vector3::zeros());
+        let bias = ImuBias::new(gyro_bias, accel_bias);
         // The prior fixes the gauge (position, yaw) and states what rest tells.
         let (sigma_rp, sigma_v, sigma_bg) = if at_rest {
             (0.02, 0.02, 0.003)
@@ -168,6 +189,7 @@ impl SlidingWindow {
         };
         let info = start_information(&rotation, sigma_rp, sigma_v, sigma_bg);
         self.start_frame(ff.t_ns, state, bias, info);
+        self.resting = at_rest;
         self.initialised_at_ns.get_or_insert(ff.t_ns);
         tracing::info!(
             "estimator: initialised at {} ns ({})",
@@ -191,6 +213,7 @@ impl SlidingWindow {
             info: Matrix15::zeros(),
             td_ns: self.shift_ns,
             fej: None,
+            still: false,
         };
         self.prior = Some(Prior::on_frame(seq, frame.lin_point(), info));
         self.frames.push(frame);
@@ -366,6 +389,7 @@ impl SlidingWindow {
                 preint,
                 td_ns: self.shift_ns,
                 fej: None,
+                still: false,
             });
             self.add_observations(ff);
         }
@@ -438,4 +462,28 @@ fn start_information(
         }
     }
     info
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// At rest with a bias along gravity and across it: the bias found plus the tilt found
+    /// reproduce the measured specific force exactly, so the IMU predicts no motion.
+    #[test]
+    fn rest_accel_bias_removes_the_vertical_drift() {
+        let g = 9.81;
+        // EuRoC's IMU has x up; the truth's bias 0.12 up, 0.03 across.
+        let bias = Vector3::new(0.12, 0.03, -0.01);
+        let measured = Vector3::new(g, 0.0, 0.0) + bias;
+        let b = rest_accel_bias(&measured, g);
+        let up = measured.normalize();
+        // The rest of the measured force, rotated onto +z, is exactly gravity.
+        let left = measured - b;
+        assert!((left.norm() - g).abs() < 1e-12, "{}", left.norm());
+        assert!((left.normalize() - up).norm() < 1e-12);
+        // Along gravity it is the bias's vertical part, to first order.
+        assert!((b.dot(&up) - bias.dot(&up)).abs() < 1e-4, "{b}");
+        assert_eq!(rest_accel_bias(&Vector3::zeros(), g), Vector3::zeros());
+    }
 }

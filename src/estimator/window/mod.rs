@@ -63,6 +63,12 @@ use crate::measurement::FrameFeatures;
 use crate::types::{ImuSample, TimestampNs};
 
 use assemble::Scratch;
+/// Median track speed below which a frame is at rest, px/s: the tracking noise of still
+/// images is a few px/s at 20 Hz; 0.1 m/s at 5 m is about 9 px/s.
+const ZUPT_MAX_FLOW_PX_S: f64 = 5.0;
+/// The zero-velocity factor's standard deviation per axis, m/s: a vehicle on the ground with
+/// its motors idling moves by millimetres per second (EuRoC's ground truth before take-off).
+pub(super) const ZUPT_SIGMA_V: f64 = 0.01;
 use calibration::{EXT_MIN_ROTATION_DEG, TD_MIN_FLOW_PX_S, median_flow_px_s};
 use init::Init;
 use landmarks::{Landmark, Obs};
@@ -154,9 +160,15 @@ pub struct SlidingWindow {
     /// Frames solved with visual residuals since the last (re)initialisation: the visual
     /// checks wait for `VISUAL_SETTLE_FRAMES` of them (`health`).
     visual_frames: usize,
+    /// Started at rest and no motion seen since: new frames that show no image motion get a
+    /// zero-velocity factor ([`ZUPT_MAX_FLOW_PX_S`]).
+    resting: bool,
     /// The newest frame's observations of estimated landmarks the last outlier pass kept, and
     /// all of them.
     newest_inliers: (usize, usize),
+    /// The same share once the newest frame's residuals are explained by one time shift along
+    /// their image motion, and that shift, s (see `health::time_shift_explained`).
+    newest_shifted: (usize, f64),
     first_frame_ns: Option<TimestampNs>,
     initialised_at_ns: Option<TimestampNs>,
     timing: FrameTiming,
@@ -217,7 +229,9 @@ impl SlidingWindow {
             suspect_count: 0,
             noise_baseline: NoiseBaseline::default(),
             visual_frames: 0,
+            resting: false,
             newest_inliers: (0, 0),
+            newest_shifted: (0, f64::NAN),
             first_frame_ns: None,
             initialised_at_ns: None,
             timing: FrameTiming {
@@ -342,8 +356,9 @@ impl SlidingWindow {
         }
         self.first_frame_ns.get_or_insert(ff.t_ns);
         self.observed_in_newest = ff.obs.iter().filter(|o| o.cam == 0).count();
+        let flow = median_flow_px_s(ff, self.rig.focal_px);
         if self.layout.time_offset {
-            self.td_hold = median_flow_px_s(ff, self.rig.focal_px) < TD_MIN_FLOW_PX_S;
+            self.td_hold = flow < TD_MIN_FLOW_PX_S;
         }
         if self.reset_requested {
             self.reset_requested = false;
@@ -379,6 +394,15 @@ impl SlidingWindow {
             preint: Some(pre),
             td_ns: self.shift_ns,
             fej: None,
+            still: false,
+        };
+        // Only from a start at rest up to the first motion: a hovering vehicle's image can be as
+        // still, and a wrong zero velocity in flight is what the window must never be told.
+        self.resting &= flow < ZUPT_MAX_FLOW_PX_S
+            && self.observed_in_newest >= self.params.min_tracked_landmarks;
+        let frame = Frame {
+            still: self.resting,
+            ..frame
         };
         self.next_seq += 1;
         self.frames.push(frame);

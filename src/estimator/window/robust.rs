@@ -5,6 +5,7 @@
 use crate::estimator::params::EstimatorParams;
 use crate::estimator::reprojection::{AnchoredPoint, CameraExtrinsics, RobustLoss};
 
+use super::health::time_shift_explained;
 use super::landmarks::{bearing_at_stamp, obs_at_stamp};
 use super::state::transposed_rotations;
 use super::{Rig, SlidingWindow};
@@ -73,6 +74,8 @@ impl SlidingWindow {
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         let norms = &mut self.scratch.residual_norms;
         norms.clear();
+        let motion = &mut self.scratch.newest_motion;
+        motion.clear();
         let newest = frames.last().map_or(u64::MAX, |f| f.seq);
         let (mut kept_newest, mut seen_newest) = (0usize, 0usize);
         for l in &mut self.landmarks {
@@ -93,9 +96,10 @@ impl SlidingWindow {
                 let target = (j != a).then(|| (&rot_t[j], &frames[j].state.position));
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
                 let xy = obs_at_stamp(o, td.map(|t| t - frames[j].td()));
-                let Some(n) = point.residual(&xy, target, cam, scale).map(|r| r.norm()) else {
+                let Some(r) = point.residual(&xy, target, cam, scale) else {
                     return false;
                 };
+                let n = r.norm();
                 let keep = n <= max;
                 if keep {
                     norms.push(n);
@@ -103,6 +107,7 @@ impl SlidingWindow {
                 if o.frame == newest {
                     seen_newest += 1;
                     kept_newest += usize::from(keep);
+                    motion.push((r, o.vel * scale));
                 }
                 keep
             });
@@ -113,6 +118,7 @@ impl SlidingWindow {
         }
         self.timing.residual_sigma_px = noise_sigma(norms) * self.params.pixel_sigma;
         self.newest_inliers = (kept_newest, seen_newest);
+        self.newest_shifted = time_shift_explained(motion, max, &mut self.scratch.shifts);
     }
 }
 

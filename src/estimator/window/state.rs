@@ -24,6 +24,9 @@ pub(super) struct Frame {
     /// With first-estimate Jacobians: the state its factors are linearised at, fixed when the
     /// frame entered a marginalisation prior (the prior's `x0` for it).
     pub(super) fej: Option<LinPoint>,
+    /// Taken at rest before the first motion since a start at rest: a zero-velocity factor
+    /// holds its velocity (`assemble`, [`super::ZUPT_SIGMA_V`]).
+    pub(super) still: bool,
 }
 
 impl Frame {
