@@ -16,7 +16,7 @@ use crate::calib::CameraCalibration;
 use crate::dataset::player::{Event, Player, PlayerOptions};
 use crate::dataset::{DatasetError, EurocSequence, Trajectory};
 use crate::estimator::{EstimatorError, EstimatorOutput, EstimatorParams, Rig, SlidingWindow};
-use crate::frontend::{FrontendError, Tracker, TrackerParams};
+use crate::frontend::{FrontendError, RepeatGuard, Tracker, TrackerParams};
 use crate::imu::{ImuPropagator, PreintegrationParams};
 use crate::measurement::FrameFeatures;
 use crate::types::{ImuSample, TimestampNs};
@@ -211,6 +211,9 @@ pub struct Vio {
     /// Time and front-end time of the frames waiting in the core, in the same order.
     pending: VecDeque<(TimestampNs, f64)>,
     last_times: FrameTimes,
+    repeat: RepeatGuard,
+    /// Frames skipped as byte-identical repeats of the previous cam0 image (`RepeatGuard`).
+    repeated: u64,
 }
 
 impl Vio {
@@ -230,12 +233,19 @@ impl Vio {
             features: FrameFeatures::default(),
             pending: VecDeque::with_capacity(MAX_PENDING),
             last_times: FrameTimes::default(),
+            repeat: RepeatGuard::default(),
+            repeated: 0,
         }
     }
 
     pub fn with_gpu(mut self, ctx: crate::gpu::GpuContext) -> Self {
         self.tracker = self.tracker.with_gpu(ctx);
         self
+    }
+
+    /// Frames skipped so far as byte-identical repeats of the previous cam0 image.
+    pub fn frames_repeated(&self) -> u64 {
+        self.repeated
     }
 
     pub fn estimator(&self) -> &SlidingWindow {
@@ -275,6 +285,16 @@ impl Vio {
         left: &[u8],
         right: Option<&[u8]>,
     ) -> Result<Option<EstimatorOutput>, VioError> {
+        if self.repeat.is_repeat(left) {
+            if self.repeated == 0 {
+                tracing::warn!(
+                    "vio: frame at {t_ns} ns repeats the previous image byte for byte (a stalled \
+                     camera driver?): skipped, as every repeat will be"
+                );
+            }
+            self.repeated += 1;
+            return Ok(None);
+        }
         let start = Instant::now();
         self.tracker
             .process(t_ns, left, right, &mut self.features)?;
@@ -317,6 +337,8 @@ pub struct RunResult {
     pub times: Vec<FrameTimes>,
     pub outputs: Vec<EstimatorOutput>,
     pub resets: u32,
+    /// Frames skipped as repeats of the previous image ([`RepeatGuard`]).
+    pub frames_repeated: u64,
     pub initialised_after_s: Option<f64>,
     /// The online calibration's final estimate (all `None` when it is off).
     pub calibration: crate::estimator::CalibEstimate,
@@ -395,6 +417,7 @@ pub fn run_sequence(
         }
     }
     res.resets = vio.estimator().resets();
+    res.frames_repeated = vio.frames_repeated();
     res.initialised_after_s = vio.estimator().initialised_after_s();
     res.calibration = vio.estimator().calibration();
     Ok(res)

@@ -57,6 +57,8 @@ pub struct SequenceReport {
     pub position_nees_median: Option<f64>,
     pub position_within_3_sigma: Option<f64>,
     pub resets: u32,
+    /// Frames skipped as byte-identical repeats of the previous image (a stalled driver).
+    pub frames_repeated: u64,
     pub ms_per_frame_median: f64,
     pub ms_per_frame_p95: f64,
     pub frontend_ms_median: f64,
@@ -158,6 +160,7 @@ fn report(seq: &EurocSequence, r: &RunResult, mono: bool) -> SequenceReport {
         position_nees_median: consistency.map(|c| c.nees_median),
         position_within_3_sigma: consistency.map(|c| c.within_3_sigma),
         resets: r.resets,
+        frames_repeated: r.frames_repeated,
         ms_per_frame_median: percentile(&total, 0.5),
         ms_per_frame_p95: percentile(&total, 0.95),
         frontend_ms_median: percentile(&fe, 0.5),

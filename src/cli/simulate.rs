@@ -28,6 +28,10 @@ pub struct Args {
     /// Length in seconds (recorded trajectories are cropped to their first S seconds).
     #[arg(long, value_name = "S", default_value_t = 20.0)]
     pub seconds: f64,
+    /// Start this far into the recorded `--trajectory` (and its `--imu-from` IMU), s: another
+    /// span of a long recording.
+    #[arg(long, value_name = "S", default_value_t = 0.0, requires = "trajectory")]
+    pub start_s: f64,
     /// Seed of the world, noise and biases (same seed, same sequence).
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub seed: u64,
@@ -96,6 +100,7 @@ pub fn run(_ctx: &Context, a: Args) -> anyhow::Result<()> {
     let opts = SimOptions {
         motion,
         seconds: a.seconds,
+        start_s: a.start_s,
         seed: a.seed,
         camera: a.camera,
         imu_from: a.imu_from.clone(),

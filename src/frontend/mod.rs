@@ -10,11 +10,13 @@ pub mod gpu_pyramid;
 pub mod klt;
 pub mod pyramid;
 pub mod ransac;
+pub mod repeat;
 pub mod shi_tomasi;
 pub mod stereo_check;
 pub mod tracker;
 
 pub use config::{Backend, FrontendConfig};
+pub use repeat::RepeatGuard;
 pub use tracker::{FrontendError, Tracker, TrackerParams};
 
 /// The front end's output, defined in [`crate::measurement`] (re-exported for the service's

@@ -31,6 +31,8 @@ pub struct RunReport {
     pub frames_in: u64,
     pub frames_dropped: u64,
     pub frames_tracked: u64,
+    /// Frames skipped as repeats of the previous image (a stalled camera driver).
+    pub frames_repeated: u64,
     pub estimates: u64,
     pub estimates_dropped: u64,
     pub odometry_sent: u64,
@@ -112,6 +114,7 @@ impl RunReport {
             frames_in: Counters::get(&c.frames_in),
             frames_dropped,
             frames_tracked: Counters::get(&c.frames_tracked),
+            frames_repeated: Counters::get(&c.frames_repeated),
             estimates: Counters::get(&c.estimates),
             estimates_dropped: Counters::get(&c.estimates_dropped),
             odometry_sent: sent,

@@ -13,6 +13,9 @@ pub struct Counters {
     pub imu_spikes: AtomicU64,
     pub frames_in: AtomicU64,
     pub frames_tracked: AtomicU64,
+    /// Frames skipped as byte-identical repeats of the previous cam0 image (a stalled driver;
+    /// `frontend::RepeatGuard`).
+    pub frames_repeated: AtomicU64,
     pub frontend_errors: AtomicU64,
     pub estimates: AtomicU64,
     /// Estimates the link thread could not take (its queue full): never blocks the estimator.

@@ -64,6 +64,7 @@ impl Flight {
                     } else {
                         crate::dataset::trajectory::read_trajectory(path)?
                     };
+                    let traj = crop_start(traj, opts.start_s, path)?;
                     let fit = spline::SplineMotion::fit(&traj, Some(opts.seconds), 0.1, 1e-3)?;
                     let t0 = fit.t0_ns;
                     (
@@ -101,6 +102,33 @@ impl Flight {
     }
 }
 
+/// `traj` from `start_s` after its first sample on (a later span of a long recording).
+fn crop_start(
+    traj: Trajectory,
+    start_s: f64,
+    path: &std::path::Path,
+) -> Result<Trajectory, SimError> {
+    if start_s <= 0.0 {
+        return Ok(traj);
+    }
+    let (Some(&first), Some(&last)) = (traj.stamps_ns.first(), traj.stamps_ns.last()) else {
+        return Ok(traj);
+    };
+    let from = first + (start_s * 1e9).round() as TimestampNs;
+    let k = traj.stamps_ns.partition_point(|&t| t < from);
+    if traj.len() - k < 2 {
+        return Err(SimError::Invalid(format!(
+            "{}: --start-s {start_s} is past the trajectory's end ({:.3} s long)",
+            path.display(),
+            (last - first) as f64 * 1e-9
+        )));
+    }
+    Ok(Trajectory {
+        stamps_ns: traj.stamps_ns[k..].to_vec(),
+        poses: traj.poses[k..].to_vec(),
+    })
+}
+
 /// Reads the IMU of `dir`, refusing one that starts more than 10 ms after `t0_ns` or ends
 /// before it.
 fn copied_imu(dir: &std::path::Path, t0_ns: TimestampNs) -> Result<CopiedImu, SimError> {
@@ -125,4 +153,36 @@ fn copied_imu(dir: &std::path::Path, t0_ns: TimestampNs) -> Result<CopiedImu, Si
         )));
     }
     Ok(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Isometry3;
+
+    fn line(n: usize) -> Trajectory {
+        Trajectory {
+            stamps_ns: (0..n as i64)
+                .map(|k| 1_000_000_000 + k * 10_000_000)
+                .collect(),
+            poses: (0..n)
+                .map(|k| Isometry3::translation(k as f64 * 0.01, 0.0, 0.0))
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn a_start_offset_crops_the_recording_and_one_past_its_end_is_refused() {
+        let p = std::path::Path::new("gt.csv");
+        let t = crop_start(line(300), 1.0, p).unwrap();
+        assert_eq!(t.stamps_ns[0], 2_000_000_000);
+        assert_eq!(t.len(), 200);
+        assert!((t.poses[0].translation.x - 1.0).abs() < 1e-12);
+        assert_eq!(crop_start(line(300), 0.0, p).unwrap().len(), 300);
+        let e = crop_start(line(300), 5.0, p).unwrap_err().to_string();
+        assert!(
+            e.contains("gt.csv") && e.contains("past the trajectory's end"),
+            "{e}"
+        );
+    }
 }

@@ -29,6 +29,8 @@ pub struct SimOptions {
     pub motion: MotionSource,
     /// Length in seconds (a recorded trajectory is cropped to its first `seconds`).
     pub seconds: f64,
+    /// Where a recorded trajectory starts, s after its first sample (0 for scenarios).
+    pub start_s: f64,
     pub seed: u64,
     pub camera: CameraKind,
     /// Copy the real IMU of this ASL sequence (use with a trajectory from the same sequence).
@@ -114,6 +116,7 @@ impl Default for SimOptions {
         SimOptions {
             motion: MotionSource::Scenario(Scenario::ViconEasy),
             seconds: 20.0,
+            start_s: 0.0,
             seed: 1,
             camera: CameraKind::Pinhole,
             imu_from: None,
@@ -150,6 +153,16 @@ impl SimOptions {
         if !(self.seconds > 0.0 && self.seconds.is_finite()) {
             return Err(SimError::Invalid(
                 "--seconds must be a positive number".into(),
+            ));
+        }
+        if !(self.start_s >= 0.0 && self.start_s.is_finite()) {
+            return Err(SimError::Invalid(
+                "--start-s must be a non-negative number".into(),
+            ));
+        }
+        if self.start_s > 0.0 && matches!(self.motion, MotionSource::Scenario(_)) {
+            return Err(SimError::Invalid(
+                "--start-s applies to a recorded --trajectory, not to a scenario".into(),
             ));
         }
         if !(self.rate_cam_hz > 0.0

@@ -13,7 +13,7 @@ use super::{Stage, spawn};
 use crate::calib::CameraCalibration;
 use crate::config::{Backend, Config};
 use crate::dataset::player::Frame;
-use crate::frontend::{FrameFeatures, Tracker};
+use crate::frontend::{FrameFeatures, RepeatGuard, Tracker};
 use crate::gpu::GpuContext;
 use crate::service::error::ServiceError;
 use crate::service::shared::{POLL, Shared, Stamped, lock};
@@ -83,6 +83,7 @@ pub(in crate::service) fn start(
             tracker = tracker.with_gpu(g);
         }
         let mut out = FrameFeatures::default();
+        let mut repeat = RepeatGuard::default();
         loop {
             crate::service::heartbeat::beat();
             let m = match frame_rx.recv_timeout(POLL) {
@@ -91,6 +92,17 @@ pub(in crate::service) fn start(
                 Err(_) => break,
             };
             let f = &m.v;
+            if repeat.is_repeat(f.cam0.as_raw()) {
+                if Counters::get(&shared.counters.frames_repeated) == 0 {
+                    tracing::warn!(
+                        "camera: frame at {} ns repeats the previous image byte for byte (a \
+                         stalled driver?): skipped, as every repeat will be (frames_repeated)",
+                        f.t_ns
+                    );
+                }
+                Counters::add(&shared.counters.frames_repeated, 1);
+                continue;
+            }
             let right = f.cam1.as_ref().map(|i| i.as_raw().as_slice());
             let t0 = Instant::now();
             shared
