@@ -8,104 +8,25 @@
 //! `RPEOD_REQUIRE_GSTREAMER` (CI's gstreamer step) or `RPEOD_REQUIRE_SHARED` forbids it.
 
 mod common;
+#[path = "common/live.rs"]
+mod live;
 
 use std::io::Read as _;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use live::{f, free_udp_port, gstreamer_or_skip, numbered_pipeline, rig_counts, skip_or_panic};
 use rpeod::sim::{SimOptions, simulate};
 
 const REPO: &str = env!("CARGO_MANIFEST_DIR");
-const REQUIRE_GSTREAMER_ENV: &str = "RPEOD_REQUIRE_GSTREAMER";
-
-fn set(var: &str) -> bool {
-    std::env::var_os(var).is_some_and(|v| !v.is_empty() && v != "0")
-}
-
-/// Whether the `gst:` cameras are built; prints why not (or panics where skipping is refused).
-fn gstreamer_or_skip() -> bool {
-    if cfg!(feature = "gstreamer") {
-        return true;
-    }
-    let msg = "rpeod built without the `gstreamer` feature \
-               (cargo test --release --features gstreamer --test live_gst)";
-    if set(REQUIRE_GSTREAMER_ENV) {
-        panic!("{msg}, and {REQUIRE_GSTREAMER_ENV} forbids skipping");
-    }
-    eprintln!("SKIPPED: {msg}");
-    false
-}
-
-fn skip_or_panic(msg: &str) {
-    if set(common::REQUIRE_SHARED_ENV) || set(REQUIRE_GSTREAMER_ENV) {
-        panic!("{msg}, and the RPEOD_REQUIRE_* environment forbids skipping");
-    }
-    eprintln!("SKIPPED: {msg}");
-}
-
-fn f(j: &serde_json::Value, k: &str) -> f64 {
-    j[k].as_f64()
-        .unwrap_or_else(|| panic!("`{k}` missing in {j}"))
-}
-
-/// Times (ns) of a sequence's `mav0/<stream>/data.csv`, in file order.
-fn stream_rows(seq: &Path, stream: &str) -> Vec<(i64, String)> {
-    std::fs::read_to_string(seq.join("mav0").join(stream).join("data.csv"))
-        .unwrap()
-        .lines()
-        .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
-        .map(|l| {
-            let (t, name) = l.split_once(',').unwrap();
-            (t.trim().parse().unwrap(), name.trim().to_string())
-        })
-        .collect()
-}
-
-/// `multifilesrc` reads numbered files: `dir/<cam>/000000.png ..` linked to the flight's PNGs
-/// in time order. Returns the `gst:` URL playing them at `hz` in real time.
-fn numbered_pipeline(seq: &Path, cam: &str, dir: &Path, hz: u32) -> String {
-    let out = dir.join(cam);
-    std::fs::create_dir_all(&out).unwrap();
-    let rows = stream_rows(seq, cam);
-    for (k, (_, name)) in rows.iter().enumerate() {
-        let src = seq.join("mav0").join(cam).join("data").join(name);
-        std::os::unix::fs::symlink(src, out.join(format!("{k:06}.png"))).unwrap();
-    }
-    format!(
-        "gst:multifilesrc location={}/%06d.png index=0 stop-index={} \
-         caps=image/png,framerate={hz}/1 ! pngdec ! videoconvert ! clocksync",
-        out.display(),
-        rows.len() - 1
-    )
-}
-
-fn free_udp_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// The rig's closing line: `cameras: F frames from B buffers, U undecodable, P unpaired, R
-/// reopenings`, as numbers.
-fn rig_counts(log: &str) -> Option<[u64; 5]> {
-    let line = log.lines().rev().find(|l| l.contains("cameras: "))?;
-    let rest = &line[line.find("cameras: ")? + 9..];
-    let nums: Vec<u64> = rest
-        .split(|c: char| !c.is_ascii_digit())
-        .filter(|s| !s.is_empty())
-        .filter_map(|s| s.parse().ok())
-        .collect();
-    nums.try_into().ok()
-}
 
 #[test]
 fn two_gst_pipelines_and_a_fake_autopilot_fly_the_simulated_flight() {
     if !gstreamer_or_skip() {
         return;
     }
+    let _serial = live::serial();
     let Some(python) = common::python_with_pymavlink() else {
         skip_or_panic("no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
         return;
@@ -126,12 +47,8 @@ fn two_gst_pipelines_and_a_fake_autopilot_fly_the_simulated_flight() {
     simulate(&seq, &opts, &|_, _| {}).unwrap();
     let cam = dir.path().join("cam");
     common::camera_only_copy(&seq, &cam);
-    let frames = stream_rows(&seq, "cam0");
     // The pipelines' PTS are k / 20 Hz: the flight's frames must be that evenly spaced.
-    let period = 1_000_000_000 / hz as i64;
-    for (k, (t, _)) in frames.iter().enumerate() {
-        assert_eq!(*t - frames[0].0, k as i64 * period, "frame {k}");
-    }
+    live::even_frames(&seq, hz);
     let url0 = numbered_pipeline(&seq, "cam0", &dir.path().join("numbered"), hz);
     let url1 = numbered_pipeline(&seq, "cam1", &dir.path().join("numbered"), hz);
 
@@ -226,6 +143,18 @@ fn two_gst_pipelines_and_a_fake_autopilot_fly_the_simulated_flight() {
          {undecodable} undecodable, {reopens} reopenings; front end dropped {dropped}"
     );
     assert_eq!(undecodable + reopens, 0, "{log}");
+    // The report and the status line carry the rig's counters (those the closing line logs).
+    let c = &r["cameras"];
+    assert_eq!(
+        ["frames", "buffers", "undecodable", "unpaired", "reopens"].map(|k| f(c, k) as u64),
+        [rig_frames, buffers, undecodable, unpaired, reopens],
+        "{r}"
+    );
+    assert!(
+        log.lines()
+            .any(|l| l.contains("status:") && l.contains("; cameras ") && l.contains(" unpaired ")),
+        "{log}"
+    );
     // 20 Hz from the epoch to the stop, ~10 s: pairs for nearly every frame.
     assert!(rig_frames >= 180, "{rig_frames} stereo frames");
     assert!(
@@ -368,5 +297,238 @@ fn an_ended_pipeline_is_reopened_and_stamps_are_on_our_clock() {
     assert!(
         (19_000_000..=21_000_000).contains(&d),
         "{d} ns between frames"
+    );
+}
+
+/// One `target: frame T ns box [x1,y1,x2,y2] range Z m` line of the detector's debug log.
+struct Ranged {
+    t_ns: i64,
+    b: rpeod::target::BoxPx,
+    z: f64,
+}
+
+fn ranged(log: &str) -> Vec<Ranged> {
+    log.lines()
+        .filter_map(|l| {
+            let rest = &l[l.find("target: frame ")? + 14..];
+            let (t, rest) = rest.split_once(" ns box [")?;
+            let (b, rest) = rest.split_once("] range ")?;
+            let (z, _) = rest.split_once(" m")?;
+            let b: Vec<f64> = b.split(',').map(|x| x.parse().unwrap()).collect();
+            Some(Ranged {
+                t_ns: t.parse().unwrap(),
+                b: rpeod::target::BoxPx {
+                    x1: b[0],
+                    y1: b[1],
+                    x2: b[2],
+                    y2: b[3],
+                },
+                z: z.parse().unwrap(),
+            })
+        })
+        .collect()
+}
+
+/// Live depth in `rpeod run` (`[source] depth = "gst:..."`): a third pipeline plays the
+/// simulated flight's 16-bit depth0 PNGs (millimetres) beside cam0 and cam1 on the same base
+/// time, the detector (YOLOv5n) finds the walking target, and each detection is ranged with
+/// the depth frame paired to its cam0 frame by time. Every range must equal, within 1 mm, the
+/// range the replayed depth0 stream gives the same box at the same frame (what `rpeod run` on
+/// the folder computes: `DepthStream::load` + `range`); a depth frame one frame off (50 ms: the
+/// target walks and the vehicle flies) or a lossy 16-bit path would not. The camera-frame
+/// point is the box centre's ray at that range, so it agrees too; the world point then differs
+/// only by the live VIO's pose, which the test above bounds. Every detection pairs (same PTS,
+/// dt 0), nothing is lost, and the report and status line count it.
+#[test]
+fn live_gst_depth_ranges_the_target_as_the_replayed_depth0_does() {
+    if !gstreamer_or_skip() {
+        return;
+    }
+    let _serial = live::serial();
+    let Some(python) = common::python_with_pymavlink() else {
+        skip_or_panic("no python with pymavlink (see .ci/run, or set RPEOD_PYTHON)");
+        return;
+    };
+    let (Some(photos), Some(model)) = (
+        common::shared("data/images"),
+        common::shared("models/yolov5n/yolov5n.onnx"),
+    ) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let hz = 20;
+    let seq = dir.path().join("seq");
+    let opts = SimOptions {
+        seconds: 10.0,
+        rate_cam_hz: hz as f64,
+        photos: Some(photos),
+        target: true,
+        depth: true,
+        ..SimOptions::default()
+    };
+    simulate(&seq, &opts, &|_, _| {}).unwrap();
+    let cam = dir.path().join("cam");
+    // cam0, cam1 and the IMU model only: depth comes from the pipeline, not a depth0 folder.
+    common::camera_only_copy(&seq, &cam);
+    assert!(!cam.join("mav0/depth0").exists());
+    let frames = live::even_frames(&seq, hz);
+    let depth_rows = live::stream_rows(&seq, "depth0");
+    assert_eq!(
+        depth_rows.iter().map(|r| r.0).collect::<Vec<_>>(),
+        frames,
+        "depth0 at cam0's times"
+    );
+    let numbered = dir.path().join("numbered");
+    let url0 = numbered_pipeline(&seq, "cam0", &numbered, hz);
+    let url1 = numbered_pipeline(&seq, "cam1", &numbered, hz);
+    let depth_url = numbered_pipeline(&seq, "depth0", &numbered, hz);
+
+    let epoch = rpeod::link::clock::monotonic_ns() + 4_000_000_000;
+    let cfg = dir.path().join("config.toml");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[source]\npath = \"{}\"\nreplay_start_mono_ns = {epoch}\ndepth = \"{depth_url}\"\n\
+             depth_scale = 0.001\n[service]\nstatus_interval_s = 2.0\n",
+            cam.display()
+        ),
+    )
+    .unwrap();
+    let port = free_udp_port();
+    let log_path = dir.path().join("rpeod.log");
+    let mut rpeod = Command::new(env!("CARGO_BIN_EXE_rpeod"))
+        .args(["--config", cfg.to_str().unwrap(), "run"])
+        .args(["--camera", &url0, "--camera", &url1])
+        .args(["--mavlink", &format!("udpin:127.0.0.1:{port}")])
+        .args(["--model", model.to_str().unwrap()])
+        .args(["--duration", "12.5"])
+        .env("RUST_LOG", "info,rpeod::service::stages::detector=debug")
+        .env_remove("NOTIFY_SOCKET")
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(&log_path).unwrap())
+        .spawn()
+        .unwrap();
+    let fake = Command::new(&python)
+        .arg(Path::new(REPO).join("tools/fake_autopilot.py"))
+        .args(["--port", &port.to_string(), "--duration", "13"])
+        .args(["--sequence", seq.to_str().unwrap()])
+        .args(["--imu-epoch-mono-ns", &epoch.to_string()])
+        .output()
+        .unwrap();
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = rpeod.try_wait().unwrap() {
+            break s;
+        }
+        if t.elapsed() > Duration::from_secs(10) {
+            let _ = rpeod.kill();
+            let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+            panic!("rpeod did not stop after its --duration:\n{log}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+    assert!(
+        fake.status.success(),
+        "fake autopilot failed:\n{}\nrpeod log:\n{log}",
+        common::stderr(&fake)
+    );
+    let mut out = String::new();
+    rpeod
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
+    assert!(!log.contains("panicked"), "{log}");
+    let r: serde_json::Value = serde_json::from_str(out.trim())
+        .unwrap_or_else(|e| panic!("rpeod's report is not JSON ({e}): {out}\n{log}"));
+    for l in log.lines().filter(|l| {
+        l.contains("depth") || l.contains("WARN") || (l.contains("status:") && l.contains("depth"))
+    }) {
+        println!("{l}");
+    }
+    let d = &r["depth"];
+    println!("depth report: {d}");
+    assert!(log.contains("registered to cam0"), "{log}");
+    assert!(
+        log.contains("status:") && log.contains("; depth frames "),
+        "the status line counts depth:\n{log}"
+    );
+    assert_eq!(d["url"], depth_url.as_str());
+    assert_eq!(d["registered"], true);
+    assert_eq!(f(d, "tolerance_ns"), 20e6);
+    // ~8.5 s of 20 Hz depth from the epoch to the stop.
+    assert!(f(d, "frames") >= 150.0, "{d}");
+    assert_eq!(
+        f(d, "undecodable") + f(d, "lost") + f(d, "reopens"),
+        0.0,
+        "{d}"
+    );
+    assert_eq!(f(d, "pair_dt_max_ns"), 0.0, "one base time, one PTS: {d}");
+    // A detection whose depth frame the queue dropped (the detector is slow on a loaded
+    // machine) is allowed, but counted, and rare.
+    let (paired, unpaired) = (f(d, "paired"), f(d, "unpaired"));
+    assert!(
+        unpaired <= 0.1 * (paired + unpaired),
+        "{unpaired} unpaired of {} detections",
+        paired + unpaired
+    );
+
+    // Each live range against the replayed depth0 at the same frame.
+    let ranged = ranged(&log);
+    assert!(
+        ranged.len() >= 4,
+        "{} ranged detections (detections {}, target updates {}):\n{log}",
+        ranged.len(),
+        r["detections"],
+        r["target_updates"]
+    );
+    // The replay reads the flight's own folder (depth0/sensor.yaml and cam0 in one body).
+    let cam0 = rpeod::dataset::sensor_yaml::SensorYaml::read(&seq.join("mav0/cam0/sensor.yaml"))
+        .unwrap()
+        .camera()
+        .unwrap();
+    let camera = rpeod::geometry::Camera::from_calibration(&cam0);
+    let depth0 = rpeod::target::DepthStream::open(&seq)
+        .unwrap()
+        .unwrap()
+        .for_cam0(&cam0)
+        .unwrap();
+    let tc = rpeod::target::TargetConfig::default();
+    let period = 1_000_000_000 / hz as i64;
+    let mut worst = 0.0f64;
+    for x in &ranged {
+        let dt = x.t_ns - epoch;
+        assert_eq!(
+            dt % period,
+            0,
+            "frame {} ns is not on the pipelines' grid",
+            x.t_ns
+        );
+        let k = (dt / period) as usize;
+        let img = depth0.load(frames[k], 0).unwrap().unwrap();
+        let z = depth0
+            .range(
+                &img,
+                &camera,
+                &x.b,
+                tc.depth_window,
+                tc.min_depth_m,
+                tc.max_depth_m,
+            )
+            .unwrap_or_else(|| panic!("frame {k}: no depth0 range for box {:?}", x.b));
+        worst = worst.max((x.z - z).abs());
+        assert!(
+            (x.z - z).abs() < 1e-3,
+            "frame {k}: live range {} m, replayed depth0 {z} m",
+            x.z
+        );
+    }
+    println!(
+        "{} ranged detections, live - replayed depth0 range at most {:.1e} m",
+        ranged.len(),
+        worst
     );
 }

@@ -6,18 +6,19 @@
 //! that cam0 is; the target code reprojects its pixels (`target::depth::DepthCamera`). Its
 //! units are the device's (`[source] depth_scale`, metres per unit: RealSense 0.001).
 //!
-//! A device that fails is reopened with the rig's back-off, as a camera is; its frames are
-//! stamped like a camera's ([`super::clock::raw_frame_time`]).
+//! A device that fails or stalls is reopened with the rig's back-off, as a camera is (counted:
+//! `lost`, `reopens`); its frames are stamped like a camera's ([`super::clock::raw_frame_time`]).
+//! The queue to the consumer keeps the newest images: a slow consumer loses the oldest.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, Sender, bounded};
+use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
 
 use super::CameraError;
 use super::clock::raw_frame_time;
-use super::rig::{Device, Opener, RigOptions};
+use super::rig::{Device, Opener, RigOptions, stall_clock_start};
 use super::url::CameraUrl;
 use crate::target::depth::DepthImage;
 use crate::types::TimestampNs;
@@ -25,14 +26,20 @@ use crate::types::TimestampNs;
 /// Every wait checks the stop flag at least this often.
 const POLL: Duration = Duration::from_millis(100);
 
+/// Images queued for the consumer (the newest; 0.27 s at 30 Hz, more than a detector run).
+pub const QUEUE: usize = 8;
+
 /// What the depth thread saw.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct DepthStats {
     pub frames: u64,
     /// Buffers that could not be converted (short, wrong format).
     pub undecodable: u64,
-    /// Frames dropped because the consumer was behind (the queue holds a few).
+    /// Frames dropped because the consumer was behind (the queue holds the newest few).
     pub dropped: u64,
+    /// Times the device failed or stalled (each then reopened with back-off).
+    pub lost: u64,
+    /// Successful reopenings.
     pub reopens: u64,
 }
 
@@ -77,7 +84,7 @@ impl DepthCapture {
                 msg: format!("the depth stream gives {format:?}; expected Z16 (or Y16)"),
             });
         }
-        let (tx, rx) = bounded(4);
+        let (tx, rx) = bounded(QUEUE);
         let stats = Arc::new(Mutex::new(DepthStats::default()));
         let stop = Arc::new(AtomicBool::new(false));
         let reader = Reader {
@@ -86,6 +93,7 @@ impl DepthCapture {
             opener,
             opts,
             tx,
+            rx: rx.clone(),
             stats: stats.clone(),
             stop: stop.clone(),
         };
@@ -136,6 +144,8 @@ struct Reader {
     opener: Opener,
     opts: RigOptions,
     tx: Sender<(TimestampNs, DepthImage)>,
+    /// The queue's own receiver: a full queue gives up its oldest image for the newest.
+    rx: Receiver<(TimestampNs, DepthImage)>,
     stats: Arc<Mutex<DepthStats>>,
     stop: Arc<AtomicBool>,
 }
@@ -145,29 +155,65 @@ impl Reader {
         f(&mut self.stats.lock().unwrap_or_else(|e| e.into_inner()));
     }
 
+    fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+
+    /// Sleeps `d` in steps of at most [`POLL`]; false when stopped.
+    fn sleep(&self, d: Duration) -> bool {
+        let end = Instant::now() + d;
+        while !self.stopped() {
+            let left = end.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return true;
+            }
+            std::thread::sleep(left.min(POLL));
+        }
+        false
+    }
+
+    /// Queues an image; when the consumer is behind, the oldest queued image is dropped (and
+    /// counted) so that the newest depth is always there to pair with the newest frame.
+    fn send(&self, mut item: (TimestampNs, DepthImage)) {
+        loop {
+            match self.tx.try_send(item) {
+                Ok(()) => return,
+                Err(TrySendError::Full(back)) => {
+                    item = back;
+                    if self.rx.try_recv().is_ok() {
+                        self.bump(|s| s.dropped += 1);
+                    }
+                }
+                Err(TrySendError::Disconnected(_)) => return,
+            }
+        }
+    }
+
     fn run(self, first: Box<dyn Device>) {
         let name = self.url.device.display().to_string();
+        // A pipeline given a base time in the future stalls only from then on.
+        let mut last_frame = stall_clock_start(first.as_ref());
         let mut dev: Option<Box<dyn Device>> = Some(first);
         let mut backoff = self.opts.reopen_min;
-        let mut quiet = Duration::ZERO;
-        while !self.stop.load(Ordering::Relaxed) {
+        while !self.stopped() {
             let Some(d) = dev.as_mut() else {
-                std::thread::sleep(backoff.min(POLL));
-                quiet += backoff.min(POLL);
-                if quiet < backoff {
-                    continue;
+                if !self.sleep(backoff) {
+                    return;
                 }
-                quiet = Duration::ZERO;
                 match (self.opener)(&self.url) {
                     Ok(d) => {
                         tracing::warn!("{name} (depth): reopened");
                         self.bump(|s| s.reopens += 1);
                         backoff = self.opts.reopen_min;
+                        last_frame = stall_clock_start(d.as_ref());
                         dev = Some(d);
                     }
                     Err(e) => {
                         backoff = (backoff * 2).min(self.opts.reopen_max);
-                        tracing::warn!("{name} (depth): cannot reopen ({e})");
+                        tracing::warn!(
+                            "{name} (depth): cannot reopen ({e}); next try in {:.1} s",
+                            backoff.as_secs_f64()
+                        );
                     }
                 }
                 continue;
@@ -179,36 +225,31 @@ impl Reader {
                 let (t, _) = raw_frame_time(buf.stamp, buf.arrival_ns, exposure);
                 got = Some((t, format.decode_depth(buf.data, geom, self.scale_m)));
             });
-            match r {
-                Ok(_) => {
-                    quiet = if got.is_some() {
-                        Duration::ZERO
-                    } else {
-                        quiet + POLL
-                    };
-                    match got {
-                        Some((t, Ok(img))) => {
-                            self.bump(|s| s.frames += 1);
-                            if self.tx.try_send((t, img)).is_err() {
-                                self.bump(|s| s.dropped += 1);
-                            }
-                        }
-                        Some((_, Err(e))) => {
-                            self.bump(|s| s.undecodable += 1);
-                            tracing::warn!("{name} (depth): {e}");
-                        }
-                        None if quiet >= self.opts.stall_timeout => {
-                            tracing::warn!("{name} (depth): no frame for {quiet:?}; reopening");
-                            dev = None;
-                            quiet = Duration::ZERO;
-                        }
-                        None => {}
+            match (r, got) {
+                (Ok(_), Some((t, Ok(img)))) => {
+                    last_frame = Instant::now();
+                    self.bump(|s| s.frames += 1);
+                    self.send((t, img));
+                }
+                (Ok(_), Some((_, Err(e)))) => {
+                    last_frame = Instant::now();
+                    self.bump(|s| s.undecodable += 1);
+                    tracing::warn!("{name} (depth): {e}");
+                }
+                (Ok(_), None) => {
+                    if last_frame.elapsed() >= self.opts.stall_timeout {
+                        tracing::warn!(
+                            "{name} (depth): no frame for {:.1} s; reopening",
+                            last_frame.elapsed().as_secs_f64()
+                        );
+                        self.bump(|s| s.lost += 1);
+                        dev = None;
                     }
                 }
-                Err(e) => {
-                    tracing::warn!("{name} (depth): {e}; reopening");
+                (Err(e), _) => {
+                    tracing::warn!("{name} (depth): lost ({e}); reopening");
+                    self.bump(|s| s.lost += 1);
                     dev = None;
-                    quiet = Duration::ZERO;
                 }
             }
         }
@@ -223,9 +264,11 @@ mod tests {
     use crate::camera::rig::RawBuffer;
     use crate::link::clock::monotonic_ns;
 
-    /// A Z16 device giving `n` frames of one raw value.
+    /// A Z16 device giving `left` frames of one raw value, then nothing (or, `fails`, an
+    /// error: the device is gone).
     struct Fake {
         left: u32,
+        fails: bool,
     }
 
     impl Device for Fake {
@@ -235,6 +278,9 @@ mod tests {
             f: &mut dyn FnMut(RawBuffer<'_>),
         ) -> Result<bool, CameraError> {
             std::thread::sleep(Duration::from_millis(2));
+            if self.left == 0 && self.fails {
+                return Err(CameraError::device("/dev/video9", "No such device"));
+            }
             if self.left == 0 {
                 return Ok(false);
             }
@@ -273,8 +319,12 @@ mod tests {
 
     #[test]
     fn frames_come_out_in_millimetres_in_time_order() {
-        let opener: Opener =
-            Arc::new(|_: &CameraUrl| Ok(Box::new(Fake { left: 3 }) as Box<dyn Device>));
+        let opener: Opener = Arc::new(|_: &CameraUrl| {
+            Ok(Box::new(Fake {
+                left: 3,
+                fails: false,
+            }) as Box<dyn Device>)
+        });
         let url = CameraUrl::parse("v4l2:/dev/video9?format=Z16").unwrap();
         let mut d =
             DepthCapture::open(&url, 0.0001, opener.clone(), RigOptions::default()).unwrap();
@@ -299,5 +349,34 @@ mod tests {
             .err()
             .unwrap();
         assert!(e.to_string().contains("depth scale"), "{e}");
+    }
+
+    /// A depth device that disappears is reopened with back-off, the loss and the reopening
+    /// counted, and its frames resume; a stalled one too.
+    #[test]
+    fn a_lost_or_stalled_depth_device_is_reopened() {
+        for fails in [true, false] {
+            let opens = Arc::new(std::sync::atomic::AtomicU32::new(0));
+            let n = opens.clone();
+            let opener: Opener = Arc::new(move |_: &CameraUrl| {
+                n.fetch_add(1, Ordering::Relaxed);
+                Ok(Box::new(Fake { left: 2, fails }) as Box<dyn Device>)
+            });
+            let url = CameraUrl::parse("v4l2:/dev/video9?format=Z16").unwrap();
+            let opts = RigOptions {
+                stall_timeout: Duration::from_millis(50),
+                reopen_min: Duration::from_millis(1),
+                reopen_max: Duration::from_millis(4),
+                ..RigOptions::default()
+            };
+            let mut d = DepthCapture::open(&url, 0.001, opener, opts).unwrap();
+            for _ in 0..5 {
+                d.frames().recv_timeout(Duration::from_secs(5)).unwrap();
+            }
+            d.stop();
+            let s = d.stats();
+            assert!(s.lost >= 2 && s.reopens >= 2, "{s:?}");
+            assert!(opens.load(Ordering::Relaxed) >= 3);
+        }
     }
 }

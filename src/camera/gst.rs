@@ -13,6 +13,10 @@
 //! The appsink does not sync (a live camera's frames come as soon as they are captured, not a
 //! pipeline latency later); a file pipeline paces itself with `clocksync`. It keeps at most
 //! [`SINK_BUFFERS`] buffers and drops the oldest beyond, as a V4L2 queue does.
+//!
+//! A depth stream (`[source] depth = "gst:..."`: the depth code asks for `Z16`) takes
+//! 16-bit grey instead (`GRAY16_LE`, what a `Z16` node gives; `videoconvert` swaps a 16-bit
+//! PNG's big-endian samples without changing a value), handed on as `Z16` in device units.
 
 use super::CameraError;
 
@@ -22,13 +26,21 @@ pub const SINK_BUFFERS: u32 = 4;
 /// The name of rpeod's appsink in the pipeline.
 const SINK_NAME: &str = "rpeod_sink";
 
-/// The whole description rpeod launches: the user's pipeline, converted to 8-bit grey (a no-op
-/// when it already is), into rpeod's appsink.
-pub fn description(pipeline: &str) -> String {
+/// The whole description rpeod launches: the user's pipeline, converted to 8-bit grey (16-bit
+/// for a depth stream; a no-op when it already is), into rpeod's appsink.
+pub fn description(pipeline: &str, depth: bool) -> String {
+    let format = if depth { "GRAY16_LE" } else { "GRAY8" };
     format!(
         "{pipeline} ! videoconvert ! appsink name={SINK_NAME} sync=false drop=true \
-         max-buffers={SINK_BUFFERS} caps=video/x-raw,format=GRAY8"
+         max-buffers={SINK_BUFFERS} caps=video/x-raw,format={format}"
     )
+}
+
+#[cfg_attr(not(feature = "gstreamer"), allow(dead_code))]
+/// Whether `url` is opened as a depth stream: the depth code asks for `Z16` (or `Y16`).
+fn wants_depth(url: &super::CameraUrl) -> bool {
+    url.format
+        .is_some_and(|f| f.is_depth() || f == super::pixel::PixelFormat::Y16)
 }
 
 /// The error for a pipeline GStreamer cannot make: a missing element is named with where its
@@ -100,6 +112,8 @@ mod device {
         base_time_ns: Option<TimestampNs>,
         /// The caps `info` was read from.
         caps: Option<gst::Caps>,
+        /// A 16-bit depth stream (`GRAY16_LE`, handed on as `Z16`), not a grey camera.
+        depth: bool,
         geom: Geometry,
         /// Rows of the last frame, packed (GStreamer may pad rows to 4 bytes or hand its
         /// own strides in a video meta); reused per frame.
@@ -129,9 +143,10 @@ mod device {
                 .as_deref()
                 .ok_or_else(|| err("not a gst: URL".into()))?;
             gst::init().map_err(|e| err(format!("GStreamer does not initialise: {e}")))?;
+            let depth = super::wants_depth(url);
             let mut ctx = gst::ParseContext::new();
             let element = gst::parse::launch_full(
-                &description(pipeline_text),
+                &description(pipeline_text, depth),
                 Some(&mut ctx),
                 gst::ParseFlags::FATAL_ERRORS,
             )
@@ -165,6 +180,7 @@ mod device {
                     .map_err(|e| err(format!("{e}")))?,
                 base_time_ns,
                 caps: None,
+                depth,
                 geom: Geometry {
                     width: 0,
                     height: 0,
@@ -179,9 +195,10 @@ mod device {
             }
             dev.negotiate()?;
             tracing::info!(
-                "{text}: {}x{} GRAY8, base time {} ns on CLOCK_MONOTONIC",
+                "{text}: {}x{} {}, base time {} ns on CLOCK_MONOTONIC",
                 dev.geom.width,
                 dev.geom.height,
+                if depth { "GRAY16_LE" } else { "GRAY8" },
                 dev.pipeline.base_time().map_or(0, |t| t.nseconds())
             );
             Ok(dev)
@@ -301,7 +318,8 @@ mod device {
             );
             let frame = gst_video::VideoFrameRef::from_buffer_ref_readable(buffer, &self.info)
                 .map_err(|e| self.error(format!("an unmappable buffer: {e}")))?;
-            let (w, h) = (self.geom.width as usize, self.geom.height as usize);
+            let bytes = if self.depth { 2 } else { 1 };
+            let (w, h) = (self.geom.width as usize * bytes, self.geom.height as usize);
             let stride = frame.plane_stride()[0] as usize;
             let data = frame
                 .plane_data(0)
@@ -311,8 +329,9 @@ mod device {
                 let start = row * stride;
                 let Some(line) = data.get(start..start + w) else {
                     return Err(self.error(format!(
-                        "a buffer of {} bytes is too short for {w}x{h}",
-                        data.len()
+                        "a buffer of {} bytes is too short for {}x{h}",
+                        data.len(),
+                        self.geom.width
                     )));
                 };
                 self.packed.extend_from_slice(line);
@@ -326,7 +345,12 @@ mod device {
         }
 
         fn format(&self) -> (PixelFormat, Geometry) {
-            (PixelFormat::Grey, self.geom)
+            let format = if self.depth {
+                PixelFormat::Z16
+            } else {
+                PixelFormat::Grey
+            };
+            (format, self.geom)
         }
 
         fn exposure_ns(&self) -> Option<TimestampNs> {
@@ -351,10 +375,16 @@ mod tests {
 
     #[test]
     fn rpeods_tail_is_appended() {
-        let d = description("videotestsrc");
+        let d = description("videotestsrc", false);
         assert!(d.starts_with("videotestsrc ! videoconvert ! appsink name=rpeod_sink"));
         assert!(d.contains("caps=video/x-raw,format=GRAY8"), "{d}");
         assert!(d.contains("sync=false") && d.contains("drop=true"), "{d}");
+        let d = description("videotestsrc", true);
+        assert!(d.ends_with("caps=video/x-raw,format=GRAY16_LE"), "{d}");
+        let mut u = super::super::CameraUrl::parse("v4l2:/dev/video0").unwrap();
+        assert!(!wants_depth(&u));
+        u.format = Some(super::super::pixel::PixelFormat::Z16);
+        assert!(wants_depth(&u));
     }
 
     #[test]

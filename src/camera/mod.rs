@@ -34,7 +34,7 @@ use std::sync::{Arc, Mutex};
 use crate::calib::CameraCalibration;
 use crate::types::TimestampNs;
 
-pub use rig::{LiveFrame, Rig, RigOptions, RigStats};
+pub use rig::{LiveFrame, Rig, RigCounts, RigOptions, RigStats};
 pub use url::{CameraUrl, Layout};
 
 /// Everything that can go wrong with a live camera; each names the URL or device at fault.

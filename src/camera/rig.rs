@@ -57,7 +57,7 @@ pub trait Device: Send {
 }
 
 /// The instant from which a freshly opened device's stall timer runs.
-fn stall_clock_start(dev: &dyn Device) -> Instant {
+pub(super) fn stall_clock_start(dev: &dyn Device) -> Instant {
     let now = Instant::now();
     let wait = dev
         .first_frame_due_ns()
@@ -121,6 +121,27 @@ impl RigStats {
     pub fn get(c: &AtomicU64) -> u64 {
         c.load(Ordering::Relaxed)
     }
+
+    /// The counters as they stand (the service's report and status line).
+    pub fn counts(&self) -> RigCounts {
+        RigCounts {
+            frames: Self::get(&self.frames),
+            buffers: Self::get(&self.buffers),
+            undecodable: Self::get(&self.undecodable),
+            unpaired: Self::get(&self.unpaired),
+            reopens: Self::get(&self.reopens),
+        }
+    }
+}
+
+/// [`RigStats`] read at one moment.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct RigCounts {
+    pub frames: u64,
+    pub buffers: u64,
+    pub undecodable: u64,
+    pub unpaired: u64,
+    pub reopens: u64,
 }
 
 fn add(c: &AtomicU64, n: u64) {

@@ -86,13 +86,6 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
     }
     cfg.validate(std::path::Path::new("command line"))
         .context("invalid options")?;
-    if !cfg.source.depth.is_empty() {
-        tracing::warn!(
-            "[source] depth = {:?} is not read live by `rpeod run` (only `rpeod record` takes it); \
-             the target's range comes from the folder's depth0 or stereo",
-            cfg.source.depth
-        );
-    }
     let control =
         rpeod::service::Control::with_signals().context("cannot install the signal handlers")?;
     let report = rpeod::service::run(&cfg, &control).context("cannot start the service")?;

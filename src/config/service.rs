@@ -67,6 +67,10 @@ pub struct SourceConfig {
     pub depth: String,
     /// Metres per depth unit (RealSense: 0.001; D405: 0.0001).
     pub depth_scale: f64,
+    /// `rpeod run`: a detection's cam0 frame takes the depth frame nearest in time if within
+    /// this, ns; else it is not ranged (counted `unpaired`). Synchronised depth (a RealSense's
+    /// IR + depth) pairs within 1 ms; 20 ms covers an unsynchronised 30 Hz depth camera.
+    pub depth_tolerance_ns: i64,
     /// The depth camera's own calibration, an EuRoC camera `sensor.yaml` (intrinsics,
     /// resolution, `T_BS` in the body frame): a RealSense depth image is not registered to the
     /// IR camera. Empty = registered to cam0 (cam0's calibration).
@@ -90,6 +94,7 @@ impl Default for SourceConfig {
             loops: 1,
             depth: String::new(),
             depth_scale: 0.001,
+            depth_tolerance_ns: 20_000_000,
             depth_calibration: PathBuf::new(),
         }
     }
@@ -158,6 +163,9 @@ impl SourceConfig {
                 }
                 Ok(_) => {}
             }
+        }
+        if self.depth_tolerance_ns < 0 {
+            return bad("source.depth_tolerance_ns", "must be >= 0");
         }
         if !pos(self.depth_scale) {
             return bad(
@@ -328,5 +336,9 @@ mod tests {
         assert_eq!(parsed.camera_urls().unwrap().len(), 2);
         assert_eq!(parsed.rig_options().stereo_tolerance_ns, 500_000);
         assert!(toml::from_str::<SourceConfig>("camera = \"v4l2:/dev/video0\"\n").is_err());
+        assert_eq!(
+            invalid(|s| s.depth_tolerance_ns = -1),
+            Some("source.depth_tolerance_ns")
+        );
     }
 }

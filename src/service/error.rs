@@ -51,6 +51,22 @@ pub enum ServiceError {
     Link(#[from] LinkError),
     #[error(transparent)]
     Target(#[from] TargetError),
+    #[error(
+        "[source] depth {url} gives {}x{} images but its calibration ({calibration}) is {}x{}: \
+         set [source] depth_calibration to the depth camera's own sensor.yaml",
+        got.0, got.1, want.0, want.1
+    )]
+    DepthSize {
+        url: String,
+        got: (u32, u32),
+        calibration: String,
+        want: (u32, u32),
+    },
+    #[error(
+        "[source] depth is a live stream on our clock: its frames pair only with live frames \
+         ([source] kind = \"camera\" or imu = \"mavlink\"), not a replay on the recording's clock"
+    )]
+    DepthWithoutLiveFrames,
     #[error("[frontend] backend = \"gpu\": {0}")]
     Gpu(crate::gpu::GpuError),
     #[error("cannot start the {0} thread: {1}")]

@@ -19,6 +19,8 @@
 //! - [`odometry`]: the estimator seam ([`Odometry`]) and [`GroundTruthOdometry`]
 //!   (ground-truth replay, for motion-capture feeds and link tests; not VIO);
 //! - [`vio_odometry`]: [`VioOdometry`], the sliding-window VIO in that seam (the default);
+//! - [`depth`]: the target's range source (stereo, a folder's depth0, or `[source] depth` live,
+//!   paired with cam0 frames by time);
 //! - [`source`]: the sensor source seam ([`source::Source`]), the EuRoC replay and the live
 //!   cameras;
 //! - [`looped`]: a replay repeated on continuous time (`[source] loops`), for soak tests, and
@@ -28,6 +30,7 @@
 //! - [`stats`]: counters and latency percentiles for the status line.
 
 pub mod control;
+pub mod depth;
 pub mod error;
 pub mod ev_stream;
 pub mod health;

@@ -70,10 +70,12 @@ pub fn run_with(
     let o: Opened = startup::open(cfg, make_odometry)?;
     let (stereo, live_imu) = (o.stereo, o.live_imu);
     let estimator_name = o.odometry.name();
-    // The front end triangulates stereo ranges only when a detector needs them (no depth0).
-    let detector_wants_stereo = o.detector.as_ref().is_some_and(|(_, d)| d.is_none());
+    // The front end triangulates stereo ranges only when a detector needs them (no depth).
+    let detector_wants_stereo = o.detector.as_ref().is_some_and(|(_, d)| d.is_stereo());
 
-    let shared = Arc::new(Shared::new(cfg, live_imu));
+    let mut shared = Shared::new(cfg, live_imu);
+    shared.cameras = o.rig.as_ref().map(|r| r.stats());
+    let shared = Arc::new(shared);
     let (frame_tx, frame_rx) = drop_oldest::<Arc<Stamped<Frame>>>(cfg.source.frame_queue);
     let frames_dropped = frame_tx.drop_counter();
     let (det_tx, det_rx) = drop_oldest::<Arc<Stamped<Frame>>>(1);

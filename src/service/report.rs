@@ -29,6 +29,10 @@ pub struct RunReport {
     pub imu_gaps: u64,
     pub imu_spikes: u64,
     pub frames_in: u64,
+    /// With live cameras (`[source] kind = "camera"`): the rig's frames and device buffers,
+    /// buffers that could not be decoded, frames of a two-device rig dropped without a partner
+    /// within `stereo_tolerance_ns`, and reopenings of a lost or stalled device.
+    pub cameras: Option<crate::camera::RigCounts>,
     pub frames_dropped: u64,
     pub frames_tracked: u64,
     pub estimates: u64,
@@ -65,6 +69,9 @@ pub struct RunReport {
     pub imu_mavlink: Option<MavlinkImuStats>,
     /// Vision health: the final state, seconds per state, the transitions.
     pub vision: HealthSummary,
+    /// With `[source] depth`: the live depth stream (frames, drops, losses and reopenings) and
+    /// how detections paired with it.
+    pub depth: Option<super::depth::DepthReport>,
     /// Seconds since the autopilot's last HEARTBEAT at the end (None: never heard).
     pub autopilot_silent_s: Option<f64>,
     /// WATCHDOG=1 sent to systemd (0 without a watchdog).
@@ -110,6 +117,7 @@ impl RunReport {
             imu_gaps: Counters::get(&c.imu_gaps),
             imu_spikes: Counters::get(&c.imu_spikes),
             frames_in: Counters::get(&c.frames_in),
+            cameras: shared.cameras.as_ref().map(|s| s.counts()),
             frames_dropped,
             frames_tracked: Counters::get(&c.frames_tracked),
             estimates: Counters::get(&c.estimates),
@@ -135,6 +143,7 @@ impl RunReport {
             link: *lock(&shared.link),
             imu_mavlink: *lock(&shared.imu_mavlink),
             vision: run.vision.clone(),
+            depth: lock(&shared.depth).clone(),
             autopilot_silent_s: shared.autopilot_silent_s(),
             watchdog_pings: run.watchdog_pings,
             follow: lock(&shared.follow).clone(),
@@ -181,6 +190,29 @@ pub(super) fn status_line(
                 .map_or("none".to_string(), |o| format!("{:.3} ms", o as f64 * 1e-6)),
         ),
     };
+    let cameras = match &shared.cameras {
+        None => String::new(),
+        Some(s) => {
+            let c = s.counts();
+            format!(
+                "; cameras {} frames from {} buffers, unpaired {} undecodable {} reopened {}",
+                c.frames, c.buffers, c.unpaired, c.undecodable, c.reopens
+            )
+        }
+    };
+    let depth = match &*lock(&shared.depth) {
+        None => String::new(),
+        Some(d) => format!(
+            "; depth frames {} (dropped {}, undecodable {}), detections paired {} unpaired {}, lost {} reopened {}",
+            d.device.frames,
+            d.device.dropped,
+            d.device.undecodable,
+            d.paired,
+            d.unpaired,
+            d.device.lost,
+            d.device.reopens
+        ),
+    };
     format!(
         "{}; frames in {} dropped {} tracked {}; odometry {:.1} Hz (sent {}, degraded {}); latency frame->odometry median {:.1} ms p99 {:.1} ms (queue {:.1}, front end {:.1}, estimator {:.2} ms), imu->odometry median {:.2} ms; detector {} runs median {:.0} ms, {} detections, target {}; setpoints {}; timesync offset {}; link {}{}",
         health,
@@ -209,7 +241,8 @@ pub(super) fn status_line(
             )),
         link_summary(&lock(&shared.link)),
         imu,
-    )
+    ) + &cameras
+        + &depth
 }
 
 /// The link's counters for the status line: what came from the autopilot, what was refused.
@@ -232,4 +265,56 @@ fn link_summary(l: &LinkCounters) -> String {
         s += &format!(", socket errors {}", l.socket_errors);
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+    use std::sync::atomic::Ordering;
+
+    use super::*;
+    use crate::camera::RigStats;
+    use crate::config::Config;
+    use crate::service::depth::DepthReport;
+
+    /// The live cameras' and the depth stream's counters are on the status line, only when
+    /// there are such devices.
+    #[test]
+    fn the_status_line_counts_cameras_and_depth() {
+        let mut shared = Shared::new(&Config::default(), true);
+        let line = status_line(&shared, 0, &mut (Instant::now(), 0), "vision tracking");
+        assert!(
+            !line.contains("cameras") && !line.contains("depth"),
+            "{line}"
+        );
+        let rig = Arc::new(RigStats::default());
+        for (c, n) in [
+            (&rig.frames, 40),
+            (&rig.buffers, 86),
+            (&rig.unpaired, 3),
+            (&rig.undecodable, 2),
+            (&rig.reopens, 1),
+        ] {
+            c.fetch_add(n, Ordering::Relaxed);
+        }
+        shared.cameras = Some(rig.clone());
+        *lock(&shared.depth) = Some(DepthReport {
+            paired: 5,
+            unpaired: 2,
+            ..DepthReport::default()
+        });
+        let line = status_line(&shared, 0, &mut (Instant::now(), 0), "vision tracking");
+        assert!(
+            line.contains(
+                "; cameras 40 frames from 86 buffers, unpaired 3 undecodable 2 reopened 1"
+            ),
+            "{line}"
+        );
+        assert!(line.contains("detections paired 5 unpaired 2"), "{line}");
+        // What the report takes is what the rig counted.
+        let c = shared.cameras.as_ref().unwrap().counts();
+        assert_eq!((c.frames, c.unpaired, c.undecodable), (40, 3, 2));
+        rig.unpaired.fetch_add(1, Ordering::Relaxed);
+        assert_eq!(shared.cameras.as_ref().unwrap().counts().unpaired, 4);
+    }
 }

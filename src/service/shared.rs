@@ -106,6 +106,10 @@ pub(super) struct Shared {
     pub ingest_s: Mutex<Option<f64>>,
     /// The MAVLink IMU ingest's counters (`[source] imu = "mavlink"`), else None.
     pub imu_mavlink: Mutex<Option<MavlinkImuStats>>,
+    /// The live cameras' counters (`[source] kind = "camera"`), else None.
+    pub cameras: Option<std::sync::Arc<crate::camera::RigStats>>,
+    /// The live depth stream's counters (`[source] depth`, set by the detector thread).
+    pub depth: Mutex<Option<super::depth::DepthReport>>,
     /// What follow did (set by the send thread when it ends).
     pub follow: Mutex<Option<FollowReport>>,
     /// Set when the send thread has ended (its stop path may still talk to the autopilot after
@@ -150,6 +154,8 @@ impl Shared {
             link: Mutex::new(LinkCounters::default()),
             ingest_s: Mutex::new(None),
             imu_mavlink: Mutex::new(live_imu.then(MavlinkImuStats::default)),
+            cameras: None,
+            depth: Mutex::new(None),
             follow: Mutex::new(None),
             link_tx_done: AtomicBool::new(false),
             imu_queue_full: AtomicBool::new(false),

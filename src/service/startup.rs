@@ -1,6 +1,7 @@
 //! Start-up: the checks a configuration must pass before anything runs (each refusal a
 //! [`ServiceError`] naming the key or the fix), then the sequence, its calibration, the
-//! estimator, the detector and the link, opened in that order. Everything that can fail before
+//! cameras, the estimator, the detector with its range source (`[source] depth` live, depth0,
+//! stereo) and the link, opened in that order. Everything that can fail before
 //! READY=1 fails here; once running, problems are logged, not fatal.
 
 use std::path::PathBuf;
@@ -8,6 +9,7 @@ use std::sync::Arc;
 
 use nalgebra::Isometry3;
 
+use super::depth::{LiveDepth, TargetDepth};
 use super::error::ServiceError;
 use super::odometry::Odometry;
 use crate::calib::CameraCalibration;
@@ -34,8 +36,9 @@ pub(super) struct Opened {
     /// `[source] imu = "mavlink"`: the IMU comes from PX4, frames replay live on our clock.
     pub live_imu: bool,
     pub odometry: Box<dyn Odometry>,
-    /// The detector and the folder's depth0 stream (None without one), when `[target] model`.
-    pub detector: Option<(Detector, Option<DepthStream>)>,
+    /// The detector and where its ranges come from (live depth, the folder's depth0, stereo),
+    /// when `[target] model`.
+    pub detector: Option<(Detector, TargetDepth)>,
     pub link: Option<Arc<Link>>,
     /// `[mavlink] t_flu_imu`: the IMU body in PX4's FLU body.
     pub t_flu_imu: Isometry3<f64>,
@@ -79,16 +82,17 @@ pub(super) fn open(
     if seq.imu.is_none() && !live_imu {
         return Err(ServiceError::MissingStream(root.clone(), "imu0"));
     }
+    // One opener for the cameras and the depth stream: a `gst:` base time is each pipeline's.
+    let base = Some(cfg.source.replay_start_mono_ns).filter(|&t| t > 0);
+    let opener = crate::camera::opener(base);
     let rig = if live_cameras {
         let cam1 = seq.cam1.as_ref().map(|c| &c.calib);
         let urls = cfg.source.camera_urls()?;
-        let base = Some(cfg.source.replay_start_mono_ns).filter(|&t| t > 0);
-        let opener = crate::camera::opener(base);
         Some(Rig::open(
             &urls,
             &cam0,
             cam1,
-            opener,
+            opener.clone(),
             cfg.source.rig_options(),
         )?)
     } else {
@@ -108,10 +112,23 @@ pub(super) fn open(
         Some(w) => tracing::warn!("estimator: {}: {w}", odometry.name()),
         None => tracing::info!("estimator: {}", odometry.name()),
     }
+    let live_depth = !cfg.source.depth.is_empty();
+    if live_depth && !(live_cameras || live_imu) {
+        return Err(ServiceError::DepthWithoutLiveFrames);
+    }
     let detector = if cfg.target.model.as_os_str().is_empty() {
+        if live_depth {
+            tracing::warn!(
+                "[source] depth = {:?} ranges the target only: without [target] model it is not opened",
+                cfg.source.depth
+            );
+        }
         None
     } else {
-        Some(open_detector(cfg, &root, stereo, &cam0)?)
+        let live = live_depth
+            .then(|| LiveDepth::open(cfg, &cam0, opener))
+            .transpose()?;
+        Some(open_detector(cfg, &root, stereo, &cam0, live)?)
     };
     let link = open_link(cfg)?;
     let t_flu_imu = cfg.mounting().expect("validated with the config");
@@ -156,14 +173,16 @@ fn open_sequence(
     Ok((root, seq))
 }
 
-/// `[target] model` and the folder's depth0 stream (with neither depth nor stereo, detections
-/// cannot be localised: said once here).
+/// `[target] model` and its range source: the live depth stream when opened, else the
+/// folder's depth0 stream, else stereo (with neither depth nor stereo, detections cannot be
+/// localised: said once here).
 fn open_detector(
     cfg: &Config,
     root: &std::path::Path,
     stereo: bool,
     cam0: &CameraCalibration,
-) -> Result<(Detector, Option<DepthStream>), ServiceError> {
+    live: Option<LiveDepth>,
+) -> Result<(Detector, TargetDepth), ServiceError> {
     let opts = DetectorOptions {
         threads: cfg.target.detector_threads,
         ..DetectorOptions::default()
@@ -172,6 +191,15 @@ fn open_detector(
         path: cfg.target.model.clone(),
         err,
     })?;
+    if let Some(live) = live {
+        if root.join("mav0/depth0").is_dir() {
+            tracing::info!(
+                "{}: its depth0 stream is not read: [source] depth is live",
+                root.display()
+            );
+        }
+        return Ok((d, TargetDepth::Live(Box::new(live))));
+    }
     let depth = DepthStream::open(root)?
         .map(|d| d.for_cam0(cam0))
         .transpose()?;
@@ -188,7 +216,7 @@ fn open_detector(
             );
         }
     }
-    Ok((d, depth))
+    Ok((d, depth.map_or(TargetDepth::Stereo, TargetDepth::Folder)))
 }
 
 /// `[mavlink] url`, or None (estimates then go nowhere).

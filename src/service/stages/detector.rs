@@ -1,5 +1,6 @@
 //! The detector thread: YOLO on the newest frame only (a one-slot drop-oldest queue), the best
-//! box of `[target] class` ranged from the depth0 stream or, without one, the front end's stereo
+//! box of `[target] class` ranged from the live depth stream (`[source] depth`, paired by time,
+//! `service::depth`), the folder's depth0 stream or, without either, the front end's stereo
 //! matches inside it, localised with the estimated pose at the frame's time, into the target
 //! track the follow mode steers by.
 
@@ -14,11 +15,12 @@ use crate::config::Config;
 use crate::dataset::player::Frame;
 use crate::detector::Detector;
 use crate::geometry::Camera;
+use crate::service::depth::TargetDepth;
 use crate::service::error::ServiceError;
 use crate::service::shared::{POLL, Shared, Stamped, lock};
 use crate::service::stats::Counters;
+use crate::target::BoxPx;
 use crate::target::track::UpdateOutcome;
-use crate::target::{BoxPx, DepthStream};
 use crate::types::TimestampNs;
 
 /// Starts the detector thread on cam0's frames from `det_rx`. `depth_shift` maps a frame's
@@ -26,7 +28,7 @@ use crate::types::TimestampNs;
 pub(in crate::service) fn start(
     shared: Arc<Shared>,
     cfg: &Config,
-    (mut det, depth): (Detector, Option<DepthStream>),
+    (mut det, mut depth): (Detector, TargetDepth),
     cam0: &CameraCalibration,
     depth_shift: TimestampNs,
     det_rx: Receiver<Arc<Stamped<Frame>>>,
@@ -38,12 +40,21 @@ pub(in crate::service) fn start(
         let mut warned_pose = false;
         loop {
             crate::service::heartbeat::beat();
+            if let TargetDepth::Live(live) = &mut depth {
+                live.drain();
+                *lock(&shared.depth) = Some(live.report());
+            }
             let m = match det_rx.recv_timeout(POLL) {
                 Ok(m) => m,
                 Err(RecvTimeoutError::Timeout) if !shared.stopped() => continue,
                 Err(_) => break,
             };
             let t = m.v.t_ns;
+            // This frame's depth, before the detector's run lets the device's queue overflow.
+            let paired = match &mut depth {
+                TargetDepth::Live(live) => live.pair(t),
+                _ => None,
+            };
             let rgb = image::DynamicImage::ImageLuma8(m.v.cam0.clone()).to_rgb8();
             let t0 = Instant::now();
             let dets = match det.detect(&rgb) {
@@ -66,8 +77,8 @@ pub(in crate::service) fn start(
             };
             Counters::add(&shared.counters.detections, 1);
             let b = BoxPx::from(best);
-            let z = match depth.as_ref().map(|d| d.load(t - depth_shift, 2_000_000)) {
-                None => lock(&shared.stereo_points)
+            let z = match &mut depth {
+                TargetDepth::Stereo => lock(&shared.stereo_points)
                     .iter()
                     .find(|e| e.0 == t)
                     .and_then(|e| {
@@ -80,23 +91,32 @@ pub(in crate::service) fn start(
                             2,
                         )
                     }),
-                Some(r) => match r {
-                    Ok(Some(img)) => depth.as_ref().and_then(|d| {
-                        d.range(
-                            &img,
-                            &camera,
-                            &b,
-                            tc.depth_window,
-                            tc.min_depth_m,
-                            tc.max_depth_m,
-                        )
-                    }),
+                TargetDepth::Folder(d) => match d.load(t - depth_shift, 2_000_000) {
+                    Ok(Some(img)) => d.range(
+                        &img,
+                        &camera,
+                        &b,
+                        tc.depth_window,
+                        tc.min_depth_m,
+                        tc.max_depth_m,
+                    ),
                     Ok(None) => None,
                     Err(e) => {
                         tracing::warn!("depth: {e}");
                         None
                     }
                 },
+                TargetDepth::Live(live) => {
+                    let z = live.range(
+                        paired.as_ref(),
+                        &camera,
+                        &b,
+                        tc.depth_window,
+                        (tc.min_depth_m, tc.max_depth_m),
+                    );
+                    *lock(&shared.depth) = Some(live.report());
+                    z
+                }
             };
             let Some(z) = z else { continue };
             let Some(t_w_b) = shared.pose_at(t) else {
@@ -108,7 +128,16 @@ pub(in crate::service) fn start(
             };
             if let Some(p) = crate::target::localise(&camera, &b, z, &t_w_b, &t_b_c) {
                 let outcome = lock(&shared.target).update(t, &p);
-                tracing::debug!("target at {p:?} ({outcome:?}), range {z:.2} m");
+                tracing::debug!(
+                    "target: frame {t} ns box [{},{},{},{}] range {z} m, world [{:.3},{:.3},{:.3}] ({outcome:?})",
+                    b.x1,
+                    b.y1,
+                    b.x2,
+                    b.y2,
+                    p.x,
+                    p.y,
+                    p.z
+                );
                 if matches!(outcome, UpdateOutcome::Accepted | UpdateOutcome::Started) {
                     Counters::add(&shared.counters.target_updates, 1);
                 }
