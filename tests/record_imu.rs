@@ -208,6 +208,7 @@ fn record_with_the_mavlink_imu_until_sigterm() {
         rig,
         Some(imu),
         None,
+        None,
         &|| control.stop_requested(),
         &mut |p| {
             lines += 1;

@@ -1,5 +1,8 @@
 //! One `rpeod record` run: the rig's frames, PX4's IMU and the depth stream into one
-//! [`Recorder`], until the caller says stop (SIGTERM, SIGINT, `--duration`).
+//! [`Recorder`], until the caller says stop (SIGTERM, SIGINT) or the frames span `--duration`
+//! (counted on the frames' own stamps from the first one written: the time the devices take to
+//! open, a `gst:` base time in the future and the wait for PX4's first IMU sample are not part
+//! of it).
 //!
 //! The IMU and depth come from their own threads through channels and are written whenever a
 //! camera frame is (and once more at the end), so the writer has one owner and every CSV is
@@ -59,16 +62,20 @@ impl std::fmt::Display for Progress {
     }
 }
 
-/// Records until `stopped()`; `progress` is called about once a second. An I/O error ends the
-/// run (the folder is still flushed) and is returned.
+/// Records until `stopped()` or until a frame comes `limit` after the first frame written (not
+/// written itself: 5 s at 20 Hz is 100 frames); `progress` is called about once a second. An
+/// I/O error ends the run (the folder is still flushed) and is returned.
 pub fn record(
     mut rec: Recorder,
     rig: Rig,
     mut imu: Option<ImuCapture>,
     mut depth: Option<DepthCapture>,
+    limit: Option<Duration>,
     stopped: &dyn Fn() -> bool,
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<SessionReport, DatasetError> {
+    let limit_ns = limit.map(|l| l.as_nanos().min(i64::MAX as u128) as i64);
+    let mut first_ns = None;
     let stats = rig.stats();
     let t0 = Instant::now();
     let mut last_progress = Instant::now();
@@ -81,13 +88,21 @@ pub fn record(
             drain(&mut rec, imu_rx.as_ref(), depth_rx.as_ref())?;
             if imu_rx.is_some() && rec.imu_samples() == 0 {
                 before_imu += 1;
-                return Ok(());
+                return Ok(true);
             }
-            rec.write(&f)
+            let first = *first_ns.get_or_insert(f.t_ns);
+            if limit_ns.is_some_and(|l| f.t_ns - first >= l) {
+                return Ok(false);
+            }
+            rec.write(&f).map(|()| true)
         })();
-        if let Err(e) = r {
-            error = Some(e);
-            return false;
+        match r {
+            Ok(true) => {}
+            Ok(false) => return false,
+            Err(e) => {
+                error = Some(e);
+                return false;
+            }
         }
         if last_progress.elapsed() >= Duration::from_secs(1) {
             last_progress = Instant::now();

@@ -3,7 +3,7 @@
 //! either way.
 
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Context as _;
 use rpeod::calib::{CameraCalibration, ImuCalibration};
@@ -34,7 +34,8 @@ pub struct Args {
     /// The ASL folder to write (created; holds mav0/).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Stop after S seconds (default: until SIGINT/SIGTERM).
+    /// Stop once the frames span S seconds, counted from the first frame written (default:
+    /// until SIGINT/SIGTERM).
     #[arg(long, value_name = "S")]
     pub duration: Option<f64>,
 }
@@ -83,7 +84,10 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
     if a.out.join("mav0").exists() {
         anyhow::bail!("{}: already holds a recording (mav0/)", a.out.display());
     }
-    let opener: rpeod::camera::rig::Opener = rpeod::camera::opener(None);
+    // `[source] replay_start_mono_ns`: the `gst:` pipelines' common base time (file pipelines
+    // playing a recording in step, and with a simulated autopilot's IMU).
+    let base = Some(ctx.config.source.replay_start_mono_ns).filter(|&t| t > 0);
+    let opener: rpeod::camera::rig::Opener = rpeod::camera::opener(base);
     let opts = ctx.config.source.rig_options();
     let rate = urls.iter().find_map(|u| u.fps).unwrap_or(20.0);
     // With --camchain, the imported calibration goes into sensor.yaml (and the sizes must match
@@ -156,10 +160,9 @@ pub fn run(ctx: &Context, a: Args) -> anyhow::Result<()> {
     .context("cannot create the recording")?;
     let control =
         rpeod::service::Control::with_signals().context("cannot install the signal handlers")?;
-    let t0 = Instant::now();
     let limit = a.duration.map(Duration::from_secs_f64);
-    let stopped = || control.stop_requested() || limit.is_some_and(|l| t0.elapsed() >= l);
-    let report = rpeod::camera::session::record(rec, rig, imu, depth, &stopped, &mut |p| {
+    let stopped = || control.stop_requested();
+    let report = rpeod::camera::session::record(rec, rig, imu, depth, limit, &stopped, &mut |p| {
         eprint!("\r{p}   ")
     });
     eprintln!();
