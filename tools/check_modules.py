@@ -1,12 +1,13 @@
 #!/usr/bin/env python3
 """Import-cycle check for the rpeod library (Python standard library only).
 
-usage: check_modules.py [--src DIR] [--graph]
+usage: check_modules.py [--src DIR] [--graph] [--self-test]
 
 Reads every `.rs` file of the library under src/ (not the binary's main.rs and cli/), resolves
 each module reference in code (`use crate::...`, `crate::x::...` in expressions and types,
 `super::` and `self::` paths, paths through a child module, re-exports such as
-`pub use engine::Engine`) to the file that defines it, and reports:
+`pub use engine::Engine`, inline `mod name { ... }` blocks, whose paths start from them) to the
+file that defines it, and reports:
 
   - cycles between top-level modules (src/<name>.rs or src/<name>/), and
   - cycles between sibling files inside each module folder (e.g. detector/plan <-> kernels);
@@ -30,6 +31,30 @@ ALLOWED = {
 }
 
 IDENT = re.compile(r'[A-Za-z_][A-Za-z0-9_]*')
+INLINE_MOD = re.compile(r'\bmod\s+([A-Za-z_][A-Za-z0-9_]*)\s*\{')
+
+
+def inline_modules(code):
+    """(start, end, name) of every inline `mod name { ... }` in a file, outer ones first."""
+    spans = []
+    for m in INLINE_MOD.finditer(code):
+        depth, j = 0, m.end() - 1
+        while j < len(code):
+            if code[j] == '{':
+                depth += 1
+            elif code[j] == '}':
+                depth -= 1
+                if depth == 0:
+                    j += 1
+                    break
+            j += 1
+        spans.append((m.start(), j, m.group(1)))
+    return spans
+
+
+def scope_at(spans, pos):
+    """The inline modules (outermost first) that the position `pos` of a file is inside."""
+    return tuple(name for start, end, name in spans if start < pos < end)
 
 
 def strip_code(text):
@@ -171,25 +196,37 @@ class Crate:
         for m in self.modules:
             if m:
                 self.children[m[:-1]].add(m[-1])
+        # Inline modules (`mod device { ... }` inside a file): their items are the file's, but
+        # paths written inside them start from them (`super::` is the file's module).
+        self.inline = {m: inline_modules(code) for m, (_, code) in self.files.items()}
+        for m, spans in self.inline.items():
+            for start, _, name in spans:
+                self.children[m + scope_at(spans, start)].add(name)
         self.reexports = {m: self._reexports(m, code) for m, (_, code) in self.files.items()}
 
     def _reexports(self, mod, code):
-        """`pub use a::b::Name;` in `mod` -> {Name: resolved path}."""
+        """`pub use a::b::Name;` in `mod` -> {Name: resolved path}; names from an external crate
+        (or an item the tool cannot place) are left out."""
         names = {}
         for m in re.finditer(r'\bpub(\s*\([^)]*\))?\s+use\s+', code):
+            scope = scope_at(self.inline[mod], m.start())
             paths, _ = parse_use_tree(code, m.end())
             for p in paths:
                 if len(p) >= 2 and p[-1] != 'self':
-                    names[p[-1]] = self.absolute(mod, p)
+                    target = self.absolute(mod, p, scope)
+                    if target is not None:
+                        names[p[-1]] = target
         return names
 
-    def absolute(self, mod, path):
-        """A path written in module `mod`, made absolute (a tuple from the crate root)."""
+    def absolute(self, mod, path, scope=()):
+        """A path written in module `mod` (inside its inline modules `scope`), made absolute (a
+        tuple from the crate root)."""
         path = list(path)
         if not path:
             return None
         if path[0] == 'crate':
             return tuple(path[1:])
+        mod = tuple(mod) + tuple(scope)
         base = list(mod)
         if path[0] == 'self':
             return tuple(base + path[1:])
@@ -224,15 +261,16 @@ class Crate:
         refs = []
         start = re.compile(r'(?<![A-Za-z0-9_:])(crate|super|self|[a-z_][a-z0-9_]*)\s*::')
         for mod, (rel, code) in sorted(self.files.items()):
-            local_children = self.children.get(mod, set())
             for m in start.finditer(code):
                 first = m.group(1)
+                scope = scope_at(self.inline[mod], m.start())
+                local_children = self.children.get(mod + scope, set())
                 if first not in ('crate', 'super', 'self') and first not in local_children:
                     continue
                 paths, _ = parse_use_tree(code, m.start())
                 line = code.count('\n', 0, m.start()) + 1
                 for p in paths:
-                    target = self.resolve(self.absolute(mod, p))
+                    target = self.resolve(self.absolute(mod, p, scope))
                     if target is None or target == mod:
                         continue
                     refs.append((mod, target, rel, line, '::'.join(p)))
@@ -297,12 +335,47 @@ def report(folder, edges, evidence, seen):
     return bad
 
 
+def self_test():
+    """Resolution cases on a small generated crate (CI runs it): an inline module re-exported
+    without `self::`, paths written inside it (its `super::` is the file's module), and a
+    re-export from an external crate."""
+    import tempfile
+    files = {
+        'lib.rs': 'pub mod a;\npub mod b;\n',
+        'a/mod.rs': 'pub mod cam;\npub struct E;\n',
+        'a/cam.rs': 'pub use device::Dev;\npub use serde::Serialize;\n'
+                    'mod device {\n    use super::super::E;\n    use crate::b::B;\n'
+                    '    pub struct Dev;\n}\n',
+        'b.rs': 'pub struct B;\npub fn f(_: crate::a::cam::Dev) {}\n',
+    }
+    with tempfile.TemporaryDirectory() as d:
+        for rel, text in files.items():
+            os.makedirs(os.path.dirname(os.path.join(d, rel)), exist_ok=True)
+            with open(os.path.join(d, rel), 'w', encoding='utf-8') as f:
+                f.write(text)
+        crate = Crate(d)
+        got = {(frm, to, p) for frm, to, _, _, p in crate.references()}
+    want = {
+        (('a', 'cam'), ('a',), 'super::super::E'),
+        (('a', 'cam'), ('b',), 'crate::b::B'),
+        (('b',), ('a', 'cam'), 'crate::a::cam::Dev'),
+    }
+    assert want <= got, f'missing {want - got} in {got}'
+    assert not any(to == () for _, to, _ in got), got
+    assert crate.reexports[('a', 'cam')] == {'Dev': ('a', 'cam', 'device', 'Dev')}, crate.reexports
+    print('check_modules self-test: ok')
+    return 0
+
+
 def main():
     here = os.path.dirname(os.path.abspath(__file__))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--src', default=os.path.join(here, '..', 'src'))
     ap.add_argument('--graph', action='store_true', help='also print every top-level edge')
+    ap.add_argument('--self-test', action='store_true', help='check the resolver on a small generated crate')
     a = ap.parse_args()
+    if a.self_test:
+        return self_test()
     crate = Crate(a.src)
     refs = crate.references()
 

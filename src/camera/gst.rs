@@ -66,7 +66,7 @@ pub fn parse_error(url: &str, missing: &[String], msg: &str) -> CameraError {
 }
 
 #[cfg(feature = "gstreamer")]
-pub use self::device::{GstDevice, open};
+pub use device::{GstDevice, open};
 
 #[cfg(not(feature = "gstreamer"))]
 pub fn open(
