@@ -18,7 +18,7 @@ use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
 
 use super::CameraError;
 use super::clock::raw_frame_time;
-use super::rig::{Device, Opener, RigOptions, stall_clock_start};
+use super::device::{Device, Opener, RigOptions, stall_clock_start};
 use super::url::CameraUrl;
 use crate::target::depth::DepthImage;
 use crate::types::TimestampNs;
@@ -260,8 +260,8 @@ impl Reader {
 mod tests {
     use super::*;
     use crate::camera::clock::{BufferStamp, RawStamp};
+    use crate::camera::device::RawBuffer;
     use crate::camera::pixel::{Geometry, PixelFormat};
-    use crate::camera::rig::RawBuffer;
     use crate::link::clock::monotonic_ns;
 
     /// A Z16 device giving `left` frames of one raw value, then nothing (or, `fails`, an

@@ -1,6 +1,6 @@
 //! `gst:PIPELINE` cameras (the cargo feature `gstreamer`): a user's `gst-launch-1.0` description
 //! with rpeod's own tail appended (`videoconvert`, then an appsink taking GRAY8), behind the
-//! same [`Device`](super::rig::Device) seam as V4L2, so that stalls, reopening, pairing and the
+//! same [`Device`](super::device::Device) seam as V4L2, so that stalls, reopening, pairing and the
 //! resolution check are the rig's.
 //!
 //! Time: the pipeline is made to run on GStreamer's system clock of type CLOCK_MONOTONIC, our
@@ -72,7 +72,7 @@ pub use device::{GstDevice, open};
 pub fn open(
     url: &super::CameraUrl,
     _base_time_ns: Option<crate::types::TimestampNs>,
-) -> Result<Box<dyn super::rig::Device>, CameraError> {
+) -> Result<Box<dyn super::device::Device>, CameraError> {
     Err(CameraError::Url {
         url: url.text.clone(),
         msg: "gst: needs the `gstreamer` cargo feature, not built into this rpeod".into(),
@@ -91,8 +91,8 @@ mod device {
 
     use super::super::CameraError;
     use super::super::clock::{RawStamp, pipeline_clock_time};
+    use super::super::device::{Device, RawBuffer};
     use super::super::pixel::{Geometry, PixelFormat};
-    use super::super::rig::{Device, RawBuffer};
     use super::super::url::CameraUrl;
     use super::{SINK_NAME, description, parse_error};
     use crate::types::TimestampNs;

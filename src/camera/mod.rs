@@ -5,9 +5,12 @@
 //! - [`pixel`]: pixel formats (GREY/Y8, Y16, Y8I, YUYV, MJPG) to 8-bit grey, side-by-side split;
 //! - [`clock`]: a buffer's timestamp onto our clock (CLOCK_MONOTONIC), or its arrival time;
 //! - [`pairing`]: stereo from two devices, paired by time within a tolerance;
-//! - [`rig`]: the cameras of a run as one stream of frames (one capture thread per device,
-//!   decoding, pairing, reopening a device that disappears or stalls), over the [`rig::Device`]
-//!   seam so that everything above the ioctls is tested without hardware;
+//! - [`device`]: the [`device::Device`] seam (a V4L2 node, a `gst:` pipeline, recorded buffers
+//!   in tests, so that everything above the ioctls is tested without hardware), the `Opener`
+//!   and the rig's timing options;
+//! - [`rig`]: the cameras of a run as one stream of frames: `capture` (one thread per device,
+//!   decoding, reopening a device that disappears or stalls) and `assemble` (mono, side by
+//!   side, Y8I, or two devices paired by time);
 //! - [`v4l2`]: that seam on a V4L2 node (the `v4l` crate, memory-mapped streaming; the cargo
 //!   feature `v4l2`, on by default) and the device listing of `rpeod devices`;
 //! - [`gst`]: that seam on a GStreamer pipeline ending in an appsink (the cargo feature
@@ -16,8 +19,11 @@
 //! - [`record`]: a live rig written as an EuRoC ASL folder (with `imu0/`, `depth0/`);
 //! - [`session`]: one `rpeod record` run (rig, PX4's IMU, depth) into that folder.
 
+mod assemble;
+mod capture;
 pub mod clock;
 pub mod depth;
+pub mod device;
 pub mod gst;
 pub mod pairing;
 pub mod pixel;
@@ -75,7 +81,7 @@ impl CameraError {
 /// instant, e.g. `[source] replay_start_mono_ns`) is the running-time origin of each `gst:`
 /// pipeline's first opening only: a pipeline reopened after a failure starts when it plays
 /// again, not back in the past.
-pub fn opener(gst_base_time_ns: Option<TimestampNs>) -> rig::Opener {
+pub fn opener(gst_base_time_ns: Option<TimestampNs>) -> device::Opener {
     let opened: Mutex<HashSet<String>> = Mutex::new(HashSet::new());
     Arc::new(move |url: &CameraUrl| {
         if url.pipeline.is_none() {

@@ -1,160 +1,27 @@
 //! The cameras of one run as one stream of stamped grey frames: one capture thread per device
-//! (each decodes its own buffers, so two devices convert in parallel), then either the frames
-//! as they come (mono, a side-by-side device split in two, a Y8I pair) or two devices' frames
-//! paired by time.
+//! (`capture`: decoding, reopening a device that disappears or stalls), then the frames
+//! assembled as the rig's plan says (`assemble`: mono, a side-by-side device split in two, a
+//! Y8I pair, or two devices' frames paired by time).
 //!
-//! Resilience: a device that fails (unplugged, an I/O error) or gives no frame for
-//! `stall_timeout` is closed, logged and reopened with a doubling back-off while the rig goes
-//! on; meanwhile no frames come, which is what the service's health sees. A reopened device
-//! must again give the calibrated size.
+//! Resilience: a failed or stalled device is reopened with back-off while the rig goes on;
+//! meanwhile no frames come, which is what the service's health sees. A reopened device must
+//! again give the calibrated size.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::{Duration, Instant};
+use std::sync::atomic::{AtomicBool, Ordering};
 
-use crossbeam_channel::{Sender, bounded};
-use image::GrayImage;
+use crossbeam_channel::bounded;
 
-use super::clock::{RawStamp, StampSource, raw_frame_time};
-use super::pairing::{Side, StereoPairer};
-use super::pixel::{Decoded, Geometry, PixelFormat, split_sbs};
-use super::url::{CameraUrl, Layout};
+use super::assemble::{Captured, Plan, assemble};
+use super::capture::{Capture, POLL, add, camera_size};
+use super::pairing::StereoPairer;
+use super::url::CameraUrl;
 use super::{CameraError, check_resolution};
 use crate::calib::CameraCalibration;
-use crate::types::TimestampNs;
 
-/// Every wait checks the stop flag at least this often.
-const POLL: Duration = Duration::from_millis(100);
-
-/// One filled buffer, as a device hands it over.
-pub struct RawBuffer<'a> {
-    /// The bytes the driver used.
-    pub data: &'a [u8],
-    pub stamp: RawStamp,
-    /// CLOCK_MONOTONIC when it was dequeued, ns.
-    pub arrival_ns: TimestampNs,
-}
-
-/// An opened, streaming device as the rig sees it: the V4L2 layer implements it over ioctls,
-/// the tests over recorded buffers.
-pub trait Device: Send {
-    /// Waits up to `timeout` for the next filled buffer and hands it to `f`. `Ok(false)`: none
-    /// came in time; an error: the device failed (it is then reopened).
-    fn next(
-        &mut self,
-        timeout: Duration,
-        f: &mut dyn FnMut(RawBuffer<'_>),
-    ) -> Result<bool, CameraError>;
-    /// The negotiated format and buffer geometry.
-    fn format(&self) -> (PixelFormat, Geometry);
-    /// Exposure time when the driver reports it (moves stamps to mid-exposure).
-    fn exposure_ns(&self) -> Option<TimestampNs>;
-    /// When (CLOCK_MONOTONIC) the first frame is due, if the device was told to start later
-    /// (a `gst:` pipeline given a base time): the stall timer starts then, not at opening.
-    fn first_frame_due_ns(&self) -> Option<TimestampNs> {
-        None
-    }
-}
-
-/// The instant from which a freshly opened device's stall timer runs.
-pub(super) fn stall_clock_start(dev: &dyn Device) -> Instant {
-    let now = Instant::now();
-    let wait = dev
-        .first_frame_due_ns()
-        .map_or(0, |t| t - crate::link::clock::monotonic_ns());
-    match u64::try_from(wait) {
-        Ok(ns) if ns > 0 => now + Duration::from_nanos(ns),
-        _ => now,
-    }
-}
-
-/// Opens a device for a URL (and again after a failure).
-pub type Opener = Arc<dyn Fn(&CameraUrl) -> Result<Box<dyn Device>, CameraError> + Send + Sync>;
-
-/// `[source]`'s live-camera keys.
-#[derive(Debug, Clone, Copy)]
-pub struct RigOptions {
-    /// Two devices' frames closer than this pair up, ns.
-    pub stereo_tolerance_ns: TimestampNs,
-    /// A device without a frame for this long is reopened.
-    pub stall_timeout: Duration,
-    /// Back-off before the first reopening try; it doubles per failed try up to `reopen_max`.
-    pub reopen_min: Duration,
-    pub reopen_max: Duration,
-}
-
-impl Default for RigOptions {
-    fn default() -> Self {
-        RigOptions {
-            stereo_tolerance_ns: 1_000_000,
-            stall_timeout: Duration::from_secs(2),
-            reopen_min: Duration::from_millis(250),
-            reopen_max: Duration::from_secs(5),
-        }
-    }
-}
-
-/// One frame of the rig: cam0, and cam1 when stereo, on our clock.
-#[derive(Debug, Clone)]
-pub struct LiveFrame {
-    pub t_ns: TimestampNs,
-    pub cam0: GrayImage,
-    pub cam1: Option<GrayImage>,
-}
-
-/// What happened, for the logs and `rpeod record`'s summary.
-#[derive(Debug, Default)]
-pub struct RigStats {
-    /// Frames handed to the sink (pairs count once).
-    pub frames: AtomicU64,
-    /// Device buffers received, all devices.
-    pub buffers: AtomicU64,
-    /// Buffers that could not be decoded (skipped).
-    pub undecodable: AtomicU64,
-    /// Two-device frames dropped without a partner.
-    pub unpaired: AtomicU64,
-    /// Successful reopenings after a failure or stall.
-    pub reopens: AtomicU64,
-}
-
-impl RigStats {
-    pub fn get(c: &AtomicU64) -> u64 {
-        c.load(Ordering::Relaxed)
-    }
-
-    /// The counters as they stand (the service's report and status line).
-    pub fn counts(&self) -> RigCounts {
-        RigCounts {
-            frames: Self::get(&self.frames),
-            buffers: Self::get(&self.buffers),
-            undecodable: Self::get(&self.undecodable),
-            unpaired: Self::get(&self.unpaired),
-            reopens: Self::get(&self.reopens),
-        }
-    }
-}
-
-/// [`RigStats`] read at one moment.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
-pub struct RigCounts {
-    pub frames: u64,
-    pub buffers: u64,
-    pub undecodable: u64,
-    pub unpaired: u64,
-    pub reopens: u64,
-}
-
-fn add(c: &AtomicU64, n: u64) {
-    c.fetch_add(n, Ordering::Relaxed);
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Plan {
-    Mono,
-    /// One device gives both cameras (side by side or Y8I).
-    OneDevice,
-    TwoDevices,
-}
+pub use super::assemble::LiveFrame;
+pub use super::capture::{RigCounts, RigStats};
+pub use super::device::{Device, Opener, RawBuffer, RigOptions};
 
 /// The opened cameras of a run.
 pub struct Rig {
@@ -370,224 +237,20 @@ impl Rig {
     }
 }
 
-/// The size of one camera's image on `dev` (half the width of a side-by-side frame).
-fn camera_size(url: &CameraUrl, dev: &dyn Device) -> (u32, u32) {
-    let (_, g) = dev.format();
-    url.camera_size(g.width, g.height)
-}
-
-/// One decoded buffer on its way to the assembler.
-struct Captured {
-    device: usize,
-    layout: Layout,
-    t_ns: TimestampNs,
-    image: Decoded,
-}
-
-/// Turns decoded buffers into rig frames as the plan says.
-fn assemble(
-    plan: Plan,
-    pairer: &mut StereoPairer<GrayImage>,
-    c: Captured,
-) -> Result<Vec<LiveFrame>, CameraError> {
-    let frame = |cam0, cam1| LiveFrame {
-        t_ns: c.t_ns,
-        cam0,
-        cam1,
-    };
-    Ok(match (plan, c.image) {
-        (Plan::Mono, Decoded::One(img)) => vec![frame(img, None)],
-        (Plan::OneDevice, Decoded::Pair(l, r)) => vec![frame(l, Some(r))],
-        (Plan::OneDevice, Decoded::One(img)) if c.layout == Layout::Sbs => {
-            let (l, r) = split_sbs(&img)?;
-            vec![frame(l, Some(r))]
-        }
-        (Plan::TwoDevices, Decoded::One(img)) => {
-            let side = if c.device == 0 {
-                Side::Left
-            } else {
-                Side::Right
-            };
-            pairer
-                .push(side, c.t_ns, img)
-                .into_iter()
-                .map(|(t, l, r)| LiveFrame {
-                    t_ns: t,
-                    cam0: l,
-                    cam1: Some(r),
-                })
-                .collect()
-        }
-        (_, Decoded::Pair(..)) => {
-            return Err(CameraError::Frame(
-                "a Y8I device must be the only camera".into(),
-            ));
-        }
-        (_, Decoded::One(_)) => {
-            return Err(CameraError::Frame(
-                "a stereo device gave one image (expected layout=sbs or Y8I)".into(),
-            ));
-        }
-    })
-}
-
-/// Closes a device. Closing one that failed may fail too (the `v4l` crate's stream panics on
-/// an unexpected STREAMOFF error); the capture thread must survive that to reopen it.
-fn close(name: &str, dev: &mut Option<Box<dyn Device>>) {
-    if let Some(d) = dev.take() {
-        if std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || drop(d))).is_err() {
-            tracing::warn!("{name}: closing the failed device panicked; reopening anyway");
-        }
-    }
-}
-
-/// One device's capture thread.
-struct Capture<'a> {
-    index: usize,
-    url: &'a CameraUrl,
-    size: (u32, u32),
-    opener: &'a Opener,
-    opts: RigOptions,
-    stop: &'a AtomicBool,
-    tx: Sender<Captured>,
-    stats: &'a RigStats,
-}
-
-impl Capture<'_> {
-    fn stopped(&self) -> bool {
-        self.stop.load(Ordering::Relaxed)
-    }
-
-    fn run(self, first: Box<dyn Device>) {
-        let mut backoff = self.opts.reopen_min;
-        // In the future while the device waits for its start (elapsed() is then zero).
-        let mut last_frame = stall_clock_start(first.as_ref());
-        let mut dev = Some(first);
-        let mut source: Option<StampSource> = None;
-        let name = self.url.device.display().to_string();
-        while !self.stopped() {
-            let Some(d) = dev.as_mut() else {
-                if !self.sleep(backoff) {
-                    return;
-                }
-                match self.reopen() {
-                    Ok(d) => {
-                        tracing::warn!("{name}: reopened");
-                        add(&self.stats.reopens, 1);
-                        backoff = self.opts.reopen_min;
-                        last_frame = stall_clock_start(d.as_ref());
-                        dev = Some(d);
-                    }
-                    Err(e) => {
-                        backoff = (backoff * 2).min(self.opts.reopen_max);
-                        tracing::warn!(
-                            "{name}: cannot reopen ({e}); next try in {:.1} s",
-                            backoff.as_secs_f64()
-                        );
-                    }
-                }
-                continue;
-            };
-            let (format, geom) = d.format();
-            let exposure = d.exposure_ns();
-            let mut got = None;
-            let r = d.next(POLL, &mut |buf| {
-                let (t, src) = raw_frame_time(buf.stamp, buf.arrival_ns, exposure);
-                got = Some((t, src, format.decode(buf.data, geom)));
-            });
-            match r {
-                Ok(true) => {
-                    last_frame = Instant::now();
-                    add(&self.stats.buffers, 1);
-                    let Some((t_ns, src, decoded)) = got else {
-                        continue;
-                    };
-                    if source != Some(src) {
-                        tracing::info!("{name}: frame times from {}", src.describe());
-                        source = Some(src);
-                    }
-                    match decoded {
-                        Ok(image) => self.send(Captured {
-                            device: self.index,
-                            layout: self.url.layout,
-                            t_ns,
-                            image,
-                        }),
-                        Err(e) => {
-                            add(&self.stats.undecodable, 1);
-                            tracing::warn!("{name}: {e}");
-                        }
-                    }
-                }
-                Ok(false) => {
-                    if last_frame.elapsed() >= self.opts.stall_timeout {
-                        tracing::warn!(
-                            "{name}: no frame for {:.1} s; reopening",
-                            last_frame.elapsed().as_secs_f64()
-                        );
-                        close(&name, &mut dev);
-                    }
-                }
-                Err(e) => {
-                    tracing::warn!("{name}: lost ({e}); reopening");
-                    close(&name, &mut dev);
-                }
-            }
-        }
-    }
-
-    /// Opens the device again; it must still give the calibrated size.
-    fn reopen(&self) -> Result<Box<dyn Device>, CameraError> {
-        let d = (self.opener)(self.url)?;
-        let size = camera_size(self.url, d.as_ref());
-        if size != self.size {
-            return Err(CameraError::device(
-                &self.url.device,
-                format!(
-                    "now gives {}x{}, not the calibrated {}x{}",
-                    size.0, size.1, self.size.0, self.size.1
-                ),
-            ));
-        }
-        Ok(d)
-    }
-
-    /// Sleeps `d` in steps of at most [`POLL`]; false when stopped.
-    fn sleep(&self, d: Duration) -> bool {
-        let end = Instant::now() + d;
-        while !self.stopped() {
-            let left = end.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                return true;
-            }
-            std::thread::sleep(left.min(POLL));
-        }
-        false
-    }
-
-    /// Hands a frame on; waits (checking the stop) while the assembler is busy.
-    fn send(&self, mut c: Captured) {
-        loop {
-            match self.tx.send_timeout(c, POLL) {
-                Ok(()) => return,
-                Err(crossbeam_channel::SendTimeoutError::Timeout(back)) if !self.stopped() => {
-                    c = back;
-                }
-                Err(_) => return,
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 pub(crate) mod tests {
     use std::collections::VecDeque;
     use std::sync::Mutex;
 
+    use std::sync::atomic::AtomicU64;
+    use std::time::{Duration, Instant};
+
     use super::*;
-    use crate::camera::clock::BufferStamp;
+    use crate::camera::clock::{BufferStamp, RawStamp};
+    use crate::camera::pixel::{Geometry, PixelFormat};
     use crate::camera::tests::calib;
     use crate::link::clock::monotonic_ns;
+    use crate::types::TimestampNs;
 
     /// What a recorded device does next; after the last step it stays quiet (no buffers).
     pub(crate) enum Step {

@@ -12,9 +12,9 @@ use std::path::{Path, PathBuf};
 
 use super::CameraError;
 #[cfg(feature = "v4l2")]
-use super::pixel::{Geometry, PixelFormat};
+use super::device::{Device, RawBuffer};
 #[cfg(feature = "v4l2")]
-use super::rig::{Device, RawBuffer};
+use super::pixel::{Geometry, PixelFormat};
 use super::url::CameraUrl;
 
 /// One frame size a format offers, with its frame rates.
@@ -152,7 +152,7 @@ const NOT_BUILT: &str = "this rpeod was built without the `v4l2` cargo feature";
 
 /// Opens the URL's device for streaming.
 #[cfg(not(feature = "v4l2"))]
-pub fn open(url: &CameraUrl) -> Result<Box<dyn super::rig::Device>, CameraError> {
+pub fn open(url: &CameraUrl) -> Result<Box<dyn super::device::Device>, CameraError> {
     Err(CameraError::device(&url.device, NOT_BUILT))
 }
 
