@@ -347,3 +347,40 @@ fn live_cameras_without_a_device() {
     assert_clean_failure(&o, &["video7", "cannot open"]);
     assert!(!out.join("mav0").exists());
 }
+
+/// A live depth stream (`[source] depth`) pairs with frames on our clock only: with a replay on
+/// the recording's clock it is refused at start naming the keys, before any device is opened;
+/// a bad depth tolerance names its key.
+#[test]
+fn live_depth_with_a_replay_on_the_recording_clock_is_refused() {
+    let (dir, seq) = fixture();
+    let cfg = dir.path().join("config.toml");
+    std::fs::write(
+        &cfg,
+        "[source]\ndepth = \"v4l2:/dev/video8?format=Z16\"\n[service]\nodometry = \"ground-truth\"\n",
+    )
+    .unwrap();
+    let source = format!("euroc:{}", seq.display());
+    let o = rpeod(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "run",
+        "--source",
+        &source,
+        "--duration",
+        "1",
+    ]);
+    assert_clean_failure(
+        &o,
+        &["[source] depth", "kind = \"camera\"", "imu = \"mavlink\""],
+    );
+    std::fs::write(&cfg, "[source]\ndepth_tolerance_ns = -1\n").unwrap();
+    let o = rpeod(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "run",
+        "--source",
+        &source,
+    ]);
+    assert_clean_failure(&o, &["source.depth_tolerance_ns", ">= 0"]);
+}
