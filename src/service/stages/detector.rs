@@ -119,6 +119,13 @@ pub(in crate::service) fn start(
                 }
             };
             let Some(z) = z else { continue };
+            tracing::debug!(
+                "target: frame {t} ns box [{},{},{},{}] range {z} m",
+                b.x1,
+                b.y1,
+                b.x2,
+                b.y2
+            );
             let Some(t_w_b) = shared.pose_at(t) else {
                 if !warned_pose {
                     tracing::warn!("no pose near the detection's frame time yet");
@@ -129,11 +136,7 @@ pub(in crate::service) fn start(
             if let Some(p) = crate::target::localise(&camera, &b, z, &t_w_b, &t_b_c) {
                 let outcome = lock(&shared.target).update(t, &p);
                 tracing::debug!(
-                    "target: frame {t} ns box [{},{},{},{}] range {z} m, world [{:.3},{:.3},{:.3}] ({outcome:?})",
-                    b.x1,
-                    b.y1,
-                    b.x2,
-                    b.y2,
+                    "target at frame {t} ns: world [{:.3},{:.3},{:.3}] ({outcome:?})",
                     p.x,
                     p.y,
                     p.z
