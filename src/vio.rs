@@ -212,8 +212,9 @@ pub struct Vio {
     pending: VecDeque<(TimestampNs, f64)>,
     last_times: FrameTimes,
     repeat: RepeatGuard,
-    /// Frames skipped as byte-identical repeats of the previous cam0 image (`RepeatGuard`).
+    /// Frames skipped as byte-identical repeats of a moving cam0 image (`RepeatGuard`).
     repeated: u64,
+    focal_px: f64,
 }
 
 impl Vio {
@@ -235,6 +236,7 @@ impl Vio {
             last_times: FrameTimes::default(),
             repeat: RepeatGuard::default(),
             repeated: 0,
+            focal_px: 0.5 * (cam0.intrinsics.fx + cam0.intrinsics.fy),
         }
     }
 
@@ -285,11 +287,11 @@ impl Vio {
         left: &[u8],
         right: Option<&[u8]>,
     ) -> Result<Option<EstimatorOutput>, VioError> {
-        if self.repeat.is_repeat(left) {
+        if self.repeat.is_frozen(left, &self.features, self.focal_px) {
             if self.repeated == 0 {
                 tracing::warn!(
-                    "vio: frame at {t_ns} ns repeats the previous image byte for byte (a stalled \
-                     camera driver?): skipped, as every repeat will be"
+                    "vio: frame at {t_ns} ns repeats the previous, moving image byte for \
+                     byte (a stalled camera driver?): skipped, as every such repeat will be"
                 );
             }
             self.repeated += 1;

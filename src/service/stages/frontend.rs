@@ -84,6 +84,7 @@ pub(in crate::service) fn start(
         }
         let mut out = FrameFeatures::default();
         let mut repeat = RepeatGuard::default();
+        let focal_px = 0.5 * (cam0.intrinsics.fx + cam0.intrinsics.fy);
         loop {
             crate::service::heartbeat::beat();
             let m = match frame_rx.recv_timeout(POLL) {
@@ -92,11 +93,12 @@ pub(in crate::service) fn start(
                 Err(_) => break,
             };
             let f = &m.v;
-            if repeat.is_repeat(f.cam0.as_raw()) {
+            if repeat.is_frozen(f.cam0.as_raw(), &out, focal_px) {
                 if Counters::get(&shared.counters.frames_repeated) == 0 {
                     tracing::warn!(
-                        "camera: frame at {} ns repeats the previous image byte for byte (a \
-                         stalled driver?): skipped, as every repeat will be (frames_repeated)",
+                        "camera: frame at {} ns repeats the previous, moving image byte for \
+                         byte (a stalled driver?): skipped, as every such repeat will be \
+                         (frames_repeated)",
                         f.t_ns
                     );
                 }
