@@ -196,15 +196,41 @@ fn provoked_divergence_is_detected_within_a_second_and_recovered() {
     };
     let t0 = start_ns(&seq);
     let (from, to) = (t0 + s_to_ns(4.5), t0 + s_to_ns(5.0));
-    for (name, fault) in [
+    // The corrupted IMU diverges (1.5 m/s of velocity error by its end) and must be caught. The
+    // wrong stereo matches may be ridden out by the robust loss instead: then the estimate must
+    // not have diverged (the issue's onset: 0.3 m off), which is what a reset would be for.
+    for (name, fault, must_reset) in [
         (
             "IMU +3 m/s^2 across gravity",
             Fault::Imu(from, to, Vector3::new(0.0, 3.0, 0.0)),
+            true,
         ),
-        ("stereo matches 10 px off", Fault::Stereo(from, to, 0.022)),
+        (
+            "stereo matches 10 px off",
+            Fault::Stereo(from, to, 0.022),
+            false,
+        ),
     ] {
         let r = run(&seq, fault);
         let detected = first_reset_ns(&r);
+        if detected.is_none() && !must_reset {
+            let first = r.outputs[0];
+            let (mut worst_p, mut worst_v) = (0.0f64, 0.0f64);
+            for o in r.outputs.iter().filter(|o| o.t_ns >= from) {
+                worst_p = worst_p.max(position_error(&seq, &first, o));
+                worst_v = worst_v.max(velocity_error(&seq, o));
+            }
+            eprintln!(
+                "{name}: no reset; worst position error from the onset {worst_p:.3} m, worst \
+                 velocity error {worst_v:.3} m/s"
+            );
+            assert!(worst_p < 0.3, "{name}: diverged ({worst_p} m) undetected");
+            assert!(
+                worst_v < 0.25,
+                "{name}: velocity error {worst_v} m/s undetected"
+            );
+            continue;
+        }
         let (worst_v, last_p) = errors_from(&seq, &r, to + s_to_ns(1.0));
         eprintln!(
             "{name} from {:.2} to {:.2} s: {} resets ({:?}), first estimate after it at {:?} s, \

@@ -155,6 +155,11 @@ impl CameraExtrinsics {
 }
 
 impl AnchoredPoint {
+    /// The point in the world frame.
+    pub fn world(&self) -> Vector3<f64> {
+        self.p_w
+    }
+
     /// `r_wa` is the anchor's `R_w_b` as a matrix, `cam0` the anchor camera.
     pub fn new(
         bearing: &Vector3<f64>,

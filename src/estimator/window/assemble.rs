@@ -13,6 +13,7 @@ use crate::types::ImuSample;
 
 use super::global_rows::{CalibRows, accumulate_calib, add_prior_calib};
 use super::landmarks::{bearing_at_stamp, obs_at_stamp};
+use super::refit::RefitPoint;
 use super::robust::residual_scale;
 use super::state::{Frame, jacobian_rotations, prior_lin_point, transposed_rotations};
 use super::{SlidingWindow, ZUPT_SIGMA_V};
@@ -54,6 +55,8 @@ pub(super) struct Scratch {
     /// residual (on the residual's scale) and the observation's image velocity, 1/s.
     pub(super) newest_motion: Vec<(Vector2<f64>, Vector2<f64>)>,
     pub(super) shifts: Vec<f64>,
+    /// The newest frame's observations of landmarks anchored before it, for `refit`.
+    pub(super) newest_points: Vec<RefitPoint>,
     pub(super) dx: DVector<f64>,
     /// The prior's `H dx`, then its gradient `g0 + H dx`.
     pub(super) prior_hdx: DVector<f64>,

@@ -55,17 +55,28 @@ pub(super) const BASELINE_MIN_FRAMES: usize = 20;
 pub(super) const BASELINE_RISE: f64 = 1.0 / 200.0;
 pub(super) const BASELINE_FALL: f64 = 1.0 / 20.0;
 /// The newest frame's share of observations (of estimated landmarks) kept by the 3 px outlier
-/// gate below which the frame is suspect: at the configured 1 px noise the gate drops about 1 %
-/// of correct observations (`exp(-4.5)`), so a frame that loses half is not noise but a state
-/// (or a burst of matches) that its image contradicts. Judged only with at least
-/// `min_tracked_landmarks` such observations.
+/// gate, over the share the scene usually keeps ([`InlierBaseline`]), below which the frame is
+/// suspect. At the configured 1 px noise the gate drops about 1 % of correct observations
+/// (`exp(-4.5)`), and a scene keeps 90-100 %; a frame that loses half of what it usually keeps
+/// is not noise but a state (or a burst of matches) that its image contradicts. A scene whose
+/// tracks are often wrong (repeated textures: KLT locks onto the next period) keeps only half,
+/// steadily, with a good state: against a fixed 0.5 it failed every few seconds. Judged only
+/// with at least `min_tracked_landmarks` such observations.
 pub(super) const NEWEST_INLIER_MIN: f64 = 0.5;
+/// The [`InlierBaseline`]'s rate of following the share downwards, per frame (200 frames, 10 s
+/// at 20 Hz, so a divergence that loses its tracks within a second stands out), and upwards.
+const INLIER_BASELINE_FALL: f64 = 1.0 / 200.0;
+const INLIER_BASELINE_RISE: f64 = 1.0 / 20.0;
 /// The largest camera-IMU time shift that may explain the newest frame's misfit: unsynchronised
 /// cameras are off by a few frames' exposure and transfer, tens of ms; a shift past this is a
 /// state error that happens to correlate with the image motion.
 pub(super) const TIME_SHIFT_EXPLAINED_MAX_S: f64 = 0.03;
 /// Observations fast enough to show a time shift, at least this many, before one is fitted.
 const TIME_SHIFT_MIN_TRACKS: usize = 8;
+/// The share of the newest frame's observations that a refit of its pose alone must keep beyond
+/// the window's pose for the difference to be the window's (`refit`): a fifth of them, well
+/// beyond the few that a better fit to noise and to wrong tracks gains.
+pub(super) const REFIT_GAIN_MIN: f64 = 0.2;
 /// Consecutive suspect frames that make a reset: 0.15 s at 20 Hz, which leaves the 1 s the
 /// detection is allowed from the onset of a divergence to the solve's own lag.
 pub(super) const SUSPECT_FRAMES: usize = 3;
@@ -114,6 +125,8 @@ pub(super) struct Consistency {
     /// that shift, s (NaN where none could be fitted).
     pub(super) newest_shifted_ratio: f64,
     pub(super) newest_time_shift_s: f64,
+    /// The same share at the pose the newest frame's observations agree on (`refit`).
+    pub(super) newest_refit_ratio: f64,
 }
 
 /// The time shift `tau` (s) that best explains residuals `r` of observations moving at image
@@ -199,6 +212,44 @@ impl NoiseBaseline {
     }
 }
 
+/// The share of the newest frame's observations the outlier gate usually keeps in this scene:
+/// learnt from the frames that passed every check, slowly downwards and faster upwards
+/// ([`INLIER_BASELINE_FALL`], [`INLIER_BASELINE_RISE`]), 1 until [`BASELINE_MIN_FRAMES`] have
+/// passed (then their mean). It survives resets: the scene's outliers are not the estimate's.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct InlierBaseline {
+    level: f64,
+    frames: usize,
+}
+
+impl InlierBaseline {
+    pub(super) fn reference(&self) -> f64 {
+        if self.frames < BASELINE_MIN_FRAMES {
+            1.0
+        } else {
+            self.level
+        }
+    }
+
+    /// Learns from a frame that passed; shares outside (0, 1] are ignored.
+    pub(super) fn update(&mut self, share: f64) {
+        if !(share > 0.0 && share <= 1.0) {
+            return;
+        }
+        self.frames += 1;
+        if self.frames <= BASELINE_MIN_FRAMES {
+            self.level += (share - self.level) / self.frames as f64;
+            return;
+        }
+        let rate = if share < self.level {
+            INLIER_BASELINE_FALL
+        } else {
+            INLIER_BASELINE_RISE
+        };
+        self.level += rate * (share - self.level);
+    }
+}
+
 /// A state that passed every check: what a reset resumes from.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct GoodState {
@@ -231,14 +282,16 @@ impl SlidingWindow {
         let c = self.consistency();
         tracing::debug!(
             "estimator: health at {} ns: imu chi2 {:.2}, visual chi2/dof {:.3}, newest inliers \
-             {:.3} ({:.3} shifted by {:.1} ms), sigma {:.3} px, baseline {:.3}, speed {:.3}, \
-             |ba| {:.3}, |bg| {:.4}",
+             {:.3} ({:.3} shifted by {:.1} ms, {:.3} refitted, usually {:.3}), sigma {:.3} px, baseline {:.3}, \
+             speed {:.3}, |ba| {:.3}, |bg| {:.4}",
             f.t_ns,
             c.imu_chi2,
             c.visual_chi2_per_dof,
             c.newest_inlier_ratio,
             c.newest_shifted_ratio,
             c.newest_time_shift_s * 1e3,
+            c.newest_refit_ratio,
+            self.inlier_baseline.reference(),
             self.timing.residual_sigma_px,
             self.noise_baseline.reference(),
             f.state.velocity.norm(),
@@ -272,9 +325,10 @@ impl SlidingWindow {
         let visual_max = (VISUAL_CHI2_RATIO_MAX * self.noise_baseline.reference()).max(1.0);
         // An unestimated time offset in a fast turn, not a wrong state: judged on the tracks
         // once shifted (see the module's notes).
+        let inlier_min = NEWEST_INLIER_MIN * self.inlier_baseline.reference();
         let shift_explains = c.newest_time_shift_s.abs() <= TIME_SHIFT_EXPLAINED_MAX_S
-            && c.newest_shifted_ratio >= NEWEST_INLIER_MIN;
-        if shift_explains && c.newest_inlier_ratio < NEWEST_INLIER_MIN {
+            && c.newest_shifted_ratio >= inlier_min;
+        if shift_explains && c.newest_inlier_ratio < inlier_min {
             tracing::debug!(
                 "estimator: the newest frame's misfit at {} ns follows its image motion: a \
                  {:.1} ms camera-IMU time shift explains {:.2} of its tracks (estimate_time_offset)",
@@ -283,7 +337,11 @@ impl SlidingWindow {
                 c.newest_shifted_ratio
             );
         }
-        let inliers_bad = c.newest_inlier_ratio < NEWEST_INLIER_MIN && !shift_explains;
+        // ... and only if the observations agree on another pose: a scene whose tracks are often
+        // wrong keeps as few at any pose.
+        let refit_explains = c.newest_refit_ratio >= inlier_min
+            && c.newest_refit_ratio >= c.newest_inlier_ratio + REFIT_GAIN_MIN;
+        let inliers_bad = c.newest_inlier_ratio < inlier_min && !shift_explains && refit_explains;
         let visual_bad = visual_settled && (c.visual_chi2_per_dof > visual_max || inliers_bad);
         if imu_bad || visual_bad {
             self.suspect_count += 1;
@@ -300,6 +358,9 @@ impl SlidingWindow {
         if !lost && self.suspect_count == 0 {
             if visual_settled && c.visual_chi2_per_dof.is_finite() {
                 self.noise_baseline.update(c.visual_chi2_per_dof);
+            }
+            if visual_settled {
+                self.inlier_baseline.update(c.newest_inlier_ratio);
             }
             self.good = Some(GoodState {
                 t_ns: f.t_ns,
@@ -324,10 +385,12 @@ impl SlidingWindow {
             newest_inlier_ratio: f64::NAN,
             newest_shifted_ratio: f64::NAN,
             newest_time_shift_s: f64::NAN,
+            newest_refit_ratio: f64::NAN,
         };
         let (kept, seen) = self.newest_inliers;
         if seen >= self.params.min_tracked_landmarks.max(1) {
             c.newest_inlier_ratio = kept as f64 / seen as f64;
+            c.newest_refit_ratio = self.newest_refit as f64 / seen as f64;
             let (shifted, tau) = self.newest_shifted;
             if tau.is_finite() {
                 c.newest_shifted_ratio = shifted as f64 / seen as f64;
@@ -492,6 +555,44 @@ mod tests {
         // Tracks at rest show no shift.
         let still: Vec<_> = offset.iter().map(|(r, _)| (*r, Vector2::zeros())).collect();
         assert!(time_shift_explained(&still, gate, &mut scratch).1.is_nan());
+    }
+
+    #[test]
+    fn inlier_baseline_learns_a_scene_that_keeps_half_and_still_sees_a_collapse() {
+        let mut b = InlierBaseline::default();
+        assert_eq!(b.reference(), 1.0);
+        for _ in 0..BASELINE_MIN_FRAMES {
+            b.update(0.95);
+        }
+        assert!((b.reference() - 0.95).abs() < 1e-12);
+        // A collapse within a second (20 frames) still stands out against it.
+        let mut c = b;
+        for k in 1..=20 {
+            let share = 0.95 - 0.03 * k as f64;
+            if share < NEWEST_INLIER_MIN * c.reference() {
+                break;
+            }
+            assert!(k < 20, "a fall to {share} over a second not seen");
+            c.update(share);
+        }
+        // A scene that keeps half, for ten seconds: learnt, so 0.45 is no longer suspect.
+        for _ in 0..200 {
+            b.update(0.5);
+        }
+        assert!(
+            0.45 >= NEWEST_INLIER_MIN * b.reference(),
+            "{}",
+            b.reference()
+        );
+        // Garbage teaches nothing; a cleaner scene is learnt within a second or two.
+        let r = b.reference();
+        b.update(f64::NAN);
+        b.update(0.0);
+        assert_eq!(b.reference(), r);
+        for _ in 0..40 {
+            b.update(0.95);
+        }
+        assert!(b.reference() > 0.9, "{}", b.reference());
     }
 
     #[test]

@@ -42,12 +42,13 @@ mod health;
 mod init;
 mod landmarks;
 mod marginalise;
+mod refit;
 mod robust;
 mod solve;
 mod state;
 
 pub use health::ResetReason;
-use health::{GoodState, NoiseBaseline};
+use health::{GoodState, InlierBaseline, NoiseBaseline};
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -157,6 +158,7 @@ pub struct SlidingWindow {
     suspect_count: usize,
     /// The visual noise level the visual chi-square is judged against (`health`).
     noise_baseline: NoiseBaseline,
+    inlier_baseline: InlierBaseline,
     /// Frames solved with visual residuals since the last (re)initialisation: the visual
     /// checks wait for `VISUAL_SETTLE_FRAMES` of them (`health`).
     visual_frames: usize,
@@ -169,6 +171,9 @@ pub struct SlidingWindow {
     /// The same share once the newest frame's residuals are explained by one time shift along
     /// their image motion, and that shift, s (see `health::time_shift_explained`).
     newest_shifted: (usize, f64),
+    /// The newest frame's observations within the gate of the pose they best agree on
+    /// (`refit`), NaN-free count.
+    newest_refit: usize,
     first_frame_ns: Option<TimestampNs>,
     initialised_at_ns: Option<TimestampNs>,
     timing: FrameTiming,
@@ -228,10 +233,12 @@ impl SlidingWindow {
             good: None,
             suspect_count: 0,
             noise_baseline: NoiseBaseline::default(),
+            inlier_baseline: InlierBaseline::default(),
             visual_frames: 0,
             resting: false,
             newest_inliers: (0, 0),
             newest_shifted: (0, f64::NAN),
+            newest_refit: 0,
             first_frame_ns: None,
             initialised_at_ns: None,
             timing: FrameTiming {

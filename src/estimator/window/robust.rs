@@ -7,6 +7,7 @@ use crate::estimator::reprojection::{AnchoredPoint, CameraExtrinsics, RobustLoss
 
 use super::health::time_shift_explained;
 use super::landmarks::{bearing_at_stamp, obs_at_stamp};
+use super::refit::{RefitPoint, refit_inliers};
 use super::state::transposed_rotations;
 use super::{Rig, SlidingWindow};
 
@@ -76,6 +77,8 @@ impl SlidingWindow {
         norms.clear();
         let motion = &mut self.scratch.newest_motion;
         motion.clear();
+        let points = &mut self.scratch.newest_points;
+        points.clear();
         let newest = frames.last().map_or(u64::MAX, |f| f.seq);
         let (mut kept_newest, mut seen_newest) = (0usize, 0usize);
         for l in &mut self.landmarks {
@@ -108,6 +111,13 @@ impl SlidingWindow {
                     seen_newest += 1;
                     kept_newest += usize::from(keep);
                     motion.push((r, o.vel * scale));
+                    if j != a {
+                        points.push(RefitPoint {
+                            p_w: point.world(),
+                            xy,
+                            cam: o.cam,
+                        });
+                    }
                 }
                 keep
             });
@@ -119,6 +129,22 @@ impl SlidingWindow {
         self.timing.residual_sigma_px = noise_sigma(norms) * self.params.pixel_sigma;
         self.newest_inliers = (kept_newest, seen_newest);
         self.newest_shifted = time_shift_explained(motion, max, &mut self.scratch.shifts);
+        // Only where the gate dropped many: the refit costs a few Gauss-Newton passes.
+        self.newest_refit = if (kept_newest as f64) < 0.9 * seen_newest as f64 {
+            match self.frames.last() {
+                Some(f) => refit_inliers(
+                    points,
+                    f.state.rotation.to_rotation_matrix().matrix(),
+                    &f.state.position,
+                    &[cam0, cam1],
+                    scale,
+                    max,
+                ),
+                None => 0,
+            }
+        } else {
+            kept_newest
+        };
     }
 }
 
