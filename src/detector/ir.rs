@@ -35,6 +35,10 @@ impl Value {
     }
 }
 
+/// Columns per packed panel of a convolution's GEMM right-hand side (the AVX2 kernel's
+/// register block, `microkernel_avx2::NR`); tiles are sized in whole panels.
+pub const PACK_COLS: usize = 16;
+
 /// A convolution with its weights, geometry and fused activation.
 #[derive(Clone, Debug)]
 pub struct ConvParams {
@@ -92,13 +96,20 @@ impl ConvParams {
         (131_072 / k).clamp(256, 4096).min(ohw)
     }
 
-    /// Scratch floats one thread's im2col tile needs (0 when not used).
+    /// Scratch floats one thread's tile needs (0 for depthwise): the larger of the im2col
+    /// tile (all groups, unless pointwise) and one group's packed panels (the AVX2 path packs
+    /// pointwise inputs too).
     pub fn scratch_len(&self) -> usize {
-        if self.is_pointwise() || self.is_depthwise() {
+        if self.is_depthwise() {
+            return 0;
+        }
+        let nb = self.tile_cols();
+        let im2col = if self.is_pointwise() {
             0
         } else {
-            self.cin * self.kh * self.kw * self.tile_cols()
-        }
+            self.cin * self.kh * self.kw * nb
+        };
+        im2col.max(self.k_per_group() * nb.div_ceil(PACK_COLS) * PACK_COLS)
     }
 }
 

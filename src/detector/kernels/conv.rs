@@ -1,9 +1,10 @@
 //! Convolution, the whole cost of a YOLO network, as a GEMM: `W[cout, k] x col[k, hw]`, where
 //! `col` is the input itself for 1x1 stride-1 convolutions and an im2col matrix otherwise. The
-//! GEMM is one of the micro-kernels with bias and activation in registers (AVX-512, else
-//! AVX2 + FMA: `bias_act_kernel`), or, below AVX2 or with `RPEOD_SIMD=portable`, the `gemm`
-//! crate's blocked kernels followed by one bias + activation pass over each output row (that
-//! path allocates its packing buffers per call). Depthwise convolutions run directly (a GEMM with
+//! GEMM is one of the micro-kernels with bias and activation in registers: AVX-512 on `col` as
+//! it is (`bias_act_kernel`), else AVX2 + FMA on `col` packed into panels in the thread's
+//! scratch, the im2col rows written straight into them (`conv_tile_packed`); below AVX2 or with
+//! `RPEOD_SIMD=portable`, the `gemm` crate's blocked kernels followed by one bias + activation
+//! pass over each output row (that path allocates its packing buffers per call). Depthwise convolutions run directly (a GEMM with
 //! one row per group is all overhead). Work is split over the calling rayon pool: GEMM threads
 //! inside `gemm`, rows of im2col and of the output pass with `par_chunks`.
 
@@ -177,18 +178,127 @@ type BiasActKernel = unsafe fn(
     crate::detector::activation::Act,
 );
 
-/// The widest micro-kernel this CPU and [`crate::simd::level`] allow: AVX-512, else AVX2 + FMA;
-/// `None` leaves the convolution to the `gemm` crate (which allocates per call).
+/// The unpacked micro-kernel, where this CPU and [`crate::simd::level`] allow AVX-512; `None`
+/// leaves the convolution to the packed AVX2 path ([`packed_avx2`]) or the `gemm` crate.
 fn bias_act_kernel() -> Option<BiasActKernel> {
     #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
     if crate::detector::microkernel::available() {
         return Some(crate::detector::microkernel::gemm_bias_act);
     }
-    #[cfg(target_arch = "x86_64")]
-    if crate::detector::microkernel_avx2::available() {
-        return Some(crate::detector::microkernel_avx2::gemm_bias_act);
-    }
     None
+}
+
+/// Whether the convolution GEMM runs on packed panels ([`packed_avx2`]): AVX2 + FMA and not
+/// the AVX-512 kernel.
+fn packed_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if bias_act_kernel().is_none() && crate::detector::microkernel_avx2::available() {
+        return true;
+    }
+    false
+}
+
+/// Widest column range one packing call handles (the row buffer on its stack).
+#[cfg(target_arch = "x86_64")]
+const PACK_MAX_COLS: usize = 4096;
+
+/// Packs group `g`'s rows of the GEMM right-hand side for output columns `j0..j0 + nb` into
+/// panels (`microkernel_avx2::pack_row`): rows of the input itself when pointwise, else each
+/// im2col row built in a row buffer and scattered into the panels while it is in L1. With
+/// threads, each takes whole panels.
+#[cfg(target_arch = "x86_64")]
+fn pack_tile(
+    p: &ConvParams,
+    x: &[f32],
+    g: usize,
+    j0: usize,
+    nb: usize,
+    dst: &mut [f32],
+    threads: usize,
+) {
+    use crate::detector::microkernel_avx2::{NR, pack_row};
+    let (kg, ohw) = (p.k_per_group(), p.oh * p.ow);
+    let panels = nb.div_ceil(NR);
+    let pointwise = p.is_pointwise();
+    let pack = |s0: usize, part: &mut [f32]| {
+        let c0 = j0 + s0 * NR;
+        let nc = (nb - s0 * NR).min(part.len() / (kg * NR) * NR);
+        if pointwise {
+            for r in 0..kg {
+                let row = &x[(g * kg + r) * ohw + c0..][..nc];
+                pack_row(row, r, kg, part);
+            }
+        } else {
+            let mut buf = [0f32; PACK_MAX_COLS];
+            for r in 0..kg {
+                im2col_rows(p, x, c0, nc, g * kg + r, &mut buf[..nc]);
+                pack_row(&buf[..nc], r, kg, part);
+            }
+        }
+    };
+    let dst = &mut dst[..panels * kg * NR];
+    if threads > 1 && panels >= 2 && kg * nb >= 2 * PAR_CHUNK {
+        let per = panels.div_ceil(threads);
+        dst.par_chunks_mut(per * kg * NR)
+            .enumerate()
+            .for_each(|(t, part)| pack(t * per, part));
+    } else {
+        pack(0, dst);
+    }
+}
+
+/// One column tile on the packed AVX2 path: per group, pack the right-hand side, then the
+/// GEMM with bias and activation in registers, rows split over the pool when the caller has
+/// threads to spare.
+///
+/// # Safety
+/// As [`conv_tile`]; the CPU has AVX2 and FMA ([`packed_avx2`]).
+#[cfg(target_arch = "x86_64")]
+unsafe fn conv_tile_packed(
+    p: &ConvParams,
+    x: &[f32],
+    y: OutPtr,
+    j0: usize,
+    nb: usize,
+    col: &mut [f32],
+    gemm_threads: usize,
+) {
+    use crate::detector::microkernel_avx2::{MR, gemm_packed};
+    assert!(nb <= PACK_MAX_COLS);
+    let ohw = p.oh * p.ow;
+    let (cog, kg) = (p.cout / p.group, p.k_per_group());
+    let per = cog.div_ceil(gemm_threads.max(1)).div_ceil(MR) * MR;
+    let blocks = cog.div_ceil(per);
+    for g in 0..p.group {
+        pack_tile(p, x, g, j0, nb, col, gemm_threads);
+        let packed: &[f32] = col;
+        let work = |i: usize| {
+            let r0 = i * per;
+            let co = g * cog + r0;
+            // SAFETY: AVX2 + FMA are available (caller); weight rows co.., the packed panels
+            // of kg rows and nb columns, output rows co.. columns j0..j0+nb and bias co.. are
+            // inside their buffers, and this task alone writes those output elements.
+            unsafe {
+                gemm_packed(
+                    per.min(cog - r0),
+                    nb,
+                    kg,
+                    p.weight[co * kg..].as_ptr(),
+                    kg,
+                    packed.as_ptr(),
+                    y.at(co * ohw + j0),
+                    ohw,
+                    p.bias[co..].as_ptr(),
+                    p.act,
+                )
+            }
+        };
+        if gemm_threads > 1 && blocks > 1 {
+            (0..blocks).into_par_iter().for_each(work);
+        } else {
+            (0..blocks).for_each(work);
+        }
+    }
 }
 
 /// One column tile of a (non-depthwise) convolution of one image: im2col (unless pointwise),
@@ -206,6 +316,12 @@ unsafe fn conv_tile(
     col: &mut [f32],
     gemm_threads: usize,
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if packed_avx2() {
+        // SAFETY: forwarded to the caller; `packed_avx2` checked the CPU features.
+        unsafe { conv_tile_packed(p, x, y, j0, nb, col, gemm_threads) };
+        return;
+    }
     let ohw = p.oh * p.ow;
     let (cog, kg) = (p.cout / p.group, p.k_per_group());
     let pointwise = p.is_pointwise();
@@ -402,13 +518,19 @@ pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threa
     let mut nb = p.tile_cols();
     let mut tiles = ohw.div_ceil(nb);
     if threads > 1 {
-        // A whole number of (smaller) tiles per thread, widths a multiple of 16 lanes, so the
-        // threads share the work evenly; never wider than the scratch tile.
+        // A whole number of (smaller) tiles per thread, widths a multiple of the kernel's
+        // register block (16 lanes, or the packed panels), so the threads share the work
+        // evenly; never wider than the scratch tile.
         let want = tiles.div_ceil(threads) * threads;
+        let quantum = if packed_avx2() {
+            crate::detector::ir::PACK_COLS
+        } else {
+            16
+        };
         nb = ohw
             .div_ceil(want)
-            .div_ceil(16)
-            .saturating_mul(16)
+            .div_ceil(quantum)
+            .saturating_mul(quantum)
             .clamp(1, nb);
         tiles = ohw.div_ceil(nb);
     }
@@ -567,6 +689,9 @@ mod tests {
             params(4, 4, (10, 9), 3, 2, 0, 1, 4, Act::None),
             params(4, 4, (9, 23), 3, 1, 2, 2, 4, Act::None),
             params(24, 40, (7, 7), 1, 1, 0, 1, 1, Act::HardSwish),
+            // k past one pass of the packed kernel (3 * 3 * 32 = 288 rows), and pointwise.
+            params(32, 13, (6, 7), 3, 1, 1, 1, 1, Act::Silu),
+            params(300, 7, (5, 4), 1, 1, 0, 1, 1, Act::None),
             // A fully connected layer seen as a 1x1 convolution of a 1x1 map (SE, Gemm).
             params(
                 40,
