@@ -96,9 +96,27 @@ impl ConvParams {
         (131_072 / k).clamp(256, 4096).min(ohw)
     }
 
+    /// Output columns per tile on the packed AVX2 path, whole panels: the packed block stays
+    /// near 512 KiB (32, 64 and 128 KiB measured no faster on a 512 KiB-L2 EPYC: the GEMM
+    /// streams the panels once per `KC` block, and smaller tiles cost their set-up).
+    pub fn packed_tile_cols(&self) -> usize {
+        let k = self.k_per_group().max(1);
+        let ohw = (self.oh * self.ow).max(1);
+        (131_072 / k)
+            .clamp(64, 4096)
+            .div_ceil(PACK_COLS)
+            .saturating_mul(PACK_COLS)
+            .min(ohw)
+    }
+
+    /// Floats of one group's packed panels for a tile of [`Self::packed_tile_cols`] columns.
+    pub fn packed_len(&self) -> usize {
+        self.k_per_group() * self.packed_tile_cols().div_ceil(PACK_COLS) * PACK_COLS
+    }
+
     /// Scratch floats one thread's tile needs (0 for depthwise): the larger of the im2col
-    /// tile (all groups, unless pointwise) and one group's packed panels (the AVX2 path packs
-    /// pointwise inputs too).
+    /// tile (all groups, unless pointwise) and one group's packed panels plus an im2col row
+    /// (the AVX2 path packs pointwise inputs too).
     pub fn scratch_len(&self) -> usize {
         if self.is_depthwise() {
             return 0;
@@ -109,7 +127,8 @@ impl ConvParams {
         } else {
             self.cin * self.kh * self.kw * nb
         };
-        im2col.max(self.k_per_group() * nb.div_ceil(PACK_COLS) * PACK_COLS)
+        let row = self.packed_tile_cols().div_ceil(PACK_COLS) * PACK_COLS;
+        im2col.max(self.packed_len() + row)
     }
 }
 

@@ -198,15 +198,12 @@ fn packed_avx2() -> bool {
     false
 }
 
-/// Widest column range one packing call handles (the row buffer on its stack).
-#[cfg(target_arch = "x86_64")]
-const PACK_MAX_COLS: usize = 4096;
-
 /// Packs group `g`'s rows of the GEMM right-hand side for output columns `j0..j0 + nb` into
 /// panels (`microkernel_avx2::pack_row`): rows of the input itself when pointwise, else each
-/// im2col row built in a row buffer and scattered into the panels while it is in L1. With
-/// threads, each takes whole panels.
+/// im2col row built in `row_buf` (`nb` floats) and scattered into the panels while it is in
+/// L1. With threads, each takes whole panels (and their part of the row buffer).
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
 fn pack_tile(
     p: &ConvParams,
     x: &[f32],
@@ -214,13 +211,14 @@ fn pack_tile(
     j0: usize,
     nb: usize,
     dst: &mut [f32],
+    row_buf: &mut [f32],
     threads: usize,
 ) {
     use crate::detector::microkernel_avx2::{NR, pack_row};
     let (kg, ohw) = (p.k_per_group(), p.oh * p.ow);
     let panels = nb.div_ceil(NR);
     let pointwise = p.is_pointwise();
-    let pack = |s0: usize, part: &mut [f32]| {
+    let pack = |s0: usize, part: &mut [f32], buf: &mut [f32]| {
         let c0 = j0 + s0 * NR;
         let nc = (nb - s0 * NR).min(part.len() / (kg * NR) * NR);
         if pointwise {
@@ -229,7 +227,6 @@ fn pack_tile(
                 pack_row(row, r, kg, part);
             }
         } else {
-            let mut buf = [0f32; PACK_MAX_COLS];
             for r in 0..kg {
                 im2col_rows(p, x, c0, nc, g * kg + r, &mut buf[..nc]);
                 pack_row(&buf[..nc], r, kg, part);
@@ -237,13 +234,15 @@ fn pack_tile(
         }
     };
     let dst = &mut dst[..panels * kg * NR];
+    let row_buf = &mut row_buf[..panels * NR];
     if threads > 1 && panels >= 2 && kg * nb >= 2 * PAR_CHUNK {
         let per = panels.div_ceil(threads);
         dst.par_chunks_mut(per * kg * NR)
+            .zip(row_buf.par_chunks_mut(per * NR))
             .enumerate()
-            .for_each(|(t, part)| pack(t * per, part));
+            .for_each(|(t, (part, buf))| pack(t * per, part, buf));
     } else {
-        pack(0, dst);
+        pack(0, dst, row_buf);
     }
 }
 
@@ -264,13 +263,13 @@ unsafe fn conv_tile_packed(
     gemm_threads: usize,
 ) {
     use crate::detector::microkernel_avx2::{MR, gemm_packed};
-    assert!(nb <= PACK_MAX_COLS);
     let ohw = p.oh * p.ow;
     let (cog, kg) = (p.cout / p.group, p.k_per_group());
+    let (col, row_buf) = col.split_at_mut(p.packed_len());
     let per = cog.div_ceil(gemm_threads.max(1)).div_ceil(MR) * MR;
     let blocks = cog.div_ceil(per);
     for g in 0..p.group {
-        pack_tile(p, x, g, j0, nb, col, gemm_threads);
+        pack_tile(p, x, g, j0, nb, col, row_buf, gemm_threads);
         let packed: &[f32] = col;
         let work = |i: usize| {
             let r0 = i * per;
@@ -515,7 +514,11 @@ fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
 pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threads: usize) {
     let (chw, ohw) = (p.cin * p.h * p.w, p.oh * p.ow);
     assert!(x.len() >= p.n * chw && y.len() >= p.n * p.cout * ohw);
-    let mut nb = p.tile_cols();
+    let mut nb = if packed_avx2() {
+        p.packed_tile_cols()
+    } else {
+        p.tile_cols()
+    };
     let mut tiles = ohw.div_ceil(nb);
     if threads > 1 {
         // A whole number of (smaller) tiles per thread, widths a multiple of the kernel's
