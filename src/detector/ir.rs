@@ -39,6 +39,9 @@ impl Value {
 /// register block, `microkernel_avx2::NR`); tiles are sized in whole panels.
 pub const PACK_COLS: usize = 16;
 
+/// Floats of slack in a packed tile's scratch, so its panels can start on a 64-byte line.
+pub const PACK_ALIGN_SLACK: usize = 16;
+
 /// A convolution with its weights, geometry and fused activation.
 #[derive(Clone, Debug)]
 pub struct ConvParams {
@@ -128,7 +131,7 @@ impl ConvParams {
             self.cin * self.kh * self.kw * nb
         };
         let row = self.packed_tile_cols().div_ceil(PACK_COLS) * PACK_COLS;
-        im2col.max(self.packed_len() + row)
+        im2col.max(PACK_ALIGN_SLACK + self.packed_len() + row)
     }
 }
 

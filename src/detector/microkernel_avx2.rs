@@ -103,7 +103,7 @@ pub fn packed_len(k: usize, n: usize) -> usize {
 /// Writes row `r` of a `k`-row matrix (the `row.len()` columns) into its packed form `dst`:
 /// panel `s` holds columns `s * NR..`, row-major `k x NR` at `s * k * NR`; the last panel's
 /// columns past the row are zero.
-#[inline]
+#[inline(always)]
 pub fn pack_row(row: &[f32], r: usize, k: usize, dst: &mut [f32]) {
     let whole = row.chunks_exact(NR);
     let rest = whole.remainder();

@@ -89,7 +89,9 @@ pub fn im2col_tile(
     }
 }
 
-/// Rows `r0..` of an im2col tile (as many as `col` holds).
+/// Rows `r0..` of an im2col tile (as many as `col` holds). Inlined, so the packed AVX2 path
+/// gets an AVX2 build of it.
+#[inline(always)]
 fn im2col_rows(p: &ConvParams, x: &[f32], j0: usize, nb: usize, r0: usize, col: &mut [f32]) {
     let kk = p.kh * p.kw;
     let j1 = j0 + nb;
@@ -132,6 +134,7 @@ fn im2col_rows(p: &ConvParams, x: &[f32], j0: usize, nb: usize, r0: usize, col: 
 
 /// `dst[i] = src[i * stride]`; stride 2 (every downsampling convolution) as a vectorisable
 /// de-interleave.
+#[inline(always)]
 fn strided_copy(src: &[f32], stride: usize, dst: &mut [f32]) {
     if stride == 2 {
         let pairs = (src.len() / 2).min(dst.len());
@@ -198,6 +201,11 @@ fn packed_avx2() -> bool {
     false
 }
 
+/// Floats a thread's scratch holds beyond [`ConvParams::scratch_len`]'s packed panels and
+/// row, so the panels can start on a 64-byte line.
+#[cfg(target_arch = "x86_64")]
+const PACK_ALIGN_SLACK: usize = crate::detector::ir::PACK_ALIGN_SLACK;
+
 /// Packs group `g`'s rows of the GEMM right-hand side for output columns `j0..j0 + nb` into
 /// panels (`microkernel_avx2::pack_row`): rows of the input itself when pointwise, else each
 /// im2col row built in `row_buf` (`nb` floats) and scattered into the panels while it is in
@@ -215,13 +223,26 @@ fn pack_tile(
     threads: usize,
 ) {
     use crate::detector::microkernel_avx2::{NR, pack_row};
-    let (kg, ohw) = (p.k_per_group(), p.oh * p.ow);
+    let kg = p.k_per_group();
     let panels = nb.div_ceil(NR);
-    let pointwise = p.is_pointwise();
-    let pack = |s0: usize, part: &mut [f32], buf: &mut [f32]| {
+    /// Panels `s0..` (as many as `part` holds); compiled for AVX2, which the copies and the
+    /// stride-2 de-interleave of im2col use (the crate's baseline is SSE2).
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    fn pack_part(
+        p: &ConvParams,
+        x: &[f32],
+        g: usize,
+        j0: usize,
+        nb: usize,
+        s0: usize,
+        part: &mut [f32],
+        buf: &mut [f32],
+    ) {
+        let (kg, ohw) = (p.k_per_group(), p.oh * p.ow);
         let c0 = j0 + s0 * NR;
         let nc = (nb - s0 * NR).min(part.len() / (kg * NR) * NR);
-        if pointwise {
+        if p.is_pointwise() {
             for r in 0..kg {
                 let row = &x[(g * kg + r) * ohw + c0..][..nc];
                 pack_row(row, r, kg, part);
@@ -232,6 +253,10 @@ fn pack_tile(
                 pack_row(&buf[..nc], r, kg, part);
             }
         }
+    }
+    // SAFETY: the packed path runs only where AVX2 and FMA are available (`packed_avx2`).
+    let pack = |s0: usize, part: &mut [f32], buf: &mut [f32]| unsafe {
+        pack_part(p, x, g, j0, nb, s0, part, buf)
     };
     let dst = &mut dst[..panels * kg * NR];
     let row_buf = &mut row_buf[..panels * NR];
@@ -265,7 +290,10 @@ unsafe fn conv_tile_packed(
     use crate::detector::microkernel_avx2::{MR, gemm_packed};
     let ohw = p.oh * p.ow;
     let (cog, kg) = (p.cout / p.group, p.k_per_group());
-    let (col, row_buf) = col.split_at_mut(p.packed_len());
+    // Panels start on a cache line: each panel row is then one whole line, written once by
+    // the packing and read by two aligned loads (unaligned, most loads split across lines).
+    let skip = col.as_ptr().align_offset(64).min(PACK_ALIGN_SLACK);
+    let (col, row_buf) = col[skip..].split_at_mut(p.packed_len());
     let per = cog.div_ceil(gemm_threads.max(1)).div_ceil(MR) * MR;
     let blocks = cog.div_ceil(per);
     for g in 0..p.group {
