@@ -429,14 +429,23 @@ unsafe fn conv_tile(
 /// Widest input row the stride-2 depthwise path splits on the stack (half of it per parity).
 const DW_HALF_MAX: usize = 1024;
 
+/// The stride-2 depthwise path's even and odd halves of one input row.
+type DwParts = [[f32; DW_HALF_MAX]; 2];
+
 /// One channel of a depthwise convolution: `out` = `plane` convolved with `wt`, plus bias and
 /// activation. Stride-1 rows are contiguous slices the compiler vectorises; stride-2 rows are
 /// first split into even and odd columns so they are too; other strides run scalar.
 #[inline(always)]
-fn depthwise_plane(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, out: &mut [f32]) {
+fn depthwise_plane(
+    p: &ConvParams,
+    plane: &[f32],
+    wt: &[f32],
+    bias: f32,
+    out: &mut [f32],
+    parts: &mut DwParts,
+) {
     out.fill(0.0);
     if p.sw == 2 && p.dw == 1 && p.w <= 2 * DW_HALF_MAX {
-        let mut parts = [[0f32; DW_HALF_MAX]; 2];
         for oy in 0..p.oh {
             let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
             for ky in 0..p.kh {
@@ -506,8 +515,15 @@ fn depthwise_plane(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, out: &m
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn depthwise_plane_avx2(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, out: &mut [f32]) {
-    depthwise_plane(p, plane, wt, bias, out)
+fn depthwise_plane_avx2(
+    p: &ConvParams,
+    plane: &[f32],
+    wt: &[f32],
+    bias: f32,
+    out: &mut [f32],
+    parts: &mut DwParts,
+) {
+    depthwise_plane(p, plane, wt, bias, out, parts)
 }
 
 /// Direct depthwise convolution (one filter per channel), channels spread over the pool.
@@ -515,21 +531,29 @@ fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
     let (hw, ohw, kk) = (p.h * p.w, p.oh * p.ow, p.kh * p.kw);
     #[cfg(target_arch = "x86_64")]
     let avx2 = crate::simd::level().avx2_fma();
-    let work = |(c, out): (usize, &mut [f32])| {
+    let work = |parts: &mut DwParts, (c, out): (usize, &mut [f32])| {
         let plane = &x[c * hw..(c + 1) * hw];
         let wt = &p.weight[c * kk..(c + 1) * kk];
         #[cfg(target_arch = "x86_64")]
         if avx2 {
             // SAFETY: the level never exceeds what the CPU runs, and this one has AVX2 and FMA.
-            unsafe { depthwise_plane_avx2(p, plane, wt, p.bias[c], out) };
+            unsafe { depthwise_plane_avx2(p, plane, wt, p.bias[c], out, parts) };
             return;
         }
-        depthwise_plane(p, plane, wt, p.bias[c], out)
+        depthwise_plane(p, plane, wt, p.bias[c], out, parts)
     };
+    // The split buffer is made once per job, not per channel (zeroing it cost as much as a
+    // small channel's convolution).
+    let fresh = || [[0f32; DW_HALF_MAX]; 2];
     if threads > 1 {
-        y.par_chunks_mut(ohw).enumerate().for_each(work);
+        y.par_chunks_mut(ohw)
+            .enumerate()
+            .for_each_init(fresh, |parts, item| work(parts, item));
     } else {
-        y.chunks_mut(ohw).enumerate().for_each(work);
+        let mut parts = fresh();
+        y.chunks_mut(ohw)
+            .enumerate()
+            .for_each(|item| work(&mut parts, item));
     }
 }
 

@@ -350,10 +350,20 @@ pub fn activation(act: Act, x: &[f32], y: &mut [f32], threads: usize) {
 
 /// Mean of each plane of `hw` values (`y[i]` = mean of `x[i * hw..(i + 1) * hw]`), summed in
 /// `f64` so a large plane loses nothing to rounding.
+/// Eight running sums, so the adds are not one dependency chain (one sum cost ~4 cycles per
+/// value: the SE pools were 6 % of yznet-yolov5-tiny's time).
 pub fn global_avg_pool(x: &[f32], hw: usize, y: &mut [f32]) {
     let scale = 1.0 / hw.max(1) as f64;
     for (o, plane) in y.iter_mut().zip(x.chunks(hw.max(1))) {
-        *o = (plane.iter().map(|&v| v as f64).sum::<f64>() * scale) as f32;
+        let mut acc = [0f64; 8];
+        let lanes = plane.chunks_exact(8);
+        let rest: f64 = lanes.remainder().iter().map(|&v| v as f64).sum();
+        for c in lanes {
+            for (a, &v) in acc.iter_mut().zip(c) {
+                *a += v as f64;
+            }
+        }
+        *o = ((acc.iter().sum::<f64>() + rest) * scale) as f32;
     }
 }
 
