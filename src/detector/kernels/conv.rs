@@ -446,17 +446,21 @@ fn depthwise_plane(
 ) {
     out.fill(0.0);
     if p.sw == 2 && p.dw == 1 && p.w <= 2 * DW_HALF_MAX {
-        for oy in 0..p.oh {
-            let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
+        // Each input row is split once and added into every output row it reaches (output
+        // row `oy` reads input row `oy * sh + ky * dh - ph`), rather than split again for each
+        // of them.
+        for iy in 0..p.h {
+            let src = &plane[iy * p.w..(iy + 1) * p.w];
+            for (i, &v) in src.iter().enumerate() {
+                parts[i & 1][i >> 1] = v;
+            }
             for ky in 0..p.kh {
-                let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
-                if iy < 0 || iy >= p.h as isize {
+                let t = (iy + p.ph) as isize - (ky * p.dh) as isize;
+                if t < 0 || t as usize % p.sh != 0 || t as usize / p.sh >= p.oh {
                     continue;
                 }
-                let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
-                for (i, &v) in src.iter().enumerate() {
-                    parts[i & 1][i >> 1] = v;
-                }
+                let oy = t as usize / p.sh;
+                let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
                 for kx in 0..p.kw {
                     let lo = p.pw.saturating_sub(kx).div_ceil(2).min(p.ow);
                     let hi = ((p.w + p.pw).saturating_sub(kx))
