@@ -35,6 +35,13 @@ impl Value {
     }
 }
 
+/// Columns per packed panel of a convolution's GEMM right-hand side (the AVX2 kernel's
+/// register block, `microkernel_avx2::NR`); tiles are sized in whole panels.
+pub const PACK_COLS: usize = 16;
+
+/// Floats of slack in a packed tile's scratch, so its panels can start on a 64-byte line.
+pub const PACK_ALIGN_SLACK: usize = 16;
+
 /// A convolution with its weights, geometry and fused activation.
 #[derive(Clone, Debug)]
 pub struct ConvParams {
@@ -92,13 +99,39 @@ impl ConvParams {
         (131_072 / k).clamp(256, 4096).min(ohw)
     }
 
-    /// Scratch floats one thread's im2col tile needs (0 when not used).
+    /// Output columns per tile on the packed AVX2 path, whole panels: the packed block stays
+    /// near 512 KiB (32, 64 and 128 KiB measured no faster on a 512 KiB-L2 EPYC: the GEMM
+    /// streams the panels once per `KC` block, and smaller tiles cost their set-up).
+    pub fn packed_tile_cols(&self) -> usize {
+        let k = self.k_per_group().max(1);
+        let ohw = (self.oh * self.ow).max(1);
+        (131_072 / k)
+            .clamp(64, 4096)
+            .div_ceil(PACK_COLS)
+            .saturating_mul(PACK_COLS)
+            .min(ohw)
+    }
+
+    /// Floats of one group's packed panels for a tile of [`Self::packed_tile_cols`] columns.
+    pub fn packed_len(&self) -> usize {
+        self.k_per_group() * self.packed_tile_cols().div_ceil(PACK_COLS) * PACK_COLS
+    }
+
+    /// Scratch floats one thread's tile needs (0 for depthwise): the larger of the im2col
+    /// tile (all groups, unless pointwise) and one group's packed panels plus an im2col row
+    /// (the AVX2 path packs pointwise inputs too).
     pub fn scratch_len(&self) -> usize {
-        if self.is_pointwise() || self.is_depthwise() {
+        if self.is_depthwise() {
+            return 0;
+        }
+        let nb = self.tile_cols();
+        let im2col = if self.is_pointwise() {
             0
         } else {
-            self.cin * self.kh * self.kw * self.tile_cols()
-        }
+            self.cin * self.kh * self.kw * nb
+        };
+        let row = self.packed_tile_cols().div_ceil(PACK_COLS) * PACK_COLS;
+        im2col.max(PACK_ALIGN_SLACK + self.packed_len() + row)
     }
 }
 

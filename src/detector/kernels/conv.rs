@@ -1,9 +1,10 @@
 //! Convolution, the whole cost of a YOLO network, as a GEMM: `W[cout, k] x col[k, hw]`, where
 //! `col` is the input itself for 1x1 stride-1 convolutions and an im2col matrix otherwise. The
-//! GEMM is one of the micro-kernels with bias and activation in registers (AVX-512, else
-//! AVX2 + FMA: `bias_act_kernel`), or, below AVX2 or with `RPEOD_SIMD=portable`, the `gemm`
-//! crate's blocked kernels followed by one bias + activation pass over each output row (that
-//! path allocates its packing buffers per call). Depthwise convolutions run directly (a GEMM with
+//! GEMM is one of the micro-kernels with bias and activation in registers: AVX-512 on `col` as
+//! it is (`bias_act_kernel`), else AVX2 + FMA on `col` packed into panels in the thread's
+//! scratch, the im2col rows written straight into them (`conv_tile_packed`); below AVX2 or with
+//! `RPEOD_SIMD=portable`, the `gemm` crate's blocked kernels followed by one bias + activation
+//! pass over each output row (that path allocates its packing buffers per call). Depthwise convolutions run directly (a GEMM with
 //! one row per group is all overhead). Work is split over the calling rayon pool: GEMM threads
 //! inside `gemm`, rows of im2col and of the output pass with `par_chunks`.
 
@@ -88,7 +89,9 @@ pub fn im2col_tile(
     }
 }
 
-/// Rows `r0..` of an im2col tile (as many as `col` holds).
+/// Rows `r0..` of an im2col tile (as many as `col` holds). Inlined, so the packed AVX2 path
+/// gets an AVX2 build of it.
+#[inline(always)]
 fn im2col_rows(p: &ConvParams, x: &[f32], j0: usize, nb: usize, r0: usize, col: &mut [f32]) {
     let kk = p.kh * p.kw;
     let j1 = j0 + nb;
@@ -131,6 +134,7 @@ fn im2col_rows(p: &ConvParams, x: &[f32], j0: usize, nb: usize, r0: usize, col: 
 
 /// `dst[i] = src[i * stride]`; stride 2 (every downsampling convolution) as a vectorisable
 /// de-interleave.
+#[inline(always)]
 fn strided_copy(src: &[f32], stride: usize, dst: &mut [f32]) {
     if stride == 2 {
         let pairs = (src.len() / 2).min(dst.len());
@@ -177,18 +181,151 @@ type BiasActKernel = unsafe fn(
     crate::detector::activation::Act,
 );
 
-/// The widest micro-kernel this CPU and [`crate::simd::level`] allow: AVX-512, else AVX2 + FMA;
-/// `None` leaves the convolution to the `gemm` crate (which allocates per call).
+/// The unpacked micro-kernel, where this CPU and [`crate::simd::level`] allow AVX-512; `None`
+/// leaves the convolution to the packed AVX2 path ([`packed_avx2`]) or the `gemm` crate.
 fn bias_act_kernel() -> Option<BiasActKernel> {
     #[cfg(all(target_arch = "x86_64", rpeod_avx512))]
     if crate::detector::microkernel::available() {
         return Some(crate::detector::microkernel::gemm_bias_act);
     }
-    #[cfg(target_arch = "x86_64")]
-    if crate::detector::microkernel_avx2::available() {
-        return Some(crate::detector::microkernel_avx2::gemm_bias_act);
-    }
     None
+}
+
+/// Whether the convolution GEMM runs on packed panels ([`packed_avx2`]): AVX2 + FMA and not
+/// the AVX-512 kernel.
+fn packed_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if bias_act_kernel().is_none() && crate::detector::microkernel_avx2::available() {
+        return true;
+    }
+    false
+}
+
+/// Floats a thread's scratch holds beyond [`ConvParams::scratch_len`]'s packed panels and
+/// row, so the panels can start on a 64-byte line.
+#[cfg(target_arch = "x86_64")]
+const PACK_ALIGN_SLACK: usize = crate::detector::ir::PACK_ALIGN_SLACK;
+
+/// Packs group `g`'s rows of the GEMM right-hand side for output columns `j0..j0 + nb` into
+/// panels (`microkernel_avx2::pack_row`): rows of the input itself when pointwise, else each
+/// im2col row built in `row_buf` (`nb` floats) and scattered into the panels while it is in
+/// L1. With threads, each takes whole panels (and their part of the row buffer).
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+fn pack_tile(
+    p: &ConvParams,
+    x: &[f32],
+    g: usize,
+    j0: usize,
+    nb: usize,
+    dst: &mut [f32],
+    row_buf: &mut [f32],
+    threads: usize,
+) {
+    use crate::detector::microkernel_avx2::{NR, pack_row};
+    let kg = p.k_per_group();
+    let panels = nb.div_ceil(NR);
+    /// Panels `s0..` (as many as `part` holds); compiled for AVX2, which the copies and the
+    /// stride-2 de-interleave of im2col use (the crate's baseline is SSE2).
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    fn pack_part(
+        p: &ConvParams,
+        x: &[f32],
+        g: usize,
+        j0: usize,
+        nb: usize,
+        s0: usize,
+        part: &mut [f32],
+        buf: &mut [f32],
+    ) {
+        let (kg, ohw) = (p.k_per_group(), p.oh * p.ow);
+        let c0 = j0 + s0 * NR;
+        let nc = (nb - s0 * NR).min(part.len() / (kg * NR) * NR);
+        if p.is_pointwise() {
+            for r in 0..kg {
+                let row = &x[(g * kg + r) * ohw + c0..][..nc];
+                pack_row(row, r, kg, part);
+            }
+        } else {
+            for r in 0..kg {
+                im2col_rows(p, x, c0, nc, g * kg + r, &mut buf[..nc]);
+                pack_row(&buf[..nc], r, kg, part);
+            }
+        }
+    }
+    // SAFETY: the packed path runs only where AVX2 and FMA are available (`packed_avx2`).
+    let pack = |s0: usize, part: &mut [f32], buf: &mut [f32]| unsafe {
+        pack_part(p, x, g, j0, nb, s0, part, buf)
+    };
+    let dst = &mut dst[..panels * kg * NR];
+    let row_buf = &mut row_buf[..panels * NR];
+    if threads > 1 && panels >= 2 && kg * nb >= 2 * PAR_CHUNK {
+        let per = panels.div_ceil(threads);
+        dst.par_chunks_mut(per * kg * NR)
+            .zip(row_buf.par_chunks_mut(per * NR))
+            .enumerate()
+            .for_each(|(t, (part, buf))| pack(t * per, part, buf));
+    } else {
+        pack(0, dst, row_buf);
+    }
+}
+
+/// One column tile on the packed AVX2 path: per group, pack the right-hand side, then the
+/// GEMM with bias and activation in registers, rows split over the pool when the caller has
+/// threads to spare.
+///
+/// # Safety
+/// As [`conv_tile`]; the CPU has AVX2 and FMA ([`packed_avx2`]).
+#[cfg(target_arch = "x86_64")]
+unsafe fn conv_tile_packed(
+    p: &ConvParams,
+    x: &[f32],
+    y: OutPtr,
+    j0: usize,
+    nb: usize,
+    col: &mut [f32],
+    gemm_threads: usize,
+) {
+    use crate::detector::microkernel_avx2::{MR, gemm_packed};
+    let ohw = p.oh * p.ow;
+    let (cog, kg) = (p.cout / p.group, p.k_per_group());
+    // Panels start on a cache line: each panel row is then one whole line, written once by
+    // the packing and read by two aligned loads (unaligned, most loads split across lines).
+    let skip = col.as_ptr().align_offset(64).min(PACK_ALIGN_SLACK);
+    let (col, row_buf) = col[skip..].split_at_mut(p.packed_len());
+    let per = cog.div_ceil(gemm_threads.max(1)).div_ceil(MR) * MR;
+    let blocks = cog.div_ceil(per);
+    for g in 0..p.group {
+        pack_tile(p, x, g, j0, nb, col, row_buf, gemm_threads);
+        let packed: &[f32] = col;
+        let work = |i: usize| {
+            let r0 = i * per;
+            let co = g * cog + r0;
+            // SAFETY: AVX2 + FMA are available (caller); weight rows co.., the packed panels
+            // of kg rows and nb columns, output rows co.. columns j0..j0+nb and bias co.. are
+            // inside their buffers, and this task alone writes those output elements.
+            unsafe {
+                gemm_packed(
+                    per.min(cog - r0),
+                    nb,
+                    kg,
+                    p.weight[co * kg..].as_ptr(),
+                    kg,
+                    packed.as_ptr(),
+                    y.at(co * ohw + j0),
+                    ohw,
+                    p.bias[co..].as_ptr(),
+                    p.act,
+                )
+            }
+        };
+        if gemm_threads > 1 && blocks > 1 {
+            (0..blocks).into_par_iter().for_each(work);
+        } else {
+            (0..blocks).for_each(work);
+        }
+    }
 }
 
 /// One column tile of a (non-depthwise) convolution of one image: im2col (unless pointwise),
@@ -206,6 +343,12 @@ unsafe fn conv_tile(
     col: &mut [f32],
     gemm_threads: usize,
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if packed_avx2() {
+        // SAFETY: forwarded to the caller; `packed_avx2` checked the CPU features.
+        unsafe { conv_tile_packed(p, x, y, j0, nb, col, gemm_threads) };
+        return;
+    }
     let ohw = p.oh * p.ow;
     let (cog, kg) = (p.cout / p.group, p.k_per_group());
     let pointwise = p.is_pointwise();
@@ -286,25 +429,38 @@ unsafe fn conv_tile(
 /// Widest input row the stride-2 depthwise path splits on the stack (half of it per parity).
 const DW_HALF_MAX: usize = 1024;
 
+/// The stride-2 depthwise path's even and odd halves of one input row.
+type DwParts = [[f32; DW_HALF_MAX]; 2];
+
 /// One channel of a depthwise convolution: `out` = `plane` convolved with `wt`, plus bias and
 /// activation. Stride-1 rows are contiguous slices the compiler vectorises; stride-2 rows are
 /// first split into even and odd columns so they are too; other strides run scalar.
 #[inline(always)]
-fn depthwise_plane(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, out: &mut [f32]) {
+fn depthwise_plane(
+    p: &ConvParams,
+    plane: &[f32],
+    wt: &[f32],
+    bias: f32,
+    out: &mut [f32],
+    parts: &mut DwParts,
+) {
     out.fill(0.0);
     if p.sw == 2 && p.dw == 1 && p.w <= 2 * DW_HALF_MAX {
-        let mut parts = [[0f32; DW_HALF_MAX]; 2];
-        for oy in 0..p.oh {
-            let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
+        // Each input row is split once and added into every output row it reaches (output
+        // row `oy` reads input row `oy * sh + ky * dh - ph`), rather than split again for each
+        // of them.
+        for iy in 0..p.h {
+            let src = &plane[iy * p.w..(iy + 1) * p.w];
+            for (i, &v) in src.iter().enumerate() {
+                parts[i & 1][i >> 1] = v;
+            }
             for ky in 0..p.kh {
-                let iy = (oy * p.sh + ky * p.dh) as isize - p.ph as isize;
-                if iy < 0 || iy >= p.h as isize {
+                let t = (iy + p.ph) as isize - (ky * p.dh) as isize;
+                if t < 0 || t as usize % p.sh != 0 || t as usize / p.sh >= p.oh {
                     continue;
                 }
-                let src = &plane[iy as usize * p.w..(iy as usize + 1) * p.w];
-                for (i, &v) in src.iter().enumerate() {
-                    parts[i & 1][i >> 1] = v;
-                }
+                let oy = t as usize / p.sh;
+                let row = &mut out[oy * p.ow..(oy + 1) * p.ow];
                 for kx in 0..p.kw {
                     let lo = p.pw.saturating_sub(kx).div_ceil(2).min(p.ow);
                     let hi = ((p.w + p.pw).saturating_sub(kx))
@@ -363,8 +519,15 @@ fn depthwise_plane(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, out: &m
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn depthwise_plane_avx2(p: &ConvParams, plane: &[f32], wt: &[f32], bias: f32, out: &mut [f32]) {
-    depthwise_plane(p, plane, wt, bias, out)
+fn depthwise_plane_avx2(
+    p: &ConvParams,
+    plane: &[f32],
+    wt: &[f32],
+    bias: f32,
+    out: &mut [f32],
+    parts: &mut DwParts,
+) {
+    depthwise_plane(p, plane, wt, bias, out, parts)
 }
 
 /// Direct depthwise convolution (one filter per channel), channels spread over the pool.
@@ -372,21 +535,29 @@ fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
     let (hw, ohw, kk) = (p.h * p.w, p.oh * p.ow, p.kh * p.kw);
     #[cfg(target_arch = "x86_64")]
     let avx2 = crate::simd::level().avx2_fma();
-    let work = |(c, out): (usize, &mut [f32])| {
+    let work = |parts: &mut DwParts, (c, out): (usize, &mut [f32])| {
         let plane = &x[c * hw..(c + 1) * hw];
         let wt = &p.weight[c * kk..(c + 1) * kk];
         #[cfg(target_arch = "x86_64")]
         if avx2 {
             // SAFETY: the level never exceeds what the CPU runs, and this one has AVX2 and FMA.
-            unsafe { depthwise_plane_avx2(p, plane, wt, p.bias[c], out) };
+            unsafe { depthwise_plane_avx2(p, plane, wt, p.bias[c], out, parts) };
             return;
         }
-        depthwise_plane(p, plane, wt, p.bias[c], out)
+        depthwise_plane(p, plane, wt, p.bias[c], out, parts)
     };
+    // The split buffer is made once per job, not per channel (zeroing it cost as much as a
+    // small channel's convolution).
+    let fresh = || [[0f32; DW_HALF_MAX]; 2];
     if threads > 1 {
-        y.par_chunks_mut(ohw).enumerate().for_each(work);
+        y.par_chunks_mut(ohw)
+            .enumerate()
+            .for_each_init(fresh, |parts, item| work(parts, item));
     } else {
-        y.chunks_mut(ohw).enumerate().for_each(work);
+        let mut parts = fresh();
+        y.chunks_mut(ohw)
+            .enumerate()
+            .for_each(|item| work(&mut parts, item));
     }
 }
 
@@ -399,16 +570,26 @@ fn depthwise(p: &ConvParams, x: &[f32], y: &mut [f32], threads: usize) {
 pub fn conv(p: &ConvParams, x: &[f32], y: &mut [f32], scratch: &mut [f32], threads: usize) {
     let (chw, ohw) = (p.cin * p.h * p.w, p.oh * p.ow);
     assert!(x.len() >= p.n * chw && y.len() >= p.n * p.cout * ohw);
-    let mut nb = p.tile_cols();
+    let mut nb = if packed_avx2() {
+        p.packed_tile_cols()
+    } else {
+        p.tile_cols()
+    };
     let mut tiles = ohw.div_ceil(nb);
     if threads > 1 {
-        // A whole number of (smaller) tiles per thread, widths a multiple of 16 lanes, so the
-        // threads share the work evenly; never wider than the scratch tile.
+        // A whole number of (smaller) tiles per thread, widths a multiple of the kernel's
+        // register block (16 lanes, or the packed panels), so the threads share the work
+        // evenly; never wider than the scratch tile.
         let want = tiles.div_ceil(threads) * threads;
+        let quantum = if packed_avx2() {
+            crate::detector::ir::PACK_COLS
+        } else {
+            16
+        };
         nb = ohw
             .div_ceil(want)
-            .div_ceil(16)
-            .saturating_mul(16)
+            .div_ceil(quantum)
+            .saturating_mul(quantum)
             .clamp(1, nb);
         tiles = ohw.div_ceil(nb);
     }
@@ -567,6 +748,9 @@ mod tests {
             params(4, 4, (10, 9), 3, 2, 0, 1, 4, Act::None),
             params(4, 4, (9, 23), 3, 1, 2, 2, 4, Act::None),
             params(24, 40, (7, 7), 1, 1, 0, 1, 1, Act::HardSwish),
+            // k past one pass of the packed kernel (3 * 3 * 32 = 288 rows), and pointwise.
+            params(32, 13, (6, 7), 3, 1, 1, 1, 1, Act::Silu),
+            params(300, 7, (5, 4), 1, 1, 0, 1, 1, Act::None),
             // A fully connected layer seen as a 1x1 convolution of a 1x1 map (SE, Gemm).
             params(
                 40,
