@@ -57,21 +57,22 @@ mod tests {
     use crate::measurement::FeatureObs;
 
     fn features(speed_px_s: f64, focal: f64) -> FrameFeatures {
-        let mut f = FrameFeatures::default();
-        f.obs = (0..10)
-            .map(|k| FeatureObs {
-                id: k,
-                cam: 0,
-                u: 0.0,
-                v: 0.0,
-                x: 0.0,
-                y: 0.0,
-                vx: speed_px_s / focal,
-                vy: 0.0,
-                track_len: 5,
-            })
-            .collect();
-        f
+        FrameFeatures {
+            obs: (0..10)
+                .map(|k| FeatureObs {
+                    id: k,
+                    cam: 0,
+                    u: 0.0,
+                    v: 0.0,
+                    x: 0.0,
+                    y: 0.0,
+                    vx: speed_px_s / focal,
+                    vy: 0.0,
+                    track_len: 5,
+                })
+                .collect(),
+            ..FrameFeatures::default()
+        }
     }
 
     #[test]
