@@ -93,6 +93,10 @@ pub(super) const VISUAL_SETTLE_FRAMES: usize = SUSPECT_FRAMES;
 /// forgets the velocity (the fallback) is metres off where a propagation is centimetres off.
 pub(super) const MAX_RESUME_AGE_S: f64 = 4.0;
 
+/// The widest interval between IMU samples that a resume may propagate across, ns: 20 sample
+/// periods at 200 Hz; a lost link or a rebooting autopilot leaves seconds.
+pub(super) const MAX_RESUME_IMU_GAP_NS: i64 = 100_000_000;
+
 /// Why the estimator last reset (for logs and counters).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ResetReason {
@@ -428,6 +432,26 @@ impl SlidingWindow {
         }
         if age == 0.0 {
             return Some((g, 0.0));
+        }
+        // The IMU must cover the span without a break: across one (a lost link, an autopilot
+        // reboot) the preintegration would bridge seconds of unmeasured motion.
+        let k0 = self
+            .imu
+            .partition_point(|s| s.t_ns < g.t_ns)
+            .saturating_sub(1);
+        let widest = self.imu[k0..]
+            .windows(2)
+            .take_while(|w| w[0].t_ns < t_ns)
+            .map(|w| w[1].t_ns - w[0].t_ns)
+            .max()
+            .unwrap_or(0);
+        if widest > MAX_RESUME_IMU_GAP_NS {
+            tracing::debug!(
+                "estimator: the last good state is {age:.2} s old with a {:.2} s break in the \
+                 IMU since: not propagated",
+                widest as f64 * 1e-9
+            );
+            return None;
         }
         let pre = Preintegration::new(&self.imu, g.t_ns, t_ns, g.bias, self.imu_params)
             .inspect_err(|e| {
