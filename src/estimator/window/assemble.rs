@@ -55,6 +55,8 @@ pub(super) struct Scratch {
     /// residual (on the residual's scale) and the observation's image velocity, 1/s.
     pub(super) newest_motion: Vec<(Vector2<f64>, Vector2<f64>)>,
     pub(super) shifts: Vec<f64>,
+    /// The tracks' image speeds of the newest frame (`calibration::median_flow_px_s`).
+    pub(super) flows: Vec<f64>,
     /// The newest frame's observations of landmarks anchored before it, for `refit`.
     pub(super) newest_points: Vec<RefitPoint>,
     pub(super) dx: DVector<f64>,

@@ -59,14 +59,15 @@ impl SlidingWindow {
     }
 }
 
-/// Median image speed of a frame's tracked cam0 features, px/s (0 without any).
-pub(super) fn median_flow_px_s(ff: &FrameFeatures, focal_px: f64) -> f64 {
-    let mut v: Vec<f64> = ff
-        .obs
-        .iter()
-        .filter(|o| o.cam == 0 && o.track_len > 1)
-        .map(|o| o.vx.hypot(o.vy) * focal_px)
-        .collect();
+/// Median image speed of a frame's tracked cam0 features, px/s (0 without any); `v` is scratch.
+pub(super) fn median_flow_px_s(ff: &FrameFeatures, focal_px: f64, v: &mut Vec<f64>) -> f64 {
+    v.clear();
+    v.extend(
+        ff.obs
+            .iter()
+            .filter(|o| o.cam == 0 && o.track_len > 1)
+            .map(|o| o.vx.hypot(o.vy) * focal_px),
+    );
     if v.is_empty() {
         return 0.0;
     }

@@ -363,7 +363,12 @@ impl SlidingWindow {
         }
         self.first_frame_ns.get_or_insert(ff.t_ns);
         self.observed_in_newest = ff.obs.iter().filter(|o| o.cam == 0).count();
-        let flow = median_flow_px_s(ff, self.rig.focal_px);
+        // Only where it is read: while estimating the time offset, and at rest.
+        let flow = if self.layout.time_offset || self.resting {
+            median_flow_px_s(ff, self.rig.focal_px, &mut self.scratch.flows)
+        } else {
+            f64::INFINITY
+        };
         if self.layout.time_offset {
             self.td_hold = flow < TD_MIN_FLOW_PX_S;
         }
