@@ -42,11 +42,13 @@ mod health;
 mod init;
 mod landmarks;
 mod marginalise;
+mod refit;
 mod robust;
 mod solve;
 mod state;
 
 pub use health::ResetReason;
+use health::{GoodState, InlierBaseline, NoiseBaseline};
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -62,6 +64,12 @@ use crate::measurement::FrameFeatures;
 use crate::types::{ImuSample, TimestampNs};
 
 use assemble::Scratch;
+/// Median track speed below which a frame is at rest, px/s: the tracking noise of still
+/// images is a few px/s at 20 Hz; 0.1 m/s at 5 m is about 9 px/s.
+const ZUPT_MAX_FLOW_PX_S: f64 = 5.0;
+/// The zero-velocity factor's standard deviation per axis, m/s: a vehicle on the ground with
+/// its motors idling moves by millimetres per second (EuRoC's ground truth before take-off).
+pub(super) const ZUPT_SIGMA_V: f64 = 0.01;
 use calibration::{EXT_MIN_ROTATION_DEG, TD_MIN_FLOW_PX_S, median_flow_px_s};
 use init::Init;
 use landmarks::{Landmark, Obs};
@@ -140,10 +148,32 @@ pub struct SlidingWindow {
     reset_requested: bool,
     lost_count: usize,
     observed_in_newest: usize,
-    /// The last estimate before a reset: the next initialisation continues its position and yaw
-    /// (and, for a requested reset, its velocity) so the world frame the outputs live in does
-    /// not jump; PX4 is told through `resets` all the same.
-    resume: Option<(NavState, bool)>,
+    /// The last estimate before a reset, for when no good state can be resumed: the next
+    /// initialisation continues its position and yaw so the world frame the outputs live in
+    /// does not jump; PX4 is told through `resets` all the same.
+    resume: Option<NavState>,
+    /// The newest state that passed every check of `health` (what a reset resumes from,
+    /// propagated by the IMU), and the consecutive frames that failed one.
+    good: Option<GoodState>,
+    suspect_count: usize,
+    /// The visual noise level the visual chi-square is judged against (`health`).
+    noise_baseline: NoiseBaseline,
+    inlier_baseline: InlierBaseline,
+    /// Frames solved with visual residuals since the last (re)initialisation: the visual
+    /// checks wait for `VISUAL_SETTLE_FRAMES` of them (`health`).
+    visual_frames: usize,
+    /// Started at rest and no motion seen since: new frames that show no image motion get a
+    /// zero-velocity factor ([`ZUPT_MAX_FLOW_PX_S`]).
+    resting: bool,
+    /// The newest frame's observations of estimated landmarks the last outlier pass kept, and
+    /// all of them.
+    newest_inliers: (usize, usize),
+    /// The same share once the newest frame's residuals are explained by one time shift along
+    /// their image motion, and that shift, s (see `health::time_shift_explained`).
+    newest_shifted: (usize, f64),
+    /// The newest frame's observations within the gate of the pose they best agree on
+    /// (`refit`), NaN-free count.
+    newest_refit: usize,
     first_frame_ns: Option<TimestampNs>,
     initialised_at_ns: Option<TimestampNs>,
     timing: FrameTiming,
@@ -200,6 +230,15 @@ impl SlidingWindow {
             lost_count: 0,
             observed_in_newest: 0,
             resume: None,
+            good: None,
+            suspect_count: 0,
+            noise_baseline: NoiseBaseline::default(),
+            inlier_baseline: InlierBaseline::default(),
+            visual_frames: 0,
+            resting: false,
+            newest_inliers: (0, 0),
+            newest_shifted: (0, f64::NAN),
+            newest_refit: 0,
             first_frame_ns: None,
             initialised_at_ns: None,
             timing: FrameTiming {
@@ -254,7 +293,9 @@ impl SlidingWindow {
         self.landmarks.iter().filter(|l| l.ready()).count()
     }
 
-    /// Asks for a reset at the next frame (the service's hook; counted like any other).
+    /// Asks for a reset at the next frame (the service's SIGUSR1 hook; counted like any other):
+    /// the window restarts from the newest state that passed the checks, propagated by the IMU,
+    /// so a reset in flight keeps its velocity.
     pub fn request_reset(&mut self) {
         self.reset_requested = true;
     }
@@ -322,8 +363,14 @@ impl SlidingWindow {
         }
         self.first_frame_ns.get_or_insert(ff.t_ns);
         self.observed_in_newest = ff.obs.iter().filter(|o| o.cam == 0).count();
+        // Only where it is read: while estimating the time offset, and at rest.
+        let flow = if self.layout.time_offset || self.resting {
+            median_flow_px_s(ff, self.rig.focal_px, &mut self.scratch.flows)
+        } else {
+            f64::INFINITY
+        };
         if self.layout.time_offset {
-            self.td_hold = median_flow_px_s(ff, self.rig.focal_px) < TD_MIN_FLOW_PX_S;
+            self.td_hold = flow < TD_MIN_FLOW_PX_S;
         }
         if self.reset_requested {
             self.reset_requested = false;
@@ -359,6 +406,15 @@ impl SlidingWindow {
             preint: Some(pre),
             td_ns: self.shift_ns,
             fej: None,
+            still: false,
+        };
+        // Only from a start at rest up to the first motion: a hovering vehicle's image can be as
+        // still, and a wrong zero velocity in flight is what the window must never be told.
+        self.resting &= flow < ZUPT_MAX_FLOW_PX_S
+            && self.observed_in_newest >= self.params.min_tracked_landmarks;
+        let frame = Frame {
+            still: self.resting,
+            ..frame
         };
         self.next_seq += 1;
         self.frames.push(frame);
@@ -431,7 +487,8 @@ impl SlidingWindow {
             position_var: Vector3::new(c[3], c[4], c[5]),
             velocity_var: Vector3::new(c[6], c[7], c[8]),
             resets: self.resets,
-            quality: ((tracked * 100) / 60).min(100) as u8,
+            // Halved while a consistency check fails (a streak towards a reset).
+            quality: (((tracked * 100) / 60).min(100) >> usize::from(self.suspect())) as u8,
             optimised: true,
         }
     }

@@ -5,7 +5,9 @@
 use crate::estimator::params::EstimatorParams;
 use crate::estimator::reprojection::{AnchoredPoint, CameraExtrinsics, RobustLoss};
 
+use super::health::time_shift_explained;
 use super::landmarks::{bearing_at_stamp, obs_at_stamp};
+use super::refit::{RefitPoint, refit_inliers};
 use super::state::transposed_rotations;
 use super::{Rig, SlidingWindow};
 
@@ -73,6 +75,12 @@ impl SlidingWindow {
         let cam1 = CameraExtrinsics::new(&self.rig.t_b_c(1));
         let norms = &mut self.scratch.residual_norms;
         norms.clear();
+        let motion = &mut self.scratch.newest_motion;
+        motion.clear();
+        let points = &mut self.scratch.newest_points;
+        points.clear();
+        let newest = frames.last().map_or(u64::MAX, |f| f.seq);
+        let (mut kept_newest, mut seen_newest) = (0usize, 0usize);
         for l in &mut self.landmarks {
             if !l.rho.is_finite() {
                 continue;
@@ -91,12 +99,25 @@ impl SlidingWindow {
                 let target = (j != a).then(|| (&rot_t[j], &frames[j].state.position));
                 let cam = if o.cam == 0 { &cam0 } else { &cam1 };
                 let xy = obs_at_stamp(o, td.map(|t| t - frames[j].td()));
-                let Some(n) = point.residual(&xy, target, cam, scale).map(|r| r.norm()) else {
+                let Some(r) = point.residual(&xy, target, cam, scale) else {
                     return false;
                 };
+                let n = r.norm();
                 let keep = n <= max;
                 if keep {
                     norms.push(n);
+                }
+                if o.frame == newest {
+                    seen_newest += 1;
+                    kept_newest += usize::from(keep);
+                    motion.push((r, o.vel * scale));
+                    if j != a {
+                        points.push(RefitPoint {
+                            p_w: point.world(),
+                            xy,
+                            cam: o.cam,
+                        });
+                    }
                 }
                 keep
             });
@@ -106,6 +127,24 @@ impl SlidingWindow {
             }
         }
         self.timing.residual_sigma_px = noise_sigma(norms) * self.params.pixel_sigma;
+        self.newest_inliers = (kept_newest, seen_newest);
+        self.newest_shifted = time_shift_explained(motion, max, &mut self.scratch.shifts);
+        // Only where the gate dropped many: the refit costs a few Gauss-Newton passes.
+        self.newest_refit = if (kept_newest as f64) < 0.9 * seen_newest as f64 {
+            match self.frames.last() {
+                Some(f) => refit_inliers(
+                    points,
+                    f.state.rotation.to_rotation_matrix().matrix(),
+                    &f.state.position,
+                    &[cam0, cam1],
+                    scale,
+                    max,
+                ),
+                None => 0,
+            }
+        } else {
+            kept_newest
+        };
     }
 }
 

@@ -13,7 +13,7 @@ use super::{Stage, spawn};
 use crate::calib::CameraCalibration;
 use crate::config::{Backend, Config};
 use crate::dataset::player::Frame;
-use crate::frontend::{FrameFeatures, Tracker};
+use crate::frontend::{FrameFeatures, RepeatGuard, Tracker};
 use crate::gpu::GpuContext;
 use crate::service::error::ServiceError;
 use crate::service::shared::{POLL, Shared, Stamped, lock};
@@ -83,6 +83,8 @@ pub(in crate::service) fn start(
             tracker = tracker.with_gpu(g);
         }
         let mut out = FrameFeatures::default();
+        let mut repeat = RepeatGuard::default();
+        let focal_px = 0.5 * (cam0.intrinsics.fx + cam0.intrinsics.fy);
         loop {
             crate::service::heartbeat::beat();
             let m = match frame_rx.recv_timeout(POLL) {
@@ -91,6 +93,18 @@ pub(in crate::service) fn start(
                 Err(_) => break,
             };
             let f = &m.v;
+            if repeat.is_frozen(f.cam0.as_raw(), &out, focal_px) {
+                if Counters::get(&shared.counters.frames_repeated) == 0 {
+                    tracing::warn!(
+                        "camera: frame at {} ns repeats the previous, moving image byte for \
+                         byte (a stalled driver?): skipped, as every such repeat will be \
+                         (frames_repeated)",
+                        f.t_ns
+                    );
+                }
+                Counters::add(&shared.counters.frames_repeated, 1);
+                continue;
+            }
             let right = f.cam1.as_ref().map(|i| i.as_raw().as_slice());
             let t0 = Instant::now();
             shared
