@@ -12,7 +12,7 @@ use crossbeam_channel::Sender;
 use super::CameraError;
 use super::assemble::Captured;
 use super::clock::{StampSource, raw_frame_time};
-use super::device::{Device, Opener, RigOptions, stall_clock_start};
+use super::device::{Backoff, Device, Opener, RigOptions, stall_clock_start};
 use super::url::CameraUrl;
 
 /// Every wait checks the stop flag at least this often.
@@ -98,7 +98,7 @@ impl Capture<'_> {
     }
 
     pub fn run(self, first: Box<dyn Device>) {
-        let mut backoff = self.opts.reopen_min;
+        let mut backoff = Backoff::new(&self.opts);
         // In the future while the device waits for its start (elapsed() is then zero).
         let mut last_frame = stall_clock_start(first.as_ref());
         let mut dev = Some(first);
@@ -106,24 +106,13 @@ impl Capture<'_> {
         let name = self.url.device.display().to_string();
         while !self.stopped() {
             let Some(d) = dev.as_mut() else {
-                if !self.sleep(backoff) {
+                if !self.sleep(backoff.delay()) {
                     return;
                 }
-                match self.reopen() {
-                    Ok(d) => {
-                        tracing::warn!("{name}: reopened");
-                        add(&self.stats.reopens, 1);
-                        backoff = self.opts.reopen_min;
-                        last_frame = stall_clock_start(d.as_ref());
-                        dev = Some(d);
-                    }
-                    Err(e) => {
-                        backoff = (backoff * 2).min(self.opts.reopen_max);
-                        tracing::warn!(
-                            "{name}: cannot reopen ({e}); next try in {:.1} s",
-                            backoff.as_secs_f64()
-                        );
-                    }
+                if let Some(d) = backoff.reopened(&name, self.reopen()) {
+                    add(&self.stats.reopens, 1);
+                    last_frame = stall_clock_start(d.as_ref());
+                    dev = Some(d);
                 }
                 continue;
             };

@@ -18,7 +18,7 @@ use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
 
 use super::CameraError;
 use super::clock::raw_frame_time;
-use super::device::{Device, Opener, RigOptions, stall_clock_start};
+use super::device::{Backoff, Device, Opener, RigOptions, stall_clock_start};
 use super::url::CameraUrl;
 use crate::target::depth::DepthImage;
 use crate::types::TimestampNs;
@@ -194,27 +194,17 @@ impl Reader {
         // A pipeline given a base time in the future stalls only from then on.
         let mut last_frame = stall_clock_start(first.as_ref());
         let mut dev: Option<Box<dyn Device>> = Some(first);
-        let mut backoff = self.opts.reopen_min;
+        let mut backoff = Backoff::new(&self.opts);
+        let label = format!("{name} (depth)");
         while !self.stopped() {
             let Some(d) = dev.as_mut() else {
-                if !self.sleep(backoff) {
+                if !self.sleep(backoff.delay()) {
                     return;
                 }
-                match (self.opener)(&self.url) {
-                    Ok(d) => {
-                        tracing::warn!("{name} (depth): reopened");
-                        self.bump(|s| s.reopens += 1);
-                        backoff = self.opts.reopen_min;
-                        last_frame = stall_clock_start(d.as_ref());
-                        dev = Some(d);
-                    }
-                    Err(e) => {
-                        backoff = (backoff * 2).min(self.opts.reopen_max);
-                        tracing::warn!(
-                            "{name} (depth): cannot reopen ({e}); next try in {:.1} s",
-                            backoff.as_secs_f64()
-                        );
-                    }
+                if let Some(d) = backoff.reopened(&label, (self.opener)(&self.url)) {
+                    self.bump(|s| s.reopens += 1);
+                    last_frame = stall_clock_start(d.as_ref());
+                    dev = Some(d);
                 }
                 continue;
             };

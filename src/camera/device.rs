@@ -42,6 +42,53 @@ pub trait Device: Send {
     }
 }
 
+/// The wait between tries to reopen a lost device: `reopen_min` after a success, doubled per
+/// failed try up to `reopen_max`; shared by the cameras' and the depth stream's threads.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Backoff {
+    now: Duration,
+    min: Duration,
+    max: Duration,
+}
+
+impl Backoff {
+    pub(crate) fn new(opts: &RigOptions) -> Self {
+        Backoff {
+            now: opts.reopen_min,
+            min: opts.reopen_min,
+            max: opts.reopen_max,
+        }
+    }
+
+    /// How long to wait before the next try.
+    pub(crate) fn delay(&self) -> Duration {
+        self.now
+    }
+
+    /// Takes a try's outcome, logged under `name`: the device when it reopened.
+    pub(crate) fn reopened<E: std::fmt::Display>(
+        &mut self,
+        name: &str,
+        tried: Result<Box<dyn Device>, E>,
+    ) -> Option<Box<dyn Device>> {
+        match tried {
+            Ok(d) => {
+                tracing::warn!("{name}: reopened");
+                self.now = self.min;
+                Some(d)
+            }
+            Err(e) => {
+                self.now = (self.now * 2).min(self.max);
+                tracing::warn!(
+                    "{name}: cannot reopen ({e}); next try in {:.1} s",
+                    self.now.as_secs_f64()
+                );
+                None
+            }
+        }
+    }
+}
+
 /// The instant from which a freshly opened device's stall timer runs.
 pub(crate) fn stall_clock_start(dev: &dyn Device) -> Instant {
     let now = Instant::now();
@@ -77,5 +124,24 @@ impl Default for RigOptions {
             reopen_min: Duration::from_millis(250),
             reopen_max: Duration::from_secs(5),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_per_failed_try_up_to_the_max() {
+        let mut b = Backoff::new(&RigOptions::default());
+        assert_eq!(b.delay(), Duration::from_millis(250));
+        let fail = || Err::<Box<dyn Device>, _>("gone");
+        let waits: Vec<u64> = (0..6)
+            .map(|_| {
+                assert!(b.reopened("cam", fail()).is_none());
+                b.delay().as_millis() as u64
+            })
+            .collect();
+        assert_eq!(waits, [500, 1000, 2000, 4000, 5000, 5000]);
     }
 }
