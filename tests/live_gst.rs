@@ -11,7 +11,6 @@ mod common;
 #[path = "common/live.rs"]
 mod live;
 
-use std::io::Read as _;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -87,33 +86,7 @@ fn two_gst_pipelines_and_a_fake_autopilot_fly_the_simulated_flight() {
         .args(["--imu-epoch-mono-ns", &epoch.to_string()])
         .output()
         .unwrap();
-    let t = Instant::now();
-    let status = loop {
-        if let Some(s) = rpeod.try_wait().unwrap() {
-            break s;
-        }
-        if t.elapsed() > Duration::from_secs(10) {
-            let _ = rpeod.kill();
-            let log = std::fs::read_to_string(&log_path).unwrap_or_default();
-            panic!("rpeod did not stop after its --duration:\n{log}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let log = std::fs::read_to_string(&log_path).unwrap_or_default();
-    assert!(
-        fake.status.success(),
-        "fake autopilot failed:\n{}\nrpeod log:\n{log}",
-        common::stderr(&fake)
-    );
-    let mut out = String::new();
-    rpeod
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
-    assert!(!log.contains("panicked"), "{log}");
+    let (log, out) = live::finish(&mut rpeod, &fake, &log_path);
     let j: serde_json::Value = serde_json::from_str(common::stdout(&fake).trim())
         .unwrap_or_else(|e| panic!("fake: {e}: {}\nrpeod log:\n{log}", common::stdout(&fake)));
     let r: serde_json::Value = serde_json::from_str(out.trim())
@@ -416,33 +389,7 @@ fn live_gst_depth_ranges_the_target_as_the_replayed_depth0_does() {
         .args(["--imu-epoch-mono-ns", &epoch.to_string()])
         .output()
         .unwrap();
-    let t = Instant::now();
-    let status = loop {
-        if let Some(s) = rpeod.try_wait().unwrap() {
-            break s;
-        }
-        if t.elapsed() > Duration::from_secs(10) {
-            let _ = rpeod.kill();
-            let log = std::fs::read_to_string(&log_path).unwrap_or_default();
-            panic!("rpeod did not stop after its --duration:\n{log}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let log = std::fs::read_to_string(&log_path).unwrap_or_default();
-    assert!(
-        fake.status.success(),
-        "fake autopilot failed:\n{}\nrpeod log:\n{log}",
-        common::stderr(&fake)
-    );
-    let mut out = String::new();
-    rpeod
-        .stdout
-        .take()
-        .unwrap()
-        .read_to_string(&mut out)
-        .unwrap();
-    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
-    assert!(!log.contains("panicked"), "{log}");
+    let (log, out) = live::finish(&mut rpeod, &fake, &log_path);
     let r: serde_json::Value = serde_json::from_str(out.trim())
         .unwrap_or_else(|e| panic!("rpeod's report is not JSON ({e}): {out}\n{log}"));
     for l in log.lines().filter(|l| {

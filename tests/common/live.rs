@@ -3,7 +3,10 @@
 //! `#[path]` next to `mod common;`.
 #![allow(dead_code)]
 
+use std::io::Read;
 use std::path::Path;
+use std::process::{Child, Output};
+use std::time::{Duration, Instant};
 
 pub const REQUIRE_GSTREAMER_ENV: &str = "RPEOD_REQUIRE_GSTREAMER";
 
@@ -107,4 +110,38 @@ pub fn even_frames(seq: &Path, hz: u32) -> Vec<i64> {
         assert_eq!(*t - frames[0].0, k as i64 * period, "frame {k}");
     }
     frames.into_iter().map(|(t, _)| t).collect()
+}
+
+/// Waits (10 s at most) for `rpeod`, started with `--duration`, to stop once the fake autopilot
+/// (`fake`) has finished; asserts that both succeeded and that nothing panicked; returns rpeod's
+/// log (`log_path`) and its stdout.
+pub fn finish(rpeod: &mut Child, fake: &Output, log_path: &Path) -> (String, String) {
+    let t = Instant::now();
+    let status = loop {
+        if let Some(s) = rpeod.try_wait().unwrap() {
+            break s;
+        }
+        if t.elapsed() > Duration::from_secs(10) {
+            let _ = rpeod.kill();
+            let log = std::fs::read_to_string(log_path).unwrap_or_default();
+            panic!("rpeod did not stop after its --duration:\n{log}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let log = std::fs::read_to_string(log_path).unwrap_or_default();
+    assert!(
+        fake.status.success(),
+        "fake autopilot failed:\n{}\nrpeod log:\n{log}",
+        crate::common::stderr(fake)
+    );
+    let mut out = String::new();
+    rpeod
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    assert!(status.success(), "rpeod exit {status:?}:\n{log}");
+    assert!(!log.contains("panicked"), "{log}");
+    (log, out)
 }
